@@ -1,0 +1,38 @@
+# Two set-up commands for a fresh machine: `make demo` and `make test`.
+# Each creates .venv when missing and installs what it needs.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+OUT ?= out
+
+.PHONY: install test demo lint bench clean
+
+$(STAMP): setup.cfg pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet -e ".[runtime,train,dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy runtime firmware_bridge
+
+test: lint
+	$(VENV)/bin/pytest
+
+demo: $(STAMP)
+	$(VENV)/bin/auv-datagen --profile simulation --out $(OUT)/data/simulation.npz
+	$(VENV)/bin/auv-datagen --profile field --out $(OUT)/data/field.npz
+	$(VENV)/bin/auv-plot-dataset $(OUT)/data/simulation.npz --out $(OUT)/plots/simulation
+	$(VENV)/bin/auv-plot-dataset $(OUT)/data/field.npz --out $(OUT)/plots/field
+	@echo "demo: datasets in $(OUT)/data, plots in $(OUT)/plots"
+
+bench: $(STAMP)
+	$(VENV)/bin/auv-bench-datagen
+
+clean:
+	rm -rf $(OUT) .pytest_cache .ruff_cache .mypy_cache

@@ -1,0 +1,250 @@
+"""The dataset file format, version 1: one `.npz` holding the arrays and a JSON header. No torch needed.
+
+A file holds `n_trajectories` trajectories of `n_samples` samples each, sampled every `dt_s` seconds; every
+array has shape (n_trajectories, n_samples, *tail). The header (array `__header__`, a JSON string) carries:
+
+    format "auv-pinn-dataset", version 1, profile ("simulation" or "field"), dt_s, dt_plant_s,
+    fields {name: {tail, units, names, description}}, split {train: [...], test: [...]},
+    families [per trajectory], seed, generator {configuration}, vehicle {constants}, hydro {coefficients},
+    content_sha256 (SHA-256 over the arrays in name order: name, dtype, shape, bytes).
+
+The sample at index k holds the state at t_k, the true state derivative there, and the action held over
+[t_k, t_k + dt_s) (zero-order hold); `fins` are the fin positions actually applied at t_k.
+Frames and units as in `runtime.vehicle` and `runtime.state`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.state import (
+    ACTION_NAMES,
+    ACTION_UNITS,
+    ETA_NAMES,
+    ETA_UNITS,
+    NU_DOT_UNITS,
+    NU_NAMES,
+    NU_UNITS,
+    TAU_NAMES,
+    TAU_UNITS,
+)
+
+FORMAT = "auv-pinn-dataset"
+VERSION = 1
+HEADER_KEY = "__header__"
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One array of a dataset: its trailing shape, units and component names."""
+
+    tail: tuple[int, ...]
+    units: tuple[str, ...]
+    names: tuple[str, ...]
+    description: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"tail": list(self.tail), "units": list(self.units), "names": list(self.names),
+                "description": self.description}  # fmt: skip
+
+
+_COMMON = {
+    "t": FieldSpec((), ("s",), ("t",), "sample time from the start of the trajectory"),
+    "action": FieldSpec((3,), ACTION_UNITS, ACTION_NAMES, "actuator command held over the next dt_s"),
+    "action_pwm": FieldSpec((3,), ("us",) * 3, ACTION_NAMES, "the held command as PWM pulse width"),
+    "fins": FieldSpec((2,), ("rad", "rad"), ("elevator", "rudder"), "fin positions applied at t"),
+    "tau": FieldSpec((6,), TAU_UNITS, TAU_NAMES, "true external force and moment of eq (8)-(9) (diagnostics)"),
+}
+
+PROFILES: dict[str, dict[str, FieldSpec]] = {
+    "simulation": {
+        **_COMMON,
+        "eta": FieldSpec((6,), ETA_UNITS, ETA_NAMES, "position (NED) and Euler angles"),
+        "nu": FieldSpec((6,), NU_UNITS, NU_NAMES, "body velocities and rates"),
+        "nu_dot": FieldSpec((6,), NU_DOT_UNITS, NU_NAMES, "true derivative of nu"),
+        "thrust": FieldSpec((), ("N",), ("thrust",), "thrust produced by the propeller at t"),
+        "reference": FieldSpec((3,), ("rad", "m", "N"), ("psi_ref", "depth_ref", "thrust_ref"), "PID references"),
+    },
+    "field": {
+        **_COMMON,
+        "att": FieldSpec((3,), ("rad",) * 3, ("phi", "theta", "psi"), "INS attitude, measured"),
+        "rates": FieldSpec((3,), ("rad/s",) * 3, ("p", "q", "r"), "gyro rates, measured (noise and bias)"),
+        "rates_dot": FieldSpec((3,), ("rad/s^2",) * 3, ("p", "q", "r"), "angular acceleration from measured rates"),
+        "depth": FieldSpec((), ("m",), ("depth",), "depth from the pressure gauge, measured"),
+        "reference": FieldSpec((3,), ("rad", "rad", "N"), ("psi_ref", "theta_ref", "thrust_ref"), "PID references"),
+    },
+}
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, truncated, of another format or version, or holds malformed values."""
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A loaded, validated dataset: the header and the arrays by field name."""
+
+    header: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def profile(self) -> str:
+        return str(self.header["profile"])
+
+    @property
+    def dt_s(self) -> float:
+        return float(self.header["dt_s"])
+
+    @property
+    def content_sha256(self) -> str:
+        return str(self.header["content_sha256"])
+
+    @property
+    def n_trajectories(self) -> int:
+        return int(self.arrays["t"].shape[0])
+
+    def split(self, name: str) -> dict[str, np.ndarray]:
+        """The arrays of the `train` or `test` trajectories."""
+        if name not in ("train", "test"):
+            raise DatasetError(f"split {name!r}: expected 'train' or 'test'")
+        idx = np.asarray(self.header["split"][name], dtype=int)
+        return {k: v[idx] for k, v in self.arrays.items()}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.arrays[name]
+
+
+def content_hash(arrays: dict[str, np.ndarray]) -> str:
+    """SHA-256 over the arrays in name order (name, dtype, shape, C-order bytes)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(a.dtype.str.encode())
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def make_dataset(profile: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Dataset:
+    """Assemble and validate a dataset from arrays and generator metadata (dt_s, split, seed, …)."""
+    header = {
+        "format": FORMAT,
+        "version": VERSION,
+        "profile": profile,
+        **meta,
+        "fields": {k: v.as_dict() for k, v in PROFILES.get(profile, {}).items()},
+        "content_sha256": content_hash(arrays),
+    }
+    ds = Dataset(header=header, arrays={k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()})
+    validate(ds, "<new dataset>")
+    return ds
+
+
+def save_dataset(ds: Dataset, path: str | Path) -> Path:
+    """Write ds to path (.npz), creating folders; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        entries: dict[str, Any] = {**ds.arrays, HEADER_KEY: np.array(json.dumps(ds.header))}
+        np.savez_compressed(fh, **entries)
+    tmp.replace(path)
+    return path
+
+
+def load_dataset(path: str | Path, profile: str | None = None) -> Dataset:
+    """Read and validate a dataset file; raise DatasetError naming what is wrong.
+
+    Args:
+        path: the .npz file.
+        profile: when given, the profile the caller needs ("simulation" or "field").
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            files = {k: npz[k] for k in npz.files}
+    except FileNotFoundError as exc:
+        raise DatasetError(f"{path}: no such file") from exc
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise DatasetError(f"{path}: not a readable dataset file (truncated or not .npz): {exc}") from exc
+    if HEADER_KEY not in files:
+        raise DatasetError(f"{path}: no {HEADER_KEY} entry: not an {FORMAT} file")
+    try:
+        header = json.loads(str(files.pop(HEADER_KEY)))
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path}: header is not valid JSON: {exc}") from exc
+    ds = Dataset(header=header, arrays=files)
+    validate(ds, str(path))
+    if profile is not None and ds.profile != profile:
+        raise DatasetError(f"{path}: profile {ds.profile!r}, expected {profile!r}")
+    return ds
+
+
+def validate(ds: Dataset, where: str) -> None:
+    """Check format, version, schema, shapes, units, finite values, split and content hash."""
+    h = ds.header
+    if not isinstance(h, dict) or h.get("format") != FORMAT:
+        raise DatasetError(f"{where}: format {h.get('format') if isinstance(h, dict) else h!r}, expected {FORMAT!r}")
+    if h.get("version") != VERSION:
+        raise DatasetError(f"{where}: version {h.get('version')!r} is not supported (this reader reads {VERSION})")
+    profile = h.get("profile")
+    if profile not in PROFILES:
+        raise DatasetError(f"{where}: profile {profile!r}, expected one of {sorted(PROFILES)}")
+    schema = PROFILES[profile]
+    for key in ("dt_s", "split", "fields", "content_sha256"):
+        if key not in h:
+            raise DatasetError(f"{where}: header lacks {key!r}")
+    dt = h["dt_s"]
+    if not isinstance(dt, (int, float)) or not np.isfinite(dt) or dt <= 0:
+        raise DatasetError(f"{where}: dt_s={dt!r}, expected a finite number > 0")
+    missing = sorted(set(schema) - set(ds.arrays))
+    if missing:
+        raise DatasetError(f"{where}: missing arrays {missing} for profile {profile!r}")
+    extra = sorted(set(ds.arrays) - set(schema))
+    if extra:
+        raise DatasetError(f"{where}: unknown arrays {extra} for profile {profile!r}")
+    t = ds.arrays["t"]
+    if t.ndim != 2 or t.shape[0] < 1 or t.shape[1] < 2:
+        raise DatasetError(f"{where}: 't' has shape {t.shape}, expected (n_trajectories, n_samples >= 2)")
+    n_traj, n_samples = t.shape
+    for name, spec in schema.items():
+        a = ds.arrays[name]
+        want = (n_traj, n_samples, *spec.tail)
+        if a.shape != want:
+            raise DatasetError(f"{where}: {name!r} has shape {a.shape}, expected {want}")
+        if a.dtype.kind != "f":
+            raise DatasetError(f"{where}: {name!r} has dtype {a.dtype}, expected floating point")
+        if not np.isfinite(a).all():
+            bad = np.argwhere(~np.isfinite(a))[0]
+            raise DatasetError(f"{where}: {name!r} holds a non-finite value at index {tuple(int(i) for i in bad)}")
+        stored = h["fields"].get(name, {})
+        if tuple(stored.get("units", ())) != spec.units:
+            raise DatasetError(f"{where}: {name!r} has units {stored.get('units')!r}, expected {list(spec.units)}")
+    steps = np.diff(t, axis=1)
+    if not np.allclose(steps, dt, rtol=0, atol=1e-6 * max(1.0, dt)):
+        raise DatasetError(f"{where}: 't' is not evenly spaced at dt_s={dt}")
+    split = h["split"]
+    try:
+        train, test = [int(i) for i in split["train"]], [int(i) for i in split["test"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"{where}: split {split!r} is malformed: {exc}") from exc
+    for i in train + test:
+        if not 0 <= i < n_traj:
+            raise DatasetError(f"{where}: split index {i} outside 0..{n_traj - 1}")
+    if set(train) & set(test):
+        raise DatasetError(f"{where}: trajectories {sorted(set(train) & set(test))} are in both train and test")
+    if not train:
+        raise DatasetError(f"{where}: the train split is empty")
+    digest = content_hash(ds.arrays)
+    if digest != h["content_sha256"]:
+        raise DatasetError(
+            f"{where}: content hash {digest[:12]}… differs from the header's {str(h['content_sha256'])[:12]}…"
+        )

@@ -1,0 +1,244 @@
+"""Generate the paper's training data: PID-tracked trajectories of the 6-DOF simulator (§3.1.2, §4.2).
+
+Profiles:
+    simulation  20 trajectories x 200 s (sine, ramp and spiral references), seeded 10/10 train/test split;
+                full state, true ν̇, actions and the true τ of eq (8)-(9).
+    field       10 runs x 120 s as the micro-AUV measures them (§4.2): attitude, gyro rates with noise and
+                bias, depth; no linear velocity; angular acceleration from the measured rates. Training runs
+                track sinusoids, test runs a ladder, a polyline and a high-frequency sine.
+
+Control at 1 Hz held between updates (zero-order hold), plant at 20 Hz, samples at 1 Hz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
+from runtime.dataset import Dataset, DatasetError, make_dataset, save_dataset
+from runtime.kinematics import pitch_out_of_bounds, wrap_angles
+from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust
+from tools.sim.params import MICRO_AUV_HYDRO
+from tools.sim.pid import AttitudePid, PidMode
+from tools.sim.references import Family, field_reference, simulation_reference
+from tools.sim.simulator import Simulator
+
+log = logging.getLogger(__name__)
+
+FIELD_TEST_FAMILIES = (Family.LADDER, Family.POLYLINE, Family.FAST_SINE)
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """Everything that determines a dataset; stored in its header.
+
+    Noise figures apply to the field profile only (σ of white noise per 20 Hz sample; bias σ per run).
+    """
+
+    profile: str = "simulation"
+    n_trajectories: int = 20
+    duration_s: float = 200.0
+    n_train: int = 10
+    seed: int = 0
+    dt_s: float = 1.0
+    dt_plant_s: float = 0.05
+    depth0_m: float = 6.0
+    gyro_noise_rad_s: float = 0.005
+    gyro_bias_rad_s: float = 0.002
+    attitude_noise_rad: float = math.radians(0.2)
+    heading_noise_rad: float = math.radians(0.5)
+    depth_noise_m: float = 0.02
+    derivative_window_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.profile not in ("simulation", "field"):
+            raise ValueError(f"profile={self.profile!r}: expected 'simulation' or 'field'")
+        if self.n_trajectories < 2:
+            raise ValueError(f"n_trajectories={self.n_trajectories}: need at least 2 (train and test)")
+        if not 1 <= self.n_train < self.n_trajectories:
+            raise ValueError(f"n_train={self.n_train}: must be in 1..{self.n_trajectories - 1}")
+        if not (math.isfinite(self.duration_s) and self.duration_s >= 2 * self.dt_s):
+            raise ValueError(f"duration_s={self.duration_s!r}: must be at least two samples ({2 * self.dt_s} s)")
+        ratio = self.dt_s / self.dt_plant_s
+        if self.dt_plant_s <= 0 or abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(f"dt_s={self.dt_s} must be a whole multiple of dt_plant_s={self.dt_plant_s}")
+        for name in ("gyro_noise_rad_s", "gyro_bias_rad_s", "attitude_noise_rad", "heading_noise_rad",
+                     "depth_noise_m", "derivative_window_s"):  # fmt: skip
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}={value!r}: must be finite and >= 0")
+
+    @classmethod
+    def default(cls, profile: str) -> GeneratorConfig:
+        if profile == "field":
+            return cls(profile="field", n_trajectories=10, duration_s=120.0, n_train=7)
+        return cls(profile=profile)
+
+
+def _families(cfg: GeneratorConfig) -> list[Family]:
+    if cfg.profile == "simulation":
+        cycle = (Family.SINE, Family.RAMP, Family.SPIRAL)
+        return [cycle[i % 3] for i in range(cfg.n_trajectories)]
+    n_test = cfg.n_trajectories - cfg.n_train
+    return [Family.SINE] * cfg.n_train + [FIELD_TEST_FAMILIES[i % 3] for i in range(n_test)]
+
+
+def _split(cfg: GeneratorConfig, rng: np.random.Generator) -> tuple[list[int], list[int]]:
+    if cfg.profile == "simulation":
+        perm = rng.permutation(cfg.n_trajectories)
+        return sorted(int(i) for i in perm[: cfg.n_train]), sorted(int(i) for i in perm[cfg.n_train :])
+    # §4.2: training runs track sinusoids; the test runs deliberately differ.
+    return list(range(cfg.n_train)), list(range(cfg.n_train, cfg.n_trajectories))
+
+
+def generate(cfg: GeneratorConfig, limits: ActuatorLimits = MICRO_AUV_ACTUATORS) -> Dataset:
+    """Run the PID-tracked trajectories of cfg in one batch and return the validated dataset."""
+    seq = np.random.SeedSequence(cfg.seed)
+    split_rng, ref_seed, noise_seed = (np.random.default_rng(s) for s in seq.spawn(3))
+    families = _families(cfg)
+    train, test = _split(cfg, split_rng)
+    n_samples = int(round(cfg.duration_s / cfg.dt_s))
+    t = np.arange(n_samples) * cfg.dt_s
+    b = cfg.n_trajectories
+    ref_rngs = [np.random.default_rng(s) for s in ref_seed.bit_generator.seed_seq.spawn(b)]  # type: ignore[attr-defined]
+    if cfg.profile == "simulation":
+        refs = np.stack(
+            [simulation_reference(f, r, t, cfg.depth0_m) for f, r in zip(families, ref_rngs, strict=True)], 1
+        )
+        pid = AttitudePid(limits, PidMode.DEPTH)
+    else:
+        refs = np.stack([field_reference(f, r, t) for f, r in zip(families, ref_rngs, strict=True)], 1)
+        pid = AttitudePid(limits, PidMode.PITCH)
+
+    sim = Simulator(MICRO_AUV_HYDRO, limits, cfg.dt_plant_s)
+    thrust0 = refs[0, :, 2]
+    # Start at the steady surge of the first thrust set-point, at the start depth and the first heading.
+    s = sim.initial_state(b)
+    s[:, S_NU.start] = _steady_surge(thrust0)
+    s[:, S_PROP] = propeller_speed_for_thrust(thrust0, MICRO_AUV_HYDRO)
+    s[:, 2] = cfg.depth0_m
+    s[:, 5] = refs[0, :, 0] % (2 * math.pi)
+    state = pid.reset(b, thrust0)
+
+    sub = int(round(cfg.dt_s / cfg.dt_plant_s))
+    half_window = int(round(cfg.derivative_window_s / (2 * cfg.dt_plant_s)))
+    plant_rates = np.zeros((n_samples * sub + half_window + 1, b, 3))
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("eta", "nu", "nu_dot", "fins", "thrust", "tau", "action")}
+    valid = np.ones(b, dtype=bool)
+    cmd = state.last_cmd
+    for k in range(n_samples):
+        o = sim.outputs(s)
+        out["eta"].append(s[:, S_ETA].copy())
+        out["nu"].append(s[:, S_NU].copy())
+        out["nu_dot"].append(o.nu_dot)
+        out["fins"].append(s[:, S_FINS].copy())
+        out["thrust"].append(o.thrust_n)
+        out["tau"].append(o.tau_ext)
+        cmd, state = pid.command(state, s[:, S_ETA], s[:, S_NU], refs[k])
+        out["action"].append(cmd)
+        steps = sub if k < n_samples - 1 else half_window + 1
+        for j in range(steps):
+            plant_rates[k * sub + j] = s[:, 9:12]
+            s = sim.step(s, cmd)
+        s = s.copy()
+        s[:, S_ETA] = wrap_angles(s[:, S_ETA])
+        valid &= np.isfinite(s).all(axis=1) & ~pitch_out_of_bounds(s[:, S_ETA])
+    if not valid.all():
+        raise DatasetError(f"trajectories {np.flatnonzero(~valid).tolist()} left the valid envelope (|θ| ≥ 85° or NaN)")
+    arr = {k: np.stack(v, 1) for k, v in out.items()}
+    action = arr["action"]
+    common = {
+        "t": np.broadcast_to(t, (b, n_samples)).copy(),
+        "action": action,
+        "action_pwm": limits.to_pwm_us(action),
+        "fins": arr["fins"],
+        "tau": arr["tau"],
+        "reference": np.swapaxes(refs, 0, 1).copy(),
+    }
+    if cfg.profile == "simulation":
+        arrays = {**common, "eta": arr["eta"], "nu": arr["nu"], "nu_dot": arr["nu_dot"], "thrust": arr["thrust"]}
+    else:
+        arrays = {**common, **_field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, noise_seed)}
+    meta = {
+        "dt_s": cfg.dt_s,
+        "dt_plant_s": cfg.dt_plant_s,
+        "split": {"train": train, "test": test},
+        "families": [f.value for f in families],
+        "seed": cfg.seed,
+        "generator": dataclasses.asdict(cfg),
+        "pid": dataclasses.asdict(pid.gains),
+        "actuators": dataclasses.asdict(limits),
+        "vehicle": MICRO_AUV_HYDRO.vehicle.as_dict(),
+        "hydro": MICRO_AUV_HYDRO.as_dict(),
+    }
+    return make_dataset(cfg.profile, arrays, meta)
+
+
+def _steady_surge(thrust_n: np.ndarray) -> np.ndarray:
+    """Steady u where thrust balances Table 2's linear and quadratic surge damping."""
+    d1, d2 = MICRO_AUV_HYDRO.linear_damping[0], MICRO_AUV_HYDRO.quadratic_damping[0]
+    return (-d1 + np.sqrt(d1 * d1 + 4 * d2 * np.maximum(thrust_n, 0.0))) / (2 * d2)
+
+
+def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.ndarray, sub: int,
+                        half_window: int, rng: np.random.Generator) -> dict[str, np.ndarray]:  # fmt: skip
+    """Sensors of the micro-AUV: INS attitude, gyro (white noise + per-run bias), depth gauge."""
+    b, n = eta.shape[0], eta.shape[1]
+    bias = rng.normal(0.0, cfg.gyro_bias_rad_s, size=(1, b, 3))
+    gyro = plant_rates + bias + rng.normal(0.0, cfg.gyro_noise_rad_s, size=plant_rates.shape)
+    idx = np.arange(n) * sub
+    rates = np.swapaxes(gyro[idx], 0, 1)
+    rates_dot = np.zeros((b, n, 3))
+    for k, i in enumerate(idx):
+        lo, hi = max(0, i - half_window), i + half_window + 1
+        # A centred window where the run allows; near t = 0 a one-sided one (a line fit's slope either way).
+        window = gyro[lo:hi]
+        tau = (np.arange(lo, hi) - i) * cfg.dt_plant_s
+        tau = tau - tau.mean()
+        rates_dot[:, k] = np.tensordot(tau, window, axes=(0, 0)) / float(tau @ tau)
+    att_sigma = np.array([cfg.attitude_noise_rad, cfg.attitude_noise_rad, cfg.heading_noise_rad])
+    att = eta[..., 3:6] + rng.normal(0.0, 1.0, size=(b, n, 3)) * att_sigma
+    att[..., 0] = (att[..., 0] + math.pi) % (2 * math.pi) - math.pi
+    att[..., 2] = att[..., 2] % (2 * math.pi)
+    depth = eta[..., 2] + rng.normal(0.0, cfg.depth_noise_m, size=(b, n))
+    return {"att": att, "rates": rates, "rates_dot": rates_dot, "depth": depth}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="auv-datagen", description=__doc__.split("\n")[0])
+    parser.add_argument("--profile", choices=("simulation", "field"), default="simulation")
+    parser.add_argument("--out", required=True, help="output .npz path")
+    parser.add_argument("--trajectories", type=int, help="number of trajectories (default: the profile's)")
+    parser.add_argument("--duration", type=float, help="seconds per trajectory (default: the profile's)")
+    parser.add_argument("--train", type=int, help="trajectories in the train split (default: the profile's)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        base = GeneratorConfig.default(args.profile)
+        cfg = dataclasses.replace(
+            base,
+            n_trajectories=args.trajectories or base.n_trajectories,
+            duration_s=args.duration or base.duration_s,
+            n_train=args.train or base.n_train,
+            seed=args.seed,
+        )
+        ds = generate(cfg)
+        path = save_dataset(ds, args.out)
+    except (ValueError, OSError) as exc:
+        print(f"auv-datagen: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}: profile {ds.profile}, {ds.n_trajectories} trajectories x {ds['t'].shape[1]} samples, "
+          f"sha256 {ds.content_sha256[:16]}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

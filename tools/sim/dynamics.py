@@ -1,0 +1,141 @@
+"""Vector fields of the simulated micro-AUV: eq (25) in Fossen's form, propeller eq (26)-(27), fin lift.
+
+    M ν̇ + C(ν) ν + D(ν) ν + g(η) = τ                                                    (25)
+    M = M_RB + M_A (both diagonal: origin at the centre of mass, principal axes, diagonal added mass)
+    C(ν) ν = C_RB(ν) ν + C_A(ν) ν, D(ν) ν = (D_lin + D_quad |ν|) ν, g(η) from W = B and BG.
+
+All functions are pure and batched over a leading axis; inputs are never modified.
+
+References:
+    [paper] eq (8)-(9), (25)-(27), Table 2.
+    [Fossen] Handbook of Marine Craft Hydrodynamics and Motion Control, 2011: eq (3.44) C_RB, (6.43) C_A
+        for diagonal M_A, (4.6) g(η).
+    [Prestero] Verification of a six-DOF simulation model for the REMUS AUV, 2001, §3.6 fin lift.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.kinematics import eta_rate
+from tools.sim.params import HydroParams
+
+# Plant state s (B, 15): η (6), ν (6), applied elevator δe and rudder δr (rad), propeller speed n (rev/s).
+S_ETA = slice(0, 6)
+S_NU = slice(6, 12)
+S_FINS = slice(12, 14)
+S_PROP = 14
+N_PLANT = 15
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        -1,
+    )
+
+
+def rigid_body_mass(hp: HydroParams) -> np.ndarray:
+    """(6,) diagonal of M_RB: (m, m, m, I_xx, I_yy, I_zz)."""
+    v = hp.vehicle
+    return np.array([v.mass_kg] * 3 + list(v.inertia_kg_m2))
+
+
+def coriolis_rigid_body(nu: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """C_RB(ν) ν, (B, 6): [m ν2 × ν1, ν2 × I ν2] (origin at the centre of mass)."""
+    mrb = rigid_body_mass(hp)
+    nu1, nu2 = nu[..., 0:3], nu[..., 3:6]
+    return np.concatenate([mrb[0] * _cross(nu2, nu1), _cross(nu2, mrb[3:6] * nu2)], -1)
+
+
+def coriolis_added_mass(nu: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """C_A(ν) ν, (B, 6), for diagonal M_A: [ν2 × a, ν1 × a + ν2 × b], a = M_A11 ν1, b = M_A22 ν2.
+
+    The yaw and pitch rows carry the Munk moment (Y_v̇ − X_u̇) u v, which destabilises; the fins stabilise.
+    """
+    ma = np.asarray(hp.added_mass)
+    nu1, nu2 = nu[..., 0:3], nu[..., 3:6]
+    a, b = ma[0:3] * nu1, ma[3:6] * nu2
+    return np.concatenate([_cross(nu2, a), _cross(nu1, a) + _cross(nu2, b)], -1)
+
+
+def damping(nu: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """D(ν) ν, (B, 6): linear plus quadratic damping of Table 2 (always dissipative)."""
+    return (np.asarray(hp.linear_damping) + np.asarray(hp.quadratic_damping) * np.abs(nu)) * nu
+
+
+def restoring(eta: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """g(η), (B, 6), Fossen (4.6) with W = B, r_g = 0, r_b = (0, 0, −BG): only the righting moments remain."""
+    v = hp.vehicle
+    wbg = v.weight_n * v.bg_m
+    phi, theta = eta[..., 3], eta[..., 4]
+    zero = np.zeros_like(phi)
+    return np.stack([zero, zero, zero, wbg * np.cos(theta) * np.sin(phi), wbg * np.sin(theta), zero], -1)
+
+
+def propeller(n_prop: np.ndarray, hp: HydroParams) -> tuple[np.ndarray, np.ndarray]:
+    """Eq (26)-(27): (B,) propeller speed rev/s -> thrust T (N) and shaft torque Q (N m), each (B,)."""
+    nn = n_prop * np.abs(n_prop)
+    return hp.thrust_coefficient * nn, hp.torque_coefficient * nn
+
+
+def propeller_speed_for_thrust(thrust_n: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """Inverse of eq (26): (B,) thrust N -> (B,) propeller speed rev/s."""
+    return np.sign(thrust_n) * np.sqrt(np.abs(thrust_n) / hp.thrust_coefficient)
+
+
+def control_forces(nu: np.ndarray, fins: np.ndarray, n_prop: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """τ of eq (25), (B, 6): propeller thrust and torque reaction, elevator and rudder lift.
+
+    Fin lift (Prestero §3.6, linear lift): each fin pair at x_f sees the effective angle of attack of its
+    deflection and of the local cross-flow (v + x_f r for the rudder, w − x_f q for the elevator), which
+    also makes the fins the vehicle's weathercock stability:
+        Y_r = −k (u|u| δr + |u| (v + x_f r)),   N = x_f Y_r    (δr > 0: nose to starboard)
+        Z_e =  k (u|u| δe − |u| (w − x_f q)),   M = −x_f Z_e   (δe > 0: nose up)
+    """
+    k, xf = hp.fin_lift_kg_m, hp.fin_x_m
+    u, v, w, q, r = nu[..., 0], nu[..., 1], nu[..., 2], nu[..., 4], nu[..., 5]
+    delta_e, delta_r = fins[..., 0], fins[..., 1]
+    y_rudder = -k * (u * np.abs(u) * delta_r + np.abs(u) * (v + xf * r))
+    z_elevator = k * (u * np.abs(u) * delta_e - np.abs(u) * (w - xf * q))
+    thrust, torque = propeller(n_prop, hp)
+    # The hull takes the reaction of the shaft torque of a right-handed propeller: −Q about x.
+    return np.stack([thrust, y_rudder, z_elevator, -torque, -xf * z_elevator, xf * y_rudder], -1)
+
+
+def nu_dot(eta: np.ndarray, nu: np.ndarray, tau: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """Eq (25) solved for ν̇, (B, 6); M is diagonal, so the solve is a division."""
+    mass = rigid_body_mass(hp) + np.asarray(hp.added_mass)
+    rhs = tau - coriolis_rigid_body(nu, hp) - coriolis_added_mass(nu, hp) - damping(nu, hp) - restoring(eta, hp)
+    return rhs / mass
+
+
+def external_tau(eta: np.ndarray, nu: np.ndarray, nudot: np.ndarray, tau: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """The external force and moment (X, Y, Z, K, M, N) of eq (8)-(9), (B, 6): everything acting on the rigid body.
+
+    τ_ext = τ − M_A ν̇ − C_A(ν) ν − D(ν) ν − g(η); by eq (25) it equals M_RB ν̇ + C_RB(ν) ν.
+    """
+    return tau - np.asarray(hp.added_mass) * nudot - coriolis_added_mass(nu, hp) - damping(nu, hp) - restoring(eta, hp)
+
+
+def rigid_body_tau(nu: np.ndarray, nudot: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """Left-hand sides of eq (8)-(9), (B, 6): M_RB ν̇ + C_RB(ν) ν."""
+    return rigid_body_mass(hp) * nudot + coriolis_rigid_body(nu, hp)
+
+
+def plant_rate(s: np.ndarray, cmd: np.ndarray, hp: HydroParams) -> np.ndarray:
+    """ṡ of the full plant, (B, 15), for the (B, 15) plant state and (B, 3) actuator command.
+
+    cmd = (thrust N, elevator rad, rudder rad), already inside the actuator ranges. The fins follow the
+    command through the servo model (first-order lag saturated at the servo speed), the propeller speed
+    follows the speed of the commanded thrust with a first-order lag.
+    """
+    eta, nu, fins, n_prop = s[..., S_ETA], s[..., S_NU], s[..., S_FINS], s[..., S_PROP]
+    tau = control_forces(nu, fins, n_prop, hp)
+    fins_dot = np.clip((cmd[..., 1:3] - fins) / hp.servo_time_constant_s, -hp.servo_rate_rad_s, hp.servo_rate_rad_s)
+    n_dot = (propeller_speed_for_thrust(cmd[..., 0], hp) - n_prop) / hp.prop_time_constant_s
+    return np.concatenate([eta_rate(eta, nu), nu_dot(eta, nu, tau, hp), fins_dot, n_dot[..., None]], -1)

@@ -1,0 +1,94 @@
+"""The roughly tuned PID attitude controller that drives the data-generating runs (§3.1.2, §4.2).
+
+Heading by rudder; depth by elevator through a pitch reference (mode DEPTH) or pitch directly (mode PITCH);
+thrust by a schedule. Updated at 1 Hz and held between updates; fin commands obey Table 4's 10°/s limit on
+their rate of change, so each update moves a fin command by at most 10°.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_bridge.actuators import ActuatorLimits
+
+
+class PidMode(enum.Enum):
+    """What the second reference channel holds."""
+
+    DEPTH = "depth"  # reference[:, 1] is a depth in m (simulation profile)
+    PITCH = "pitch"  # reference[:, 1] is a pitch angle in rad (field profile)
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """Gains (SI, per rad of error) and the update period."""
+
+    kp_heading: float = 1.0
+    ki_heading: float = 0.01
+    kd_heading: float = 2.0
+    kp_depth_rad_m: float = 0.2
+    max_pitch_ref_rad: float = math.radians(20.0)
+    kp_pitch: float = 0.6
+    ki_pitch: float = 0.02
+    kd_pitch: float = 1.0
+    integral_limit: float = 5.0
+    period_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"PidGains.{name}={value!r}: must be finite and >= 0")
+        if self.period_s <= 0:
+            raise ValueError(f"PidGains.period_s={self.period_s!r}: must be > 0")
+
+
+@dataclass(frozen=True)
+class PidState:
+    """Integrators (B, 2) of heading and pitch error, and the last (B, 3) command."""
+
+    integral: np.ndarray
+    last_cmd: np.ndarray
+
+
+def wrap_pi(angle: np.ndarray) -> np.ndarray:
+    """Angle wrapped to [-π, π)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+class AttitudePid:
+    """Batched PID: (B, 6) η, (B, 6) ν, (B, 3) reference (ψ, depth or θ, thrust) -> (B, 3) command."""
+
+    def __init__(self, limits: ActuatorLimits, mode: PidMode, gains: PidGains = PidGains()) -> None:
+        self.limits = limits
+        self.mode = mode
+        self.gains = gains
+
+    def reset(self, batch: int, thrust_n: np.ndarray | float = 0.0) -> PidState:
+        last = np.zeros((batch, 3))
+        last[:, 0] = thrust_n
+        return PidState(integral=np.zeros((batch, 2)), last_cmd=last)
+
+    def command(self, state: PidState, eta: np.ndarray, nu: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, PidState]:
+        g = self.gains
+        e_psi = wrap_pi(ref[:, 0] - eta[:, 5])
+        if self.mode is PidMode.DEPTH:
+            # Deeper (z_ref > z, z down) needs the nose down (θ < 0).
+            theta_ref = np.clip(-g.kp_depth_rad_m * (ref[:, 1] - eta[:, 2]), -g.max_pitch_ref_rad, g.max_pitch_ref_rad)
+        else:
+            theta_ref = ref[:, 1]
+        e_theta = theta_ref - eta[:, 4]
+        integral = np.clip(
+            state.integral + g.period_s * np.stack([e_psi, e_theta], -1), -g.integral_limit, g.integral_limit
+        )
+        rudder = g.kp_heading * e_psi + g.ki_heading * integral[:, 0] - g.kd_heading * nu[:, 5]
+        elevator = g.kp_pitch * e_theta + g.ki_pitch * integral[:, 1] - g.kd_pitch * nu[:, 4]
+        raw = np.stack([ref[:, 2], elevator, rudder], -1)
+        step = self.limits.fin_slew_rad_s * g.period_s
+        cmd = raw.copy()
+        cmd[:, 1:] = np.clip(raw[:, 1:], state.last_cmd[:, 1:] - step, state.last_cmd[:, 1:] + step)
+        cmd = self.limits.clamp_physical(cmd)
+        return cmd, PidState(integral=integral, last_cmd=cmd)

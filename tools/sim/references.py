@@ -1,0 +1,105 @@
+"""Seeded reference trajectories for the data-generating runs (§3.1.2 and §4.2).
+
+Each generator returns a (T, 3) reference sampled at the control times t = 0, dt, …: heading ψ (rad),
+depth (m, DEPTH mode) or pitch θ (rad, PITCH mode), and the thrust schedule (N).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+import numpy as np
+
+
+class Family(enum.Enum):
+    """Reference families."""
+
+    SINE = "sine"  # composite sinusoids of several frequencies (simulation and field training)
+    RAMP = "ramp"  # piecewise linear ramps (simulation)
+    SPIRAL = "spiral"  # constant turn rate with steady depth change: a helix (simulation)
+    LADDER = "ladder"  # steps (field test)
+    POLYLINE = "polyline"  # random-slope polyline (field test)
+    FAST_SINE = "fast_sine"  # high-frequency sine (field test)
+
+
+def _composite_sine(rng: np.random.Generator, t: np.ndarray, amp: tuple[float, float], n: int,
+                    f_hz: tuple[float, float]) -> np.ndarray:  # fmt: skip
+    out = np.zeros_like(t)
+    for _ in range(n):
+        out += rng.uniform(*amp) * np.sin(2 * math.pi * rng.uniform(*f_hz) * t + rng.uniform(0, 2 * math.pi))
+    return out
+
+
+def _ramps(
+    rng: np.random.Generator, t: np.ndarray, rate: tuple[float, float], seg_s: tuple[float, float]
+) -> np.ndarray:
+    """Piecewise-linear signal from 0 with random segment lengths and signed rates."""
+    out = np.zeros_like(t)
+    value, start = 0.0, t[0]
+    while start <= t[-1]:
+        length = rng.uniform(*seg_s)
+        slope = rng.choice([-1.0, 1.0]) * rng.uniform(*rate)
+        mask = (t >= start) & (t < start + length)
+        out[mask] = value + slope * (t[mask] - start)
+        value += slope * length
+        start += length
+    return out
+
+
+def _ladder(
+    rng: np.random.Generator, t: np.ndarray, step: tuple[float, float], hold_s: tuple[float, float]
+) -> np.ndarray:
+    out = np.zeros_like(t)
+    value, start = 0.0, t[0]
+    while start <= t[-1]:
+        length = rng.uniform(*hold_s)
+        out[(t >= start) & (t < start + length)] = value
+        value += rng.choice([-1.0, 1.0]) * rng.uniform(*step)
+        start += length
+    return out
+
+
+def simulation_reference(family: Family, rng: np.random.Generator, t: np.ndarray, depth0_m: float) -> np.ndarray:
+    """(T, 3) heading, depth and thrust references of a simulation-profile trajectory."""
+    psi0 = rng.uniform(0, 2 * math.pi)
+    thrust0 = rng.uniform(8.0, 22.0)
+    if family is Family.SINE:
+        psi = psi0 + _composite_sine(rng, t, (math.radians(10), math.radians(50)), 3, (1 / 150, 1 / 25))
+        depth = depth0_m + _composite_sine(rng, t, (0.5, 3.0), 2, (1 / 150, 1 / 30))
+        thrust = thrust0 + _composite_sine(rng, t, (1.0, 5.0), 2, (1 / 150, 1 / 20))
+    elif family is Family.RAMP:
+        psi = psi0 + _ramps(rng, t, (math.radians(0.5), math.radians(4.0)), (20.0, 60.0))
+        depth = depth0_m + _ramps(rng, t, (0.01, 0.08), (30.0, 80.0))
+        thrust = thrust0 + _ramps(rng, t, (0.02, 0.15), (30.0, 80.0))
+    elif family is Family.SPIRAL:
+        psi = psi0 + rng.choice([-1.0, 1.0]) * rng.uniform(math.radians(2.0), math.radians(6.0)) * t
+        depth = depth0_m + rng.choice([-1.0, 1.0]) * rng.uniform(0.01, 0.04) * t
+        thrust = thrust0 + _composite_sine(rng, t, (0.5, 2.0), 1, (1 / 200, 1 / 50))
+    else:
+        raise ValueError(f"family {family.value!r} is not a simulation-profile family (sine, ramp, spiral)")
+    # No free surface is modelled: keep depth references between 1 m and 30 m.
+    return np.stack([psi, np.clip(depth, 1.0, 30.0), np.clip(thrust, 3.0, 28.0)], -1)
+
+
+def field_reference(family: Family, rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
+    """(T, 3) heading, pitch and thrust references of a field-profile (towing-tank) run."""
+    psi0 = rng.uniform(0, 2 * math.pi)
+    thrust0 = rng.uniform(10.0, 18.0)
+    deg = math.radians
+    if family is Family.SINE:
+        psi = psi0 + _composite_sine(rng, t, (deg(8), deg(25)), 2, (1 / 60, 1 / 20))
+        theta = _composite_sine(rng, t, (deg(3), deg(8)), 2, (1 / 60, 1 / 20))
+    elif family is Family.LADDER:
+        psi = psi0 + _ladder(rng, t, (deg(10), deg(25)), (15.0, 30.0))
+        theta = _ladder(rng, t, (deg(3), deg(8)), (15.0, 30.0))
+    elif family is Family.POLYLINE:
+        psi = psi0 + _ramps(rng, t, (deg(0.5), deg(2.5)), (10.0, 30.0))
+        theta = _ramps(rng, t, (deg(0.1), deg(0.6)), (10.0, 30.0))
+    elif family is Family.FAST_SINE:
+        psi = psi0 + _composite_sine(rng, t, (deg(8), deg(15)), 1, (1 / 12, 1 / 8))
+        theta = _composite_sine(rng, t, (deg(3), deg(6)), 1, (1 / 12, 1 / 8))
+    else:
+        raise ValueError(f"family {family.value!r} is not a field-profile family (sine, ladder, polyline, fast_sine)")
+    theta = np.clip(theta, deg(-15), deg(15))
+    return np.stack([psi, theta, np.full_like(t, thrust0)], -1)
