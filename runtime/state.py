@@ -27,3 +27,8 @@ TAU_UNITS = ("N", "N", "N", "N m", "N m", "N m")
 ACTION_NAMES = ("thrust", "elevator", "rudder")
 ACTION_UNITS = ("N", "rad", "rad")
 N_ACTION = 3
+
+# Rollout state of the `attitude` model variant (§4.2, no DVL): x = [φ, θ, ψ, p, q, r] (rad, rad/s).
+ATT_STATE_ATT = slice(0, 3)
+ATT_STATE_RATES = slice(3, 6)
+N_ATT_STATE = 6
