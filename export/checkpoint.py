@@ -1,0 +1,116 @@
+"""PINN checkpoints: the configuration, the fitted scaling, the weights, and what training needs to resume.
+
+A checkpoint is one `torch.save` file of plain types and tensors (loaded with `weights_only=True`):
+    format "auv-pinn-checkpoint", version 1, model_config (PinnConfig.as_dict), state_dict (weights and scaling
+    buffers), vehicle (constants), dataset {sha256, profile, generator, path}, train_config, epoch,
+    optimizer_state, rng_state, history (loss per epoch), wall_s.
+"""
+
+from __future__ import annotations
+
+import logging
+import pickle
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from export.model import ConfigError, Pinn, PinnConfig
+from runtime.vehicle import VehicleConstants
+
+log = logging.getLogger(__name__)
+
+FORMAT = "auv-pinn-checkpoint"
+VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, corrupt, of another format or version, or of another model variant."""
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint: the model (eval mode) and the training state stored with it."""
+
+    model: Pinn
+    dataset: dict[str, Any]
+    train_config: dict[str, Any]
+    epoch: int
+    optimizer_state: dict[str, Any] | None
+    rng_state: torch.Tensor | None
+    history: list[dict[str, float]] = field(default_factory=list)
+    wall_s: float = 0.0
+
+
+def save_checkpoint(
+    path: str | Path,
+    model: Pinn,
+    *,
+    dataset: dict[str, Any],
+    train_config: dict[str, Any],
+    epoch: int,
+    optimizer_state: dict[str, Any] | None = None,
+    history: list[dict[str, float]] | None = None,
+    wall_s: float = 0.0,
+) -> Path:
+    """Write a checkpoint atomically (temporary file, then rename); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": FORMAT,
+        "version": VERSION,
+        "model_config": model.config.as_dict(),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "vehicle": model.vehicle.as_dict(),
+        "dataset": dataset,
+        "train_config": train_config,
+        "epoch": int(epoch),
+        "optimizer_state": optimizer_state,
+        "rng_state": torch.get_rng_state(),
+        "history": history or [],
+        "wall_s": float(wall_s),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path: str | Path, variant: str | None = None) -> Checkpoint:
+    """Read a checkpoint; raise CheckpointError (one line) if it is unreadable or not of `variant` when given."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or truncated): {first}") from exc
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an {FORMAT} file")
+    if blob.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {blob.get('version')!r}, this reader reads {VERSION}")
+    try:
+        config = PinnConfig.from_dict(blob["model_config"])
+        vd = dict(blob["vehicle"])
+        vd["inertia_kg_m2"] = tuple(vd["inertia_kg_m2"])
+        model = Pinn(config, vehicle=VehicleConstants(**vd))
+        model.load_state_dict(blob["state_dict"])
+    except (KeyError, TypeError, ConfigError, RuntimeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise CheckpointError(f"{path}: malformed checkpoint: {first}") from exc
+    if variant is not None and config.variant != variant:
+        raise CheckpointError(f"{path}: a {config.variant!r} model, expected variant {variant!r}")
+    model.eval()
+    return Checkpoint(
+        model=model,
+        dataset=dict(blob.get("dataset") or {}),
+        train_config=dict(blob.get("train_config") or {}),
+        epoch=int(blob.get("epoch", 0)),
+        optimizer_state=blob.get("optimizer_state"),
+        rng_state=blob.get("rng_state"),
+        history=list(blob.get("history") or []),
+        wall_s=float(blob.get("wall_s", 0.0)),
+    )

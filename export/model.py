@@ -1,0 +1,242 @@
+"""The PINN of §2.2: a tanh MLP from (state, action) to (ν̇, τ), integrated with RK4 as eq (23).
+
+Two variants (DESIGN.md):
+    6dof      rollout state x = [η, ν] (12); network input (u, v, w, p, q, r, thrust, elevator, rudder) [+ options];
+              output (u̇, v̇, ẇ, ṗ, q̇, ṙ, X, Y, Z, K, M, N).
+    attitude  rollout state x = [φ, θ, ψ, p, q, r] (6) (§4.2, no DVL); input (p, q, r, thrust, elevator, rudder)
+              [+ options]; output (ṗ, q̇, ṙ, K, M, N).
+
+Options beyond the paper's input (its exact input is `attitude_inputs=False, fin_inputs="held"`):
+    attitude_inputs  sin/cos of φ and θ, which the INS measures and the righting moments of eq (25) depend on.
+    fin_inputs       "held": the command held over the step only (the paper);
+                     "held+previous": also the previous step's command, which the fins are still leaving when
+                     the step starts (servo lag and the 10°/s command slew of Table 4).
+    nu_dot_from_tau  the physics constrains the prediction: the network predicts τ only, and ν̇ follows from τ
+                     through eq (8)-(9) with the known m and I (the residual of eq 12-18 is then zero by
+                     construction). False is the paper's form: ν̇ and τ are both free outputs.
+
+The module takes and returns physical units: the input/output scaling fitted on the training set (§3.1.2, every
+data component given equal weight) is held in buffers.
+
+References:
+    [paper] eq (8)-(11), (23), §2.2, §3.3 (8 hidden layers of 64, tanh), §4.2.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from runtime.integrators import rk4_step
+from runtime.kinematics import attitude_rate, eta_rate
+from runtime.state import ACTION_NAMES, NU_NAMES, TAU_NAMES
+from runtime.vehicle import MICRO_AUV, VehicleConstants
+
+VARIANTS = ("6dof", "attitude")
+ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU, "silu": nn.SiLU, "softplus": nn.Softplus}
+FIN_INPUTS = ("held", "held+previous")
+
+
+class ConfigError(ValueError):
+    """A model configuration holds a value outside its allowed set or range."""
+
+
+@dataclass(frozen=True)
+class PinnConfig:
+    """Architecture and rollout settings of a PINN, settled when built.
+
+    Attributes:
+        variant: "6dof" or "attitude".
+        hidden_layers, width, activation: the MLP (§3.3: 8 x 64, tanh; output layer linear).
+        attitude_inputs: add sin φ, cos φ, sin θ, cos θ to the input.
+        fin_inputs: "held" or "held+previous" (see the module docstring).
+        nu_dot_from_tau: ν̇ from the predicted τ through eq (8)-(9) instead of a free output.
+        substeps: RK4 sub-steps per dt_s in rollouts (eq 23 with h = dt_s / substeps).
+        dt_s: the model's step, the dataset's sample period.
+    """
+
+    variant: str = "6dof"
+    hidden_layers: int = 8
+    width: int = 64
+    activation: str = "tanh"
+    attitude_inputs: bool = True
+    fin_inputs: str = "held+previous"
+    nu_dot_from_tau: bool = False
+    substeps: int = 1
+    dt_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant={self.variant!r}: expected one of {VARIANTS}")
+        if not (isinstance(self.hidden_layers, int) and 1 <= self.hidden_layers <= 32):
+            raise ConfigError(f"hidden_layers={self.hidden_layers!r}: expected an integer in 1..32")
+        if not (isinstance(self.width, int) and 1 <= self.width <= 4096):
+            raise ConfigError(f"width={self.width!r}: expected an integer in 1..4096")
+        if self.activation not in ACTIVATIONS:
+            raise ConfigError(f"activation={self.activation!r}: expected one of {sorted(ACTIVATIONS)}")
+        if not isinstance(self.attitude_inputs, bool):
+            raise ConfigError(f"attitude_inputs={self.attitude_inputs!r}: expected a bool")
+        if self.fin_inputs not in FIN_INPUTS:
+            raise ConfigError(f"fin_inputs={self.fin_inputs!r}: expected one of {FIN_INPUTS}")
+        if not isinstance(self.nu_dot_from_tau, bool):
+            raise ConfigError(f"nu_dot_from_tau={self.nu_dot_from_tau!r}: expected a bool")
+        if not (isinstance(self.substeps, int) and 1 <= self.substeps <= 100):
+            raise ConfigError(f"substeps={self.substeps!r}: expected an integer in 1..100")
+        if not (isinstance(self.dt_s, (int, float)) and math.isfinite(self.dt_s) and 0 < self.dt_s <= 10):
+            raise ConfigError(f"dt_s={self.dt_s!r}: expected a finite number in (0, 10] s")
+
+    @property
+    def n_state(self) -> int:
+        """Length of the rollout state x: 12 ([η, ν]) or 6 ([φ, θ, ψ, p, q, r])."""
+        return 12 if self.variant == "6dof" else 6
+
+    @property
+    def nu_names(self) -> tuple[str, ...]:
+        """The velocity components the model predicts the derivative of."""
+        return NU_NAMES if self.variant == "6dof" else NU_NAMES[3:]
+
+    @property
+    def tau_names(self) -> tuple[str, ...]:
+        return TAU_NAMES if self.variant == "6dof" else TAU_NAMES[3:]
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        names = list(self.nu_names) + list(ACTION_NAMES)
+        if self.attitude_inputs:
+            names += ["sin_phi", "cos_phi", "sin_theta", "cos_theta"]
+        if self.fin_inputs == "held+previous":
+            names += [f"{n}_prev" for n in ACTION_NAMES]
+        return tuple(names)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        """ν̇ block then τ block: 'u_dot' … 'r_dot', 'X' … 'N' (6dof) or 'p_dot' … 'N' (attitude)."""
+        return tuple(f"{n}_dot" for n in self.nu_names) + self.tau_names
+
+    @property
+    def n_in(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def n_out(self) -> int:
+        return len(self.output_names)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PinnConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"PinnConfig: unknown keys {unknown}")
+        return cls(**d)
+
+
+class Pinn(nn.Module):
+    """F_PINN of eq (11) with its scaling, kinematics and RK4 rollout; physical units in and out.
+
+    Args:
+        config: the architecture.
+        in_mean, in_std: (n_in,) feature scaling; out_mean, out_std: (n_out,) output scaling (default 0 / 1).
+        vehicle: m and I of eq (8)-(9) (used when config.nu_dot_from_tau).
+    """
+
+    def __init__(
+        self,
+        config: PinnConfig,
+        in_mean: Tensor | None = None,
+        in_std: Tensor | None = None,
+        out_mean: Tensor | None = None,
+        out_std: Tensor | None = None,
+        vehicle: VehicleConstants = MICRO_AUV,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.vehicle = vehicle
+        c = config
+        layers: list[nn.Module] = []
+        n = c.n_in
+        for _ in range(c.hidden_layers):
+            layers += [nn.Linear(n, c.width), ACTIVATIONS[c.activation]()]
+            n = c.width
+        layers.append(nn.Linear(n, c.n_out))
+        self.net = nn.Sequential(*layers)
+
+        def buf(v: Tensor | None, size: int, fill: float) -> Tensor:
+            t = torch.full((size,), fill) if v is None else torch.as_tensor(v, dtype=torch.float32).clone()
+            if t.shape != (size,):
+                raise ConfigError(f"scaling of shape {tuple(t.shape)}: expected ({size},)")
+            return t
+
+        self.register_buffer("in_mean", buf(in_mean, c.n_in, 0.0))
+        self.register_buffer("in_std", buf(in_std, c.n_in, 1.0))
+        self.register_buffer("out_mean", buf(out_mean, c.n_out, 0.0))
+        self.register_buffer("out_std", buf(out_std, c.n_out, 1.0))
+        mass = [vehicle.mass_kg] * 3 + list(vehicle.inertia_kg_m2)
+        self._mass = mass if c.variant == "6dof" else mass[3:]
+
+    # -- the network ---------------------------------------------------------------------------------------------
+    def forward(self, features: Tensor) -> Tensor:
+        """(B, n_in) physical features -> (B, n_out) physical (ν̇ block, τ block), ordered as config.output_names."""
+        y = self.net((features - self.in_mean) / self.in_std) * self.out_std + self.out_mean
+        if not self.config.nu_dot_from_tau:
+            return y
+        n_nu = len(self.config.nu_names)
+        tau = y[:, n_nu:]
+        return torch.cat([self.nu_dot_from_tau(features[:, :n_nu], tau), tau], -1)
+
+    def nu_dot_from_tau(self, nu: Tensor, tau: Tensor) -> Tensor:
+        """Eq (8)-(9) solved for ν̇: (B, 6) or (B, 3) velocities and τ -> ν̇ (origin at the centre of mass)."""
+        i_xx, i_yy, i_zz = self.vehicle.inertia_kg_m2
+        if self.config.variant == "6dof":
+            m = self.vehicle.mass_kg
+            u, v, w, p, q, r = (nu[:, i] for i in range(6))
+            x_f, y_f, z_f, k_m, m_m, n_m = (tau[:, i] for i in range(6))
+            trans = [x_f / m + v * r - w * q, y_f / m + w * p - u * r, z_f / m + u * q - v * p]
+        else:
+            p, q, r = (nu[:, i] for i in range(3))
+            k_m, m_m, n_m = (tau[:, i] for i in range(3))
+            trans = []
+        rot = [(k_m - (i_zz - i_yy) * q * r) / i_xx, (m_m - (i_xx - i_zz) * r * p) / i_yy,
+               (n_m - (i_yy - i_xx) * p * q) / i_zz]  # fmt: skip
+        return torch.stack(trans + rot, -1)
+
+    # -- features, vector field, step ----------------------------------------------------------------------------
+    def features(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
+        """(B, n_state) rollout state, (B, 3) held action, (B, 3) previous action -> (B, n_in) physical features."""
+        c = self.config
+        if c.variant == "6dof":
+            nu, att = x[:, 6:12], x[:, 3:6]
+        else:
+            nu, att = x[:, 3:6], x[:, 0:3]
+        parts = [nu, a]
+        if c.attitude_inputs:
+            phi, theta = att[:, 0:1], att[:, 1:2]
+            parts += [torch.sin(phi), torch.cos(phi), torch.sin(theta), torch.cos(theta)]
+        if c.fin_inputs == "held+previous":
+            parts.append(a_prev)
+        return torch.cat(parts, -1)
+
+    def rate(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
+        """ẋ of the rollout state, (B, n_state): kinematics eq (1)/(3) and the network's ν̇. Pure and batched."""
+        out = self.forward(self.features(x, a, a_prev))
+        if self.config.variant == "6dof":
+            return torch.cat([eta_rate(x[:, 0:6], x[:, 6:12]), out[:, 0:6]], -1)
+        return torch.cat([attitude_rate(x[:, 0:3], x[:, 3:6]), out[:, 0:3]], -1)
+
+    def step(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
+        """Eq (23): x after dt_s, RK4 with config.substeps sub-steps, the actions held over the step."""
+        h = self.config.dt_s / self.config.substeps
+        both = torch.cat([a, a_prev], -1)
+
+        def f(xx: Tensor, aa: Tensor) -> Tensor:
+            return self.rate(xx, aa[:, 0:3], aa[:, 3:6])
+
+        for _ in range(self.config.substeps):
+            x = rk4_step(f, x, both, h)
+        return x
