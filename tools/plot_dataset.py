@@ -80,8 +80,9 @@ def plot_trajectory(ds: Dataset, i: int, path: Path) -> Path:
             ax.plot(t, ds["nu"][i, :, j], label=name)
         ax.set_ylabel("velocity (m/s)")
     else:
-        ax.plot(t, ds["rates_dot"][i], lw=0.8)
-        ax.set_ylabel("ṗ q̇ ṙ from gyro (rad/s²)")
+        for j, name in enumerate(("ṗ", "q̇", "ṙ")):
+            ax.plot(t, ds["rates_dot"][i, :, j], lw=0.8, label=name)
+        ax.set_ylabel("from gyro (rad/s²)")
     ax.legend(fontsize=7, ncol=3)
     ax = axes[2]
     for j, name in enumerate(("p", "q", "r")):

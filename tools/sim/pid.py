@@ -27,9 +27,9 @@ class PidMode(enum.Enum):
 class PidGains:
     """Gains (SI, per rad of error) and the update period."""
 
-    kp_heading: float = 1.0
+    kp_heading: float = 0.8
     ki_heading: float = 0.01
-    kd_heading: float = 2.0
+    kd_heading: float = 0.6
     kp_depth_rad_m: float = 0.2
     max_pitch_ref_rad: float = math.radians(20.0)
     kp_pitch: float = 0.6

@@ -1,0 +1,187 @@
+"""Data generation and the dataset format (issue 2): determinism, content, round trip, refusal of bad files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.dataset import HEADER_KEY, DatasetError, load_dataset, save_dataset
+from tools.datagen import GeneratorConfig, generate
+
+DEG = math.pi / 180
+
+
+@pytest.fixture(scope="module")
+def sim_ds():  # type: ignore[no-untyped-def]
+    return generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=3))
+
+
+@pytest.fixture(scope="module")
+def field_ds():  # type: ignore[no-untyped-def]
+    return generate(GeneratorConfig(profile="field", n_trajectories=5, duration_s=40.0, n_train=2, seed=3))
+
+
+def test_generation_is_seeded(sim_ds) -> None:  # type: ignore[no-untyped-def]
+    again = generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=3))
+    other = generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=4))
+    assert again.content_sha256 == sim_ds.content_sha256
+    assert other.content_sha256 != sim_ds.content_sha256
+    assert sim_ds.header["generator"]["seed"] == 3
+
+
+def test_simulation_dataset_content(sim_ds) -> None:  # type: ignore[no-untyped-def]
+    n, t = 6, 60
+    assert sim_ds["eta"].shape == (n, t, 6) and sim_ds["nu_dot"].shape == (n, t, 6)
+    np.testing.assert_allclose(np.diff(sim_ds["t"], axis=1), 1.0)
+    split = sim_ds.header["split"]
+    assert len(split["train"]) == 3 and sorted(split["train"] + split["test"]) == list(range(n))
+    assert set(sim_ds.header["families"]) == {"sine", "ramp", "spiral"}
+    action = sim_ds["action"]
+    # Table 4: fin commands within ±40°, changing by at most 10° per 1 s update.
+    assert np.abs(action[..., 1:]).max() <= 40 * DEG + 1e-12
+    assert np.abs(np.diff(action[..., 1:], axis=1)).max() <= 10 * DEG + 1e-9
+    assert np.all((sim_ds["action_pwm"] >= 1100) & (sim_ds["action_pwm"] <= 1900))
+    # The PID really tracks heading: the error is small once past the start.
+    from tools.sim.pid import wrap_pi
+
+    err = wrap_pi(sim_ds["reference"][:, 20:, 0] - sim_ds["eta"][:, 20:, 5])
+    assert np.sqrt(np.mean(err**2)) < 20 * DEG
+    # ν̇ and τ are the plant's at the stored state, fins and thrust of the same instant.
+    from tools.sim import dynamics
+    from tools.sim.params import MICRO_AUV_HYDRO as hp
+
+    eta, nu = sim_ds["eta"].reshape(-1, 6), sim_ds["nu"].reshape(-1, 6)
+    n_prop = dynamics.propeller_speed_for_thrust(sim_ds["thrust"].ravel(), hp)
+    tau = dynamics.control_forces(nu, sim_ds["fins"].reshape(-1, 2), n_prop, hp)
+    nudot = dynamics.nu_dot(eta, nu, tau, hp)
+    np.testing.assert_allclose(nudot, sim_ds["nu_dot"].reshape(-1, 6), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        dynamics.external_tau(eta, nu, nudot, tau, hp), sim_ds["tau"].reshape(-1, 6), rtol=1e-9, atol=1e-9
+    )
+    # The fins lag the held command: at t_k they still sit near the previous command, not the one held next.
+    assert np.abs(sim_ds["fins"][:, 1:] - action[:, :-1, 1:]).max() < 0.5 * DEG
+    assert np.abs(sim_ds["fins"] - action[..., 1:]).max() > 5 * DEG
+
+
+def test_field_dataset_measures_what_the_micro_auv_measures(field_ds) -> None:  # type: ignore[no-untyped-def]
+    assert "nu" not in field_ds.arrays and "eta" not in field_ds.arrays, "no linear velocity without a DVL"
+    assert field_ds.header["families"] == ["sine", "sine", "ladder", "polyline", "fast_sine"]
+    assert field_ds.header["split"] == {"train": [0, 1], "test": [2, 3, 4]}
+    rates, rates_dot = field_ds["rates"], field_ds["rates_dot"]
+    # Angular acceleration is derived from the measured rates: it agrees with their finite difference.
+    fd = (rates[:, 2:] - rates[:, :-2]) / 2.0
+    assert np.corrcoef(fd[..., 2].ravel(), rates_dot[:, 1:-1, 2].ravel())[0, 1] > 0.8
+    # And carries gyro noise: it is not the simulator's smooth truth.
+    clean = generate(
+        dataclasses.replace(
+            GeneratorConfig(profile="field", n_trajectories=5, duration_s=40.0, n_train=2, seed=3),
+            gyro_noise_rad_s=0.0,
+            gyro_bias_rad_s=0.0,
+        )
+    )
+    noise = rates - clean["rates"]
+    assert 0.002 < noise.std() < 0.02
+
+
+def test_round_trip(sim_ds, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    path = save_dataset(sim_ds, tmp_path / "d" / "sim.npz")
+    back = load_dataset(path, profile="simulation")
+    assert back.header == json.loads(json.dumps(sim_ds.header))
+    for k, v in sim_ds.arrays.items():
+        np.testing.assert_array_equal(back[k], v)
+    train = back.split("train")
+    assert train["nu"].shape[0] == 3
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda a, h: h.update(version=2), "version 2 is not supported"),
+        (lambda a, h: h.update(format="other"), "format 'other'"),
+        (lambda a, h: a.update(nu=a["nu"][:, :, :5]), "'nu' has shape"),
+        (lambda a, h: a.pop("nu_dot"), "missing arrays \\['nu_dot'\\]"),
+        (lambda a, h: a["nu"].__setitem__((1, 2, 3), np.nan), "'nu' holds a non-finite value at index \\(1, 2, 3\\)"),
+        (lambda a, h: a["eta"].__setitem__((0, 0, 0), 1.0), "content hash"),
+        (lambda a, h: h["fields"]["nu"].update(units=["km/h"] * 6), "'nu' has units"),
+        (lambda a, h: h["split"].update(test=h["split"]["train"]), "in both train and test"),
+        (lambda a, h: a.pop(HEADER_KEY), "no __header__"),
+    ],
+)
+def test_refuses_malformed_files(sim_ds, tmp_path: Path, edit, message: str) -> None:  # type: ignore[no-untyped-def]
+    good = save_dataset(sim_ds, tmp_path / "good.npz")
+
+    bad = tmp_path / "bad.npz"
+    with np.load(good) as npz:
+        entries = {k: npz[k] for k in npz.files}
+    header = json.loads(str(entries[HEADER_KEY]))
+    edit(entries, header)
+    if message != "no __header__":
+        entries[HEADER_KEY] = np.array(json.dumps(header))
+    np.savez(bad, **entries)
+    with pytest.raises(DatasetError, match=message) as info:
+        load_dataset(bad)
+    assert "\n" not in str(info.value)
+
+
+def test_refuses_truncated_and_missing_files(sim_ds, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    good = save_dataset(sim_ds, tmp_path / "good.npz")
+    data = good.read_bytes()
+    for cut in (10, len(data) // 2, len(data) - 30):
+        bad = tmp_path / f"cut{cut}.npz"
+        bad.write_bytes(data[:cut])
+        with pytest.raises(DatasetError, match="truncated or not .npz"):
+            load_dataset(bad)
+    with pytest.raises(DatasetError, match="no such file"):
+        load_dataset(tmp_path / "absent.npz")
+    with pytest.raises(DatasetError, match="profile 'simulation', expected 'field'"):
+        load_dataset(good, profile="field")
+    assert zipfile.is_zipfile(good)
+
+
+def test_config_validation_names_the_bad_value() -> None:
+    with pytest.raises(ValueError, match="n_train=20"):
+        GeneratorConfig(n_trajectories=20, n_train=20)
+    with pytest.raises(ValueError, match="profile='sea'"):
+        GeneratorConfig(profile="sea")
+    with pytest.raises(ValueError, match="whole multiple"):
+        GeneratorConfig(dt_plant_s=0.3)
+
+
+def test_cli_help_and_bad_arguments(tmp_path: Path) -> None:
+    for module in ("tools.datagen", "tools.plot_dataset", "tools.bench_datagen"):
+        ok = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=60)
+        assert ok.returncode == 0 and "usage" in ok.stdout
+    bad = subprocess.run(
+        [sys.executable, "-m", "tools.datagen", "--trajectories", "1", "--out", str(tmp_path / "x.npz")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2
+    assert bad.stderr.strip().count("\n") == 0 and "n_trajectories=1" in bad.stderr
+    junk = tmp_path / "junk.npz"
+    junk.write_text("not a dataset")
+    plot = subprocess.run(
+        [sys.executable, "-m", "tools.plot_dataset", str(junk), "--out", str(tmp_path / "p")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert plot.returncode == 2 and "junk.npz" in plot.stderr and plot.stderr.strip().count("\n") == 0
+
+
+def test_plots_are_written(field_ds, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from tools.plot_dataset import plot_dataset
+
+    paths = plot_dataset(field_ds, tmp_path / "plots")
+    assert len(paths) == 1 + field_ds.n_trajectories
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000

@@ -1,0 +1,37 @@
+"""Benchmark: wall time to generate the default `simulation` dataset (20 x 200 s, RK4 at 20 Hz). Target ≤ 10 s."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+from tools.datagen import GeneratorConfig, generate
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="auv-bench-datagen", description=__doc__)
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats (median reported)")
+    parser.add_argument("--profile", choices=("simulation", "field"), default="simulation")
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats {args.repeats}: must be >= 1")
+    cfg = GeneratorConfig.default(args.profile)
+    times = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        ds = generate(cfg)
+        times.append(time.perf_counter() - start)
+    plant_steps = cfg.n_trajectories * cfg.duration_s / cfg.dt_plant_s
+    med = statistics.median(times)
+    print(f"datagen {args.profile}: {cfg.n_trajectories} trajectories x {cfg.duration_s:.0f} s, "
+          f"plant at {1 / cfg.dt_plant_s:.0f} Hz, batch-vectorised RK4")  # fmt: skip
+    print(f"  wall time  median {med:.2f} s  (min {min(times):.2f}, max {max(times):.2f}, {args.repeats} repeats)")
+    print(f"  throughput {plant_steps / med:,.0f} vehicle-steps/s; target <= 10 s: {'met' if med <= 10 else 'MISSED'}")
+    print(f"  sha256 {ds.content_sha256[:16]} (same seed, same file)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
