@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
 
+from runtime.cli import OneLineParser
 from tools.datagen import GeneratorConfig, generate
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="auv-bench-datagen", description=__doc__)
+    parser = OneLineParser(prog="auv-bench-datagen", description=__doc__)
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats (median reported)")
     parser.add_argument("--profile", choices=("simulation", "field"), default="simulation")
     args = parser.parse_args(argv)

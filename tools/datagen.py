@@ -12,7 +12,6 @@ Control at 1 Hz held between updates (zero-order hold), plant at 20 Hz, samples 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import math
@@ -22,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
+from runtime.cli import OneLineParser, fail
 from runtime.dataset import Dataset, DatasetError, make_dataset, save_dataset
 from runtime.kinematics import pitch_out_of_bounds, wrap_angles
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust
@@ -212,7 +212,7 @@ def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.n
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="auv-datagen", description=__doc__.split("\n")[0])
+    parser = OneLineParser(prog="auv-datagen", description=__doc__.split("\n")[0])
     parser.add_argument("--profile", choices=("simulation", "field"), default="simulation")
     parser.add_argument("--out", required=True, help="output .npz path")
     parser.add_argument("--trajectories", type=int, help="number of trajectories (default: the profile's)")
@@ -233,8 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         ds = generate(cfg)
         path = save_dataset(ds, args.out)
     except (ValueError, OSError) as exc:
-        print(f"auv-datagen: error: {exc}", file=sys.stderr)
-        return 2
+        return fail("auv-datagen", exc)
     print(f"wrote {path}: profile {ds.profile}, {ds.n_trajectories} trajectories x {ds['t'].shape[1]} samples, "
           f"sha256 {ds.content_sha256[:16]}")  # fmt: skip
     return 0

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from runtime.cli import OneLineParser, fail
 from runtime.dataset import Dataset, DatasetError, load_dataset
 
 
@@ -124,7 +124,7 @@ def plot_dataset(ds: Dataset, out_dir: Path) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="auv-plot-dataset", description=__doc__)
+    parser = OneLineParser(prog="auv-plot-dataset", description=__doc__)
     parser.add_argument("dataset", help="dataset .npz written by auv-datagen")
     parser.add_argument("--out", required=True, help="folder for the PNG files")
     args = parser.parse_args(argv)
@@ -132,8 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         ds = load_dataset(args.dataset)
         paths = plot_dataset(ds, Path(args.out))
     except (DatasetError, OSError) as exc:
-        print(f"auv-plot-dataset: error: {exc}", file=sys.stderr)
-        return 2
+        return fail("auv-plot-dataset", exc)
     print(f"wrote {len(paths)} plots to {args.out} (3-D: {paths[0]})")
     return 0
 
