@@ -1,0 +1,469 @@
+"""Firmware of the BeagleBone actuator board: command handling, actuator limits and slew, failsafe, telemetry.
+
+The plant is handed in (a `Plant`: the emulator's simulator, or the real vehicle's drivers), and so is the port.
+
+Clocks:
+- Board time is the plant's clock: it advances by the plant step at each tick, and ticks are scheduled at
+  `speed` times wall time (time.monotonic). Telemetry is stamped with it, telemetry rate and the command timeout
+  are measured in it. Between ticks board time runs on continuously, capped at the next tick.
+- Heartbeats (1 Hz both ways), the heartbeat timeout and SYS_STATUS run on wall time: they watch the link.
+
+Commands (SET_ACTUATOR_CONTROL_TARGET) are checked in this order, and a command failing a check is rejected,
+counted and reported in a rate-limited STATUSTEXT: target system and component are ours; control group 0; the
+sender's HEARTBEAT is live; the three controls are finite (otherwise the last safe command stays). Controls outside
+[-1, 1] are clamped and reported. With signing on, the endpoint has already dropped every frame not validly
+signed with a fresh timestamp.
+
+Failsafe: in ACTIVE, no valid command for `command_timeout_s` of board time, or no HEARTBEAT from the commanding
+controller for `heartbeat_timeout_s` of wall time → outputs neutral at once (the protective slew limit is
+bypassed; the servos' own rate limit in the plant still applies), HEARTBEAT system_status CRITICAL, STATUSTEXT.
+The next valid command resumes ACTIVE.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from enum import Enum
+from typing import Protocol
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
+from firmware_bridge.endpoint import LinkCounters, MavEndpoint
+from firmware_bridge.messages import (
+    BOARD_COMPONENT_ID,
+    BOARD_SYSTEM_ID,
+    CONTROL_ELEVATOR,
+    CONTROL_GROUP,
+    CONTROL_RUDDER,
+    CONTROL_THRUST,
+    NEUTRAL_COMMAND,
+    ActuatorCommand,
+    BoardReport,
+    BoardState,
+    SensorProfile,
+    TelemetryRecord,
+    controls_to_command,
+    encode_board_report,
+    encode_servo_output,
+    encode_telemetry,
+    statustext_bytes,
+)
+from firmware_bridge.port import Port
+from firmware_bridge.sensors import NoiseConfig, SensorModel
+
+logger = logging.getLogger(__name__)
+
+_SLIP_AFTER_S = 0.25  # wall seconds behind schedule after which the board stops catching up
+
+
+class BoardConfigError(ValueError):
+    """A board setting is outside its allowed range."""
+
+
+class PlantError(RuntimeError):
+    """The plant failed (its state left the valid region); the board holds its outputs neutral."""
+
+
+class Plant(Protocol):
+    """What the board drives and senses: the vehicle, or the emulator's simulator."""
+
+    @property
+    def dt_s(self) -> float:
+        """Plant step, s; the board ticks at this period of board time."""
+        ...
+
+    def advance(self, command: ActuatorCommand, duration_s: float) -> None:
+        """Hold the driven command for duration_s. Raises PlantError."""
+        ...
+
+    def sample(self, time_boot_ms: int) -> TelemetryRecord:
+        """The true state now, as a full (simulation profile) record stamped with board time."""
+        ...
+
+
+@dataclass(frozen=True)
+class BoardConfig:
+    """Settings of the board firmware.
+
+    Attributes:
+        profile: what the sensors report.
+        telemetry_rate_hz: telemetry sets per second of board time; the plant rate must be a multiple of it.
+        command_timeout_s: board time without a valid command before the failsafe (ArduSub's pilot-input timeout).
+        heartbeat_timeout_s: wall time without the controller's HEARTBEAT before the failsafe.
+        heartbeat_period_s, status_period_s: wall periods of HEARTBEAT and SYS_STATUS.
+        speed: board time per wall time.
+        statustext_per_s: most STATUSTEXT per wall second (more are counted, not sent).
+        limits: actuator ranges and the command slew limit.
+        noise: field-profile sensor noise.
+    """
+
+    profile: SensorProfile = SensorProfile.SIMULATION
+    telemetry_rate_hz: float = 20.0
+    command_timeout_s: float = 3.0
+    heartbeat_timeout_s: float = 3.0
+    heartbeat_period_s: float = 1.0
+    status_period_s: float = 1.0
+    speed: float = 1.0
+    statustext_per_s: float = 5.0
+    system_id: int = BOARD_SYSTEM_ID
+    component_id: int = BOARD_COMPONENT_ID
+    limits: ActuatorLimits = MICRO_AUV_ACTUATORS
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+
+    def __post_init__(self) -> None:
+        ranges = {
+            "telemetry_rate_hz": (0.1, 200.0),
+            "command_timeout_s": (0.05, 600.0),
+            "heartbeat_timeout_s": (0.1, 600.0),
+            "heartbeat_period_s": (0.05, 60.0),
+            "status_period_s": (0.05, 60.0),
+            "speed": (0.01, 1000.0),
+            "statustext_per_s": (0.1, 100.0),
+        }
+        for name, (lo, hi) in ranges.items():
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):
+                raise BoardConfigError(f"{name}={value!r}: must be in [{lo}, {hi}]")
+        for name in ("system_id", "component_id"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and 1 <= value <= 255):
+                raise BoardConfigError(f"{name}={value!r}: must be an integer in [1, 255]")
+
+    def telemetry_every(self, plant_dt_s: float) -> int:
+        """Plant ticks per telemetry set. Raises BoardConfigError unless the plant rate is a multiple."""
+        ratio = 1.0 / (self.telemetry_rate_hz * plant_dt_s)
+        n = round(ratio)
+        if n < 1 or abs(ratio - n) > 1e-6:
+            allowed = sorted({round(1.0 / (plant_dt_s * k), 3) for k in range(1, 21)}, reverse=True)
+            raise BoardConfigError(
+                f"telemetry_rate_hz={self.telemetry_rate_hz!r}: the plant runs at {1.0 / plant_dt_s:g} Hz, so "
+                f"allowed rates are {allowed[:8]} …"
+            )
+        return n
+
+
+class RejectReason(Enum):
+    """Why the board refused a command."""
+
+    WRONG_TARGET = "wrong target system or component"
+    WRONG_GROUP = "control group is not 0"
+    NO_HEARTBEAT = "no live heartbeat from the sender"
+    NON_FINITE = "non-finite value"
+
+
+class ActuatorDrive:
+    """The protective limit on command slew: fin drive follows the target at most `fin_slew_rad_s`, thrust at once.
+
+    Times are board time in seconds.
+    """
+
+    def __init__(self, limits: ActuatorLimits) -> None:
+        self.limits = limits
+        self.target = NEUTRAL_COMMAND
+        self.output = NEUTRAL_COMMAND
+        self._t_s = 0.0
+
+    def update(self, t_s: float) -> ActuatorCommand:
+        """Move the fin drive towards the target over the board time since the last update."""
+        step = self.limits.fin_slew_rad_s * max(0.0, t_s - self._t_s)
+        self._t_s = max(self._t_s, t_s)
+
+        def towards(current: float, goal: float) -> float:
+            return current + max(-step, min(step, goal - current))
+
+        self.output = ActuatorCommand(
+            self.target.thrust_n,
+            towards(self.output.elevator_rad, self.target.elevator_rad),
+            towards(self.output.rudder_rad, self.target.rudder_rad),
+        )
+        return self.output
+
+    def set_target(self, command: ActuatorCommand, t_s: float) -> ActuatorCommand:
+        self.update(t_s)
+        self.target = command
+        return self.update(t_s)
+
+    def neutral(self, t_s: float) -> None:
+        """Outputs neutral at once (failsafe)."""
+        self.update(t_s)
+        self.target = self.output = NEUTRAL_COMMAND
+
+
+@dataclass(frozen=True)
+class BoardStats:
+    """What the board has seen and done; JSON-ready through `as_dict`."""
+
+    state: str
+    board_time_s: float
+    wall_s: float
+    ticks: int
+    overruns: int
+    telemetry_sets: int
+    commands_applied: int
+    commands_clamped: int
+    rejected: dict[str, int]
+    failsafe_entries: int
+    statustext_sent: int
+    statustext_suppressed: int
+    link: dict[str, int]
+
+    @property
+    def commands_rejected(self) -> int:
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+class Board:
+    """The board firmware's main loop.
+
+    Args:
+        config: settings.
+        plant: what the board drives and senses.
+        endpoint: the MAVLink end on the board's port.
+        command_log: called with (board time s, applied command) for each applied command (a black-box record).
+    """
+
+    def __init__(
+        self,
+        config: BoardConfig,
+        plant: Plant,
+        endpoint: MavEndpoint,
+        command_log: Callable[[float, ActuatorCommand], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.plant = plant
+        self.endpoint = endpoint
+        self.command_log = command_log
+        self.sensors = SensorModel(config.profile, config.noise)
+        self.drive = ActuatorDrive(config.limits)
+        self.state = BoardState.STANDBY
+        self._dt_us = round(plant.dt_s * 1e6)
+        self._telemetry_every = config.telemetry_every(plant.dt_s)
+        self._tick = 0
+        self._held = NEUTRAL_COMMAND  # what the plant sees over the current step
+        self._peers: dict[tuple[int, int], float] = {}  # source -> wall time of its last HEARTBEAT
+        self._controller: tuple[int, int] | None = None
+        self._last_command_s = 0.0
+        self._counts = {"overruns": 0, "telemetry_sets": 0, "applied": 0, "clamped": 0, "failsafes": 0,
+                        "statustext_sent": 0, "statustext_suppressed": 0}  # fmt: skip
+        self._rejected = dict.fromkeys(RejectReason, 0)
+        self._text_tokens = config.statustext_per_s
+        self._start_wall = time.monotonic()
+        self._tick_wall = self._start_wall
+        self._next_heartbeat = self._start_wall
+        self._next_status = self._start_wall
+
+    # clocks
+
+    @property
+    def tick_time_s(self) -> float:
+        return self._tick * self._dt_us / 1e6
+
+    def board_time_s(self, now: float | None = None) -> float:
+        """Board time now: the last tick plus the scaled wall time since, capped at the next tick."""
+        now = time.monotonic() if now is None else now
+        since = (now - self._tick_wall) * self.config.speed
+        return self.tick_time_s + min(self.plant.dt_s, max(0.0, since))
+
+    def _wall_at(self, board_s: float) -> float:
+        return self._tick_wall + (board_s - self.tick_time_s) / self.config.speed
+
+    # the loop
+
+    def run(self, should_stop: Callable[[], bool], new_port: Callable[[], Port | None] = lambda: None) -> None:
+        """Run until should_stop(); new_port() may hand over a replacement port (a re-plugged cable)."""
+        self._emit_telemetry()
+        self._send_servo_output()
+        while not should_stop():
+            port = new_port()
+            if port is not None:
+                self.endpoint.reattach(port)
+            now = time.monotonic()
+            next_tick = self._tick_wall + self.plant.dt_s / self.config.speed
+            if now >= next_tick:
+                self._step(now, next_tick)
+                continue
+            self._check_failsafe(now)
+            if now >= self._next_heartbeat:
+                self._send_heartbeat()
+                self._next_heartbeat = max(self._next_heartbeat + self.config.heartbeat_period_s, now)
+            if now >= self._next_status:
+                self._send_status(now)
+                self._next_status = max(self._next_status + self.config.status_period_s, now)
+            self._text_tokens = min(self.config.statustext_per_s, self._text_tokens)
+            deadline = min(next_tick, self._next_heartbeat, self._next_status, self._failsafe_wall())
+            for msg in self.endpoint.receive(max(0.0, deadline - time.monotonic())):
+                self._handle(msg)
+
+    def _step(self, now: float, due: float) -> None:
+        if now - due > _SLIP_AFTER_S:
+            self._counts["overruns"] += 1
+            due = now
+        if self.state is not BoardState.EMERGENCY:
+            try:
+                self.plant.advance(self._held, self.plant.dt_s)
+            except PlantError as exc:
+                self._enter(BoardState.EMERGENCY, f"plant failed: {exc}", mavlink2.MAV_SEVERITY_EMERGENCY)
+        self._tick += 1
+        self._tick_wall = due
+        self._text_tokens += self.plant.dt_s / self.config.speed * self.config.statustext_per_s
+        self._check_failsafe(now)
+        self._held = self.drive.update(self.tick_time_s)
+        if self._tick % self._telemetry_every == 0:
+            self._emit_telemetry()
+            self._send_servo_output()
+
+    def _emit_telemetry(self) -> None:
+        t_ms = self._tick * self._dt_us // 1000
+        record = self.sensors.measure(self.plant.sample(t_ms))
+        for msg in encode_telemetry(self.endpoint.mav, record, self.config.profile):
+            self.endpoint.send(msg)
+        self._counts["telemetry_sets"] += 1
+
+    # failsafe
+
+    def _failsafe_wall(self) -> float:
+        if self.state is not BoardState.ACTIVE or self._controller is None:
+            return math.inf
+        by_command = self._wall_at(self._last_command_s + self.config.command_timeout_s)
+        by_heartbeat = self._peers.get(self._controller, -math.inf) + self.config.heartbeat_timeout_s
+        return min(by_command, by_heartbeat)
+
+    def _check_failsafe(self, now: float) -> None:
+        if self.state is not BoardState.ACTIVE or self._controller is None:
+            return
+        quiet_s = self.board_time_s(now) - self._last_command_s
+        if quiet_s >= self.config.command_timeout_s:
+            self._failsafe(f"failsafe: no valid command for {quiet_s:.2f} s")
+        elif now - self._peers.get(self._controller, -math.inf) >= self.config.heartbeat_timeout_s:
+            self._failsafe(f"failsafe: controller heartbeat lost for {self.config.heartbeat_timeout_s:.1f} s")
+
+    def _failsafe(self, text: str) -> None:
+        self._counts["failsafes"] += 1
+        self._enter(BoardState.FAILSAFE, text, mavlink2.MAV_SEVERITY_CRITICAL)
+
+    def _enter(self, state: BoardState, text: str, severity: int) -> None:
+        logger.warning("%s", text)
+        self.state = state
+        self.drive.neutral(self.board_time_s())
+        self._held = NEUTRAL_COMMAND
+        self._send_servo_output()
+        self._send_heartbeat()
+        self._statustext(severity, text, force=True)
+
+    # input
+
+    def _handle(self, msg: mavlink2.MAVLink_message) -> None:
+        kind = msg.get_type()
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "HEARTBEAT":
+            self._peers[source] = time.monotonic()
+        elif kind == "SET_ACTUATOR_CONTROL_TARGET":
+            self._command(msg, source)
+
+    def _reject(self, reason: RejectReason, source: tuple[int, int]) -> None:
+        self._rejected[reason] += 1
+        self._statustext(mavlink2.MAV_SEVERITY_WARNING, f"cmd from {source[0]}/{source[1]} rejected: {reason.value}")
+
+    def _command(self, msg: mavlink2.MAVLink_message, source: tuple[int, int]) -> None:
+        if self.state is BoardState.EMERGENCY:
+            return None  # the plant has failed; nothing is driven until the board restarts
+        if msg.target_system != self.config.system_id or msg.target_component != self.config.component_id:
+            return self._reject(RejectReason.WRONG_TARGET, source)
+        if msg.group_mlx != CONTROL_GROUP:
+            return self._reject(RejectReason.WRONG_GROUP, source)
+        now = time.monotonic()
+        if now - self._peers.get(source, -math.inf) >= self.config.heartbeat_timeout_s:
+            return self._reject(RejectReason.NO_HEARTBEAT, source)
+        used = [float(msg.controls[i]) for i in (CONTROL_THRUST, CONTROL_ELEVATOR, CONTROL_RUDDER)]
+        if not all(math.isfinite(v) for v in used):
+            self._rejected[RejectReason.NON_FINITE] += 1
+            self._statustext(mavlink2.MAV_SEVERITY_ERROR, "non-finite command ignored, holding last")
+            return None
+        controls = [max(-1.0, min(1.0, float(v))) for v in msg.controls]
+        if any(abs(v) > 1.0 for v in used):
+            self._counts["clamped"] += 1
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, "cmd out of [-1, 1] clamped")
+        command = controls_to_command(controls, self.config.limits)
+        t_s = self.board_time_s(now)
+        self.drive.set_target(command, t_s)
+        self._last_command_s = t_s
+        self._controller = source
+        self._counts["applied"] += 1
+        if self.state is not BoardState.ACTIVE:
+            if self.state is BoardState.FAILSAFE:
+                self._statustext(mavlink2.MAV_SEVERITY_NOTICE, "failsafe cleared: commands resumed", force=True)
+            self.state = BoardState.ACTIVE
+            self._send_heartbeat()
+        if self.command_log is not None:
+            self.command_log(t_s, command)
+        self._send_servo_output()
+        return None
+
+    # output
+
+    def _send_servo_output(self) -> None:
+        t_us = round(self.board_time_s() * 1e6)
+        self.endpoint.send(encode_servo_output(self.endpoint.mav, t_us, self.drive.output, self.config.limits))
+
+    def _send_heartbeat(self) -> None:
+        mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.state is BoardState.ACTIVE:
+            mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        self.endpoint.send(
+            self.endpoint.mav.heartbeat_encode(
+                mavlink2.MAV_TYPE_SUBMARINE,
+                mavlink2.MAV_AUTOPILOT_GENERIC,
+                mode,
+                self.config.profile.value,
+                self.state.value,
+            )
+        )
+
+    def _send_status(self, now: float) -> None:
+        c = self.endpoint.counters
+        report = BoardReport(
+            crc_errors=c.crc_errors,
+            frame_loss_percent=100.0 * c.loss_rate,
+            rejected_commands=sum(self._rejected.values()) + c.signature_rejected,
+            clamped_commands=self._counts["clamped"],
+            nonfinite_commands=self._rejected[RejectReason.NON_FINITE],
+            failsafe_entries=self._counts["failsafes"],
+        )
+        self.endpoint.send(encode_board_report(self.endpoint.mav, report, 0.0))
+
+    def _statustext(self, severity: int, text: str, force: bool = False) -> None:
+        if not force and self._text_tokens < 1.0:
+            self._counts["statustext_suppressed"] += 1
+            return
+        self._text_tokens = max(0.0, self._text_tokens - 1.0)
+        self._counts["statustext_sent"] += 1
+        self.endpoint.send(self.endpoint.mav.statustext_encode(severity, statustext_bytes(text)))
+
+    def stats(self) -> BoardStats:
+        c = self._counts
+        link: LinkCounters = self.endpoint.counters
+        link_dict = asdict(link)
+        link_dict["signature_rejected"] = link.signature_rejected
+        return BoardStats(
+            state=self.state.name,
+            board_time_s=self.board_time_s(),
+            wall_s=time.monotonic() - self._start_wall,
+            ticks=self._tick,
+            overruns=c["overruns"],
+            telemetry_sets=c["telemetry_sets"],
+            commands_applied=c["applied"],
+            commands_clamped=c["clamped"],
+            rejected={reason.name: n for reason, n in self._rejected.items()},
+            failsafe_entries=c["failsafes"],
+            statustext_sent=c["statustext_sent"],
+            statustext_suppressed=c["statustext_suppressed"],
+            link=link_dict,
+        )

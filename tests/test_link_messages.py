@@ -1,0 +1,222 @@
+"""The link's pieces without a serial line: message mapping, slew limit, settings, signing, fault wrapper."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from firmware_bridge.board import ActuatorDrive, BoardConfig, BoardConfigError
+from firmware_bridge.endpoint import MavEndpoint, SigningKeyError, load_signing_key
+from firmware_bridge.link import LinkConfig, LinkConfigError
+from firmware_bridge.messages import (
+    GRAVITY_M_S2,
+    RHO_SEAWATER_KG_M3,
+    ActuatorCommand,
+    SensorProfile,
+    TelemetryAssembler,
+    TelemetryRecord,
+    command_to_controls,
+    controls_to_command,
+    depth_from_pressure_hpa,
+    encode_telemetry,
+    pressure_hpa_from_depth,
+)
+from firmware_bridge.port import SerialPort
+from firmware_bridge.sensors import NoiseConfig, SensorModel
+from runtime import vehicle
+from tools.board_emulator import SimulatorPlant
+from tools.fault_port import FaultConfig, FaultyPort
+from tools.sim.simulator import Simulator
+
+LIMITS = MICRO_AUV_ACTUATORS
+RECORD = TelemetryRecord(
+    time_boot_ms=12_350, roll_rad=0.1, pitch_rad=-0.2, yaw_rad=5.5, roll_rate_rad_s=0.01, pitch_rate_rad_s=-0.02,
+    yaw_rate_rad_s=0.03, depth_m=4.2, accel_x_m_s2=0.3, accel_y_m_s2=-0.1, accel_z_m_s2=-9.7, north_m=12.0,
+    east_m=-3.0, down_m=4.2, u_m_s=1.3, v_m_s=0.05, w_m_s=-0.02,
+)  # fmt: skip
+
+
+def test_depth_constants_equal_the_vehicle_constants() -> None:
+    assert RHO_SEAWATER_KG_M3 == vehicle.RHO_SEAWATER_KG_M3
+    assert GRAVITY_M_S2 == vehicle.GRAVITY_M_S2
+    for depth in (0.0, 1.5, 100.0):
+        assert depth_from_pressure_hpa(pressure_hpa_from_depth(depth)) == pytest.approx(depth, abs=1e-9)
+
+
+def test_command_controls_round_trip_and_channel_order() -> None:
+    cmd = ActuatorCommand(15.0, math.radians(-20.0), math.radians(10.0))
+    controls = command_to_controls(cmd, LIMITS)
+    assert (controls[3], controls[1], controls[2]) == pytest.approx((0.5, -0.5, 0.25))
+    assert controls[0] == controls[4] == 0.0
+    back = controls_to_command(controls, LIMITS)
+    assert back.as_tuple() == pytest.approx(cmd.as_tuple())
+
+
+def _wire(profile: SensorProfile, record: TelemetryRecord) -> TelemetryRecord | None:
+    tx, rx = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 191)
+    assembler = TelemetryAssembler()
+    assembler.profile = profile
+    out = None
+    for msg in encode_telemetry(tx, record, profile):
+        for parsed in rx.parse_buffer(msg.pack(tx)) or []:
+            out = assembler.add(parsed) or out
+    return out
+
+
+def test_telemetry_survives_the_wire() -> None:
+    got = _wire(SensorProfile.SIMULATION, RECORD)
+    assert got is not None
+    for name in ("roll_rad", "pitch_rad", "yaw_rad", "yaw_rate_rad_s", "depth_m", "accel_z_m_s2", "u_m_s", "east_m"):
+        assert getattr(got, name) == pytest.approx(getattr(RECORD, name), abs=1e-4), name
+    assert got.time_boot_ms == RECORD.time_boot_ms and 0.0 <= got.yaw_rad < 2 * math.pi
+
+
+def test_field_profile_has_no_velocity_and_adds_noise() -> None:
+    measured = SensorModel(SensorProfile.FIELD, NoiseConfig(seed=3)).measure(RECORD)
+    assert measured.u_m_s is None and measured.north_m is None
+    assert measured.roll_rate_rad_s != RECORD.roll_rate_rad_s
+    got = _wire(SensorProfile.FIELD, measured)
+    assert got is not None and not got.has_velocity
+    assert got.depth_m == pytest.approx(measured.depth_m, abs=1e-4)
+    assert SensorModel(SensorProfile.SIMULATION).measure(RECORD) == RECORD
+
+
+def test_incomplete_set_is_counted_not_delivered() -> None:
+    tx, rx = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 191)
+    assembler = TelemetryAssembler()
+    assembler.profile = SensorProfile.SIMULATION
+    first = encode_telemetry(tx, RECORD, SensorProfile.SIMULATION)
+    later = TelemetryRecord(**{**RECORD.__dict__, "time_boot_ms": RECORD.time_boot_ms + 50})
+    results = []
+    for msg in first[:2] + encode_telemetry(tx, later, SensorProfile.SIMULATION):
+        for parsed in rx.parse_buffer(msg.pack(tx)) or []:
+            results.append(assembler.add(parsed))
+    assert [r.time_boot_ms for r in results if r is not None] == [later.time_boot_ms]
+    assert assembler.incomplete_sets == 1
+
+
+def test_slew_limit_moves_fins_at_the_limit_and_thrust_at_once() -> None:
+    drive = ActuatorDrive(LIMITS)
+    drive.set_target(ActuatorCommand(20.0, math.radians(30.0), math.radians(-30.0)), 0.0)
+    assert drive.output.thrust_n == 20.0 and drive.output.elevator_rad == 0.0
+    out = drive.update(1.0)
+    assert (math.degrees(out.elevator_rad), math.degrees(out.rudder_rad)) == pytest.approx((10.0, -10.0))
+    assert math.degrees(drive.update(5.0).elevator_rad) == pytest.approx(30.0)  # reached, no overshoot
+    drive.neutral(5.1)
+    assert drive.output.as_tuple() == (0.0, 0.0, 0.0)  # the failsafe bypasses the slew limit
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [({"speed": 0.0}, "speed=0.0"), ({"command_timeout_s": math.nan}, "command_timeout_s=nan"),
+     ({"system_id": 0}, "system_id=0")],
+)  # fmt: skip
+def test_board_config_names_the_bad_value(kwargs: dict[str, float], needle: str) -> None:
+    with pytest.raises(BoardConfigError, match=needle.replace("(", r"\(")):
+        BoardConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_telemetry_rate_must_divide_the_plant_rate() -> None:
+    assert BoardConfig(telemetry_rate_hz=5.0).telemetry_every(0.05) == 4
+    with pytest.raises(BoardConfigError, match="telemetry_rate_hz=7"):
+        BoardConfig(telemetry_rate_hz=7.0).telemetry_every(0.05)
+
+
+def test_link_config_validation() -> None:
+    with pytest.raises(LinkConfigError, match="baud=12"):
+        LinkConfig(port="loop://", baud=12)
+    with pytest.raises(LinkConfigError, match="signing_key of 3 bytes"):
+        LinkConfig(port="loop://", signing_key=b"abc")
+    assert "signing_key" not in repr(LinkConfig(port="loop://", signing_key=bytes(32)))
+
+
+def test_signing_key_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    good = tmp_path / "k"
+    good.write_text("ab" * 32 + "\n")
+    assert load_signing_key(good) == bytes([0xAB]) * 32
+    (tmp_path / "short").write_text("ab" * 16)
+    (tmp_path / "text").write_text("not a key")
+    with pytest.raises(SigningKeyError, match="16 bytes"):
+        load_signing_key(tmp_path / "short")
+    with pytest.raises(SigningKeyError, match="not hexadecimal"):
+        load_signing_key(tmp_path / "text")
+    with pytest.raises(SigningKeyError, match="cannot read"):
+        load_signing_key(tmp_path / "missing")
+
+
+def _heartbeat(ep: MavEndpoint) -> mavlink2.MAVLink_message:
+    return ep.mav.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, 8, 0, 0, 4)
+
+
+def test_signing_rejects_unsigned_wrong_key_and_replay_over_loop_port() -> None:
+    key, other = bytes(range(32)), bytes(range(1, 33))
+    with SerialPort("loop://") as port:
+        rx = MavEndpoint(port, 1, 1, key)
+        good, wrong, plain = MavEndpoint(port, 1, 191, key), MavEndpoint(port, 2, 191, other), MavEndpoint(port, 3, 191)
+        assert good.send(_heartbeat(good))
+        assert len(rx.receive(0.1)) == 1
+        wrong.send(_heartbeat(wrong))
+        plain.send(_heartbeat(plain))
+        frame = bytes(_heartbeat(good).pack(good.mav))
+        port.write(frame)
+        assert len(rx.receive(0.1)) == 1
+        port.write(frame)  # the same bytes again
+        assert rx.receive(0.1) == []
+        c = rx.counters
+        assert (c.bad_signature, c.unsigned_rejected, c.replayed) == (1, 1, 1)
+
+
+def test_bad_signature_from_the_future_does_not_lock_out_good_frames() -> None:
+    """pymavlink stores the timestamp before it checks the signature; the endpoint undoes that."""
+    key = bytes(range(32))
+    with SerialPort("loop://") as port:
+        rx, tx = MavEndpoint(port, 1, 1, key), MavEndpoint(port, 1, 191, key)
+        forged = MavEndpoint(port, 1, 191, bytes(32))
+        forged.mav.signing.timestamp += 10**9  # hours ahead, same stream (link id 0, 1/191)
+        forged.send(_heartbeat(forged))
+        assert rx.receive(0.1) == [] and rx.counters.bad_signature == 1
+        tx.send(_heartbeat(tx))
+        assert len(rx.receive(0.1)) == 1
+
+
+def test_simulator_plant_reads_gravity_at_rest() -> None:
+    plant = SimulatorPlant(Simulator())
+    plant.advance(ActuatorCommand(0.0, 0.0, 0.0), 0.5)
+    rec = plant.sample(500)
+    assert (rec.accel_x_m_s2, rec.accel_y_m_s2) == pytest.approx((0.0, 0.0), abs=1e-9)
+    assert rec.accel_z_m_s2 == pytest.approx(-vehicle.GRAVITY_M_S2, abs=1e-9)
+    assert rec.u_m_s == pytest.approx(0.0, abs=1e-12) and rec.time_boot_ms == 500
+
+
+class _Sink:
+    """Collects what the fault wrapper lets through."""
+
+    def __init__(self) -> None:
+        self.written: list[bytes] = []
+
+    def read(self, max_wait_s: float) -> bytes:
+        return b""
+
+    def write(self, data: bytes) -> bool:
+        self.written.append(data)
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+def test_fault_wrapper_injects_at_the_set_rates() -> None:
+    sink = _Sink()
+    port = FaultyPort(sink, FaultConfig(byte_flip_rate=0.05, drop_rate=0.2, truncate_rate=0.1, seed=1))
+    frame = bytes(np.arange(40, dtype=np.uint8))
+    for _ in range(500):
+        port.write(frame)
+    assert 70 < port.frames_dropped < 130 and len(sink.written) == 500 - port.frames_dropped
+    assert 25 < port.frames_truncated < 75
+    assert sum(len(w) < 40 for w in sink.written) == port.frames_truncated
+    flipped = sum(bin(a ^ b).count("1") for w in sink.written for a, b in zip(w, frame, strict=False))
+    assert flipped == port.bytes_flipped_tx and 0.03 < flipped / sum(map(len, sink.written)) < 0.07
