@@ -224,17 +224,27 @@ class Pinn(nn.Module):
 
     def rate(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
         """ẋ of the rollout state, (B, n_state): kinematics eq (1)/(3) and the network's ν̇. Pure and batched."""
+        return self.rate_and_output(x, a, a_prev)[0]
+
+    def rate_and_output(self, x: Tensor, a: Tensor, a_prev: Tensor) -> tuple[Tensor, Tensor]:
+        """(ẋ, network output (B, n_out)) at x; training uses both from one network evaluation."""
         out = self.forward(self.features(x, a, a_prev))
         if self.config.variant == "6dof":
-            return torch.cat([eta_rate(x[:, 0:6], x[:, 6:12]), out[:, 0:6]], -1)
-        return torch.cat([attitude_rate(x[:, 0:3], x[:, 3:6]), out[:, 0:3]], -1)
+            return torch.cat([eta_rate(x[:, 0:6], x[:, 6:12]), out[:, 0:6]], -1), out
+        return torch.cat([attitude_rate(x[:, 0:3], x[:, 3:6]), out[:, 0:3]], -1), out
 
-    def step(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
-        """Eq (23): x after dt_s, RK4 with config.substeps sub-steps, the actions held over the step."""
+    def step(self, x: Tensor, a: Tensor, a_prev: Tensor, rate0: Tensor | None = None) -> Tensor:
+        """Eq (23): x after dt_s, RK4 with config.substeps sub-steps, the actions held over the step.
+
+        rate0, optional: ẋ at x when the caller has it already (saves one network evaluation).
+        """
         h = self.config.dt_s / self.config.substeps
         both = torch.cat([a, a_prev], -1)
+        cached = [] if rate0 is None else [rate0]
 
         def f(xx: Tensor, aa: Tensor) -> Tensor:
+            if cached:
+                return cached.pop()
             return self.rate(xx, aa[:, 0:3], aa[:, 3:6])
 
         for _ in range(self.config.substeps):

@@ -1,0 +1,184 @@
+"""Long-term forecasts (§3.3, Fig 8) and their scores: R² of eq (28) per DOF three ways, MSE, variances.
+
+A forecast starts at each test trajectory's first recorded state and rolls the model over the whole trajectory
+with the recorded actions (open loop); angles and positions come from integrating eq (1) and (3) in the same RK4
+rollout. R² is reported
+    per trajectory, then its mean and its median over the test set, and
+    pooled: one R² over all test samples together (the sums of eq 28 over the whole set).
+Each DOF's pooled variance is given beside its R², and a DOF whose variance is below its sensor noise variance
+is flagged: its R² says little.
+
+References:
+    [paper] eq (28), §3.3 (Fig 8-9), §4.2 (Fig 13-14).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from export.model import Pinn
+from export.training import Trajectories
+
+StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+# Sensor noise (1σ) per DOF, for the low-variance flag: a DVL's ≈1 cm/s, the field profile's gyro and INS figures
+# (tools/datagen.py defaults), and a position fix of ≈0.1 m. A header's generator figures replace the defaults.
+DEFAULT_NOISE = {"x_n": 0.1, "y_e": 0.1, "z_d": 0.02, "phi": math.radians(0.2), "theta": math.radians(0.2),
+                 "psi": math.radians(0.5), "u": 0.01, "v": 0.01, "w": 0.01, "p": 0.005, "q": 0.005, "r": 0.005}  # fmt: skip
+STATE_NAMES = {"6dof": ("x_n", "y_e", "z_d", "phi", "theta", "psi", "u", "v", "w", "p", "q", "r"),
+               "attitude": ("phi", "theta", "psi", "p", "q", "r")}  # fmt: skip
+TARGETS = {"6dof": {"pooled_mean_nu": 0.92, "median_traj_mean_nu": 0.9, "min_meaningful_nu": 0.8},
+           "attitude": {"pooled_mean_rates": 0.85, "pooled_mean_angles": 0.75}}  # fmt: skip
+
+
+def noise_levels(header: dict[str, Any]) -> dict[str, float]:
+    g = header.get("generator", {})
+    noise = dict(DEFAULT_NOISE)
+    for names, key in ((("p", "q", "r"), "gyro_noise_rad_s"), (("phi", "theta"), "attitude_noise_rad"),
+                       (("psi",), "heading_noise_rad"), (("z_d",), "depth_noise_m")):  # fmt: skip
+        if key in g:
+            for n in names:
+                noise[n] = float(g[key])
+    return noise
+
+
+@torch.no_grad()
+def forecast(step: StepFn, x0: np.ndarray, a: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+    """Open-loop rollout: (B, n) initial state, (B, T, 3) actions -> (B, T, n) predicted states (index 0 = x0).
+
+    Stops integrating a trajectory once it is no longer finite (its later samples stay NaN: a divergence).
+    """
+    b, t_len = a.shape[:2]
+    x = torch.as_tensor(x0, dtype=torch.float32)
+    at = torch.as_tensor(a, dtype=torch.float32)
+    apt = torch.as_tensor(a_prev, dtype=torch.float32)
+    out = np.full((b, t_len, x0.shape[1]), np.nan)
+    out[:, 0] = x0
+    for k in range(t_len - 1):
+        x = step(x, at[:, k], apt[:, k])
+        x = torch.where(torch.isfinite(x).all(-1, keepdim=True), x, torch.full_like(x, float("nan")))
+        out[:, k + 1] = x.numpy()
+    return out
+
+
+def unwrap_angles(x: np.ndarray, angle_index: tuple[int, ...]) -> np.ndarray:
+    """Angles made continuous along time (axis 1), so ψ crossing 0/2π does not count as an error."""
+    y = np.array(x, copy=True)
+    for i in angle_index:
+        col = y[..., i]
+        finite = np.isfinite(col)
+        y[..., i] = np.where(finite, np.unwrap(np.where(finite, col, 0.0), axis=1), np.nan)
+    return y
+
+
+def r2(y: np.ndarray, yhat: np.ndarray, axis: int | tuple[int, ...]) -> np.ndarray:
+    """Eq (28) along axis: 1 − Σ(y − ŷ)² / Σ(y − ȳ)² (−inf where a forecast diverged)."""
+    ss_res = np.sum((y - yhat) ** 2, axis=axis)
+    ss_tot = np.sum((y - np.mean(y, axis=axis, keepdims=True)) ** 2, axis=axis)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = 1.0 - ss_res / ss_tot
+    return np.where(np.isfinite(ss_res), out, -np.inf)
+
+
+@dataclass(frozen=True)
+class ForecastScores:
+    """Scores of one model's forecasts over a test set; arrays are per DOF in `names` order.
+
+    Attributes:
+        names: the DOFs scored (rollout state components).
+        r2_per_traj: (n_traj, n_dof) R² of each trajectory.
+        r2_mean, r2_median: (n_dof,) over trajectories; r2_pooled: (n_dof,) over all samples together.
+        mse: (n_dof,) pooled mean squared error; variance: (n_dof,) pooled variance of the truth.
+        low_variance: (n_dof,) True where the variance is below the sensor noise variance.
+        diverged: (n_traj,) True where a forecast stopped being finite.
+    """
+
+    variant: str
+    names: tuple[str, ...]
+    r2_per_traj: np.ndarray
+    r2_mean: np.ndarray
+    r2_median: np.ndarray
+    r2_pooled: np.ndarray
+    mse: np.ndarray
+    variance: np.ndarray
+    noise_std: np.ndarray
+    low_variance: np.ndarray
+    diverged: np.ndarray
+
+    def index(self, names: tuple[str, ...]) -> list[int]:
+        return [self.names.index(n) for n in names]
+
+    def summary(self) -> dict[str, float]:
+        """The headline numbers the targets are stated in."""
+        if self.variant == "6dof":
+            nu = self.index(("u", "v", "w", "p", "q", "r"))
+            meaningful = [i for i in nu if not self.low_variance[i]]
+            return {
+                "pooled_mean_nu": float(np.mean(self.r2_pooled[nu])),
+                "median_traj_mean_nu": float(np.median(self.r2_per_traj[:, nu].mean(1))),
+                "mean_traj_mean_nu": float(np.mean(self.r2_per_traj[:, nu].mean(1))),
+                "min_meaningful_nu": float(np.min(self.r2_pooled[meaningful])) if meaningful else float("nan"),
+                "mse_nu": float(np.mean(self.mse[nu])),
+                "pooled_mean_angles": float(np.mean(self.r2_pooled[self.index(("phi", "theta", "psi"))])),
+                "diverged": float(self.diverged.sum()),
+            }
+        rates, angles = self.index(("p", "q", "r")), self.index(("phi", "theta", "psi"))
+        return {
+            "pooled_mean_rates": float(np.mean(self.r2_pooled[rates])),
+            "pooled_mean_angles": float(np.mean(self.r2_pooled[angles])),
+            "median_traj_mean_rates": float(np.median(self.r2_per_traj[:, rates].mean(1))),
+            "median_traj_mean_angles": float(np.median(self.r2_per_traj[:, angles].mean(1))),
+            "mse_rates": float(np.mean(self.mse[rates])),
+            "diverged": float(self.diverged.sum()),
+        }
+
+    def targets_met(self) -> dict[str, bool]:
+        s = self.summary()
+        met = {k: bool(s[k] >= v) for k, v in TARGETS[self.variant].items()}
+        met["no_divergence"] = not bool(self.diverged.any())
+        return met
+
+    def table(self) -> str:
+        """Markdown table: per DOF variance, noise flag, R² (mean, median, pooled) and MSE."""
+        lines = ["| DOF | variance | R² mean | R² median | R² pooled | MSE | note |", "|---|---|---|---|---|---|---|"]
+        for i, n in enumerate(self.names):
+            note = f"variance below sensor noise ({self.noise_std[i]:.3g}²)" if self.low_variance[i] else ""
+            lines.append(f"| {n} | {self.variance[i]:.3g} | {self.r2_mean[i]:.3f} | {self.r2_median[i]:.3f} | "
+                         f"{self.r2_pooled[i]:.3f} | {self.mse[i]:.3g} | {note} |")  # fmt: skip
+        return "\n".join(lines)
+
+
+def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[int, ...],
+          noise: dict[str, float] | None = None) -> ForecastScores:  # fmt: skip
+    """Score (n_traj, T, n) predicted against recorded states."""
+    names = STATE_NAMES[variant]
+    noise = noise or DEFAULT_NOISE
+    y, yhat = unwrap_angles(truth, angle_index), unwrap_angles(pred, angle_index)
+    # Unwrapping each on its own can leave them 2π apart where the forecast started on the other side of 0/2π.
+    for i in angle_index:
+        shift = np.round((yhat[:, :1, i] - y[:, :1, i]) / (2 * np.pi)) * 2 * np.pi
+        yhat[..., i] -= shift
+    diverged = ~np.isfinite(yhat).all(axis=(1, 2))
+    per = r2(y, yhat, axis=1)
+    flat_y, flat_yhat = y.reshape(-1, y.shape[-1]), yhat.reshape(-1, y.shape[-1])
+    pooled = r2(flat_y, flat_yhat, axis=0)
+    mse = np.mean((flat_y - flat_yhat) ** 2, axis=0)
+    mse = np.where(np.isfinite(mse), mse, np.inf)
+    var = flat_y.var(0)
+    noise_std = np.array([noise[n] for n in names])
+    return ForecastScores(variant=variant, names=names, r2_per_traj=per, r2_mean=per.mean(0),
+                          r2_median=np.median(per, 0), r2_pooled=pooled, mse=mse, variance=var,
+                          noise_std=noise_std, low_variance=var < noise_std**2, diverged=diverged)  # fmt: skip
+
+
+def evaluate(model: Pinn, test: Trajectories, noise: dict[str, float] | None = None) -> tuple[ForecastScores, np.ndarray]:
+    """Forecast every test trajectory with the model and score it; returns the scores and the (n, T, n) forecast."""
+    model.eval()
+    pred = forecast(model.step, test.x[:, 0], test.a, test.a_prev)
+    return score(model.config.variant, test.x, pred, test.angle_index, noise), pred

@@ -1,0 +1,367 @@
+"""Multi-step iterative training of the PINN (Algorithm 1, Fig 3) through RK4 at the dataset's dt.
+
+For each sampled window of N + 1 consecutive samples (Algorithm 1, step 5) the network starts at the window's
+first recorded state and is rolled forward N steps with RK4 (eq 23) under the recorded actions. At every step j
+the loss of eq (20) is taken at the predicted state,
+
+    L_j = w_data · L_data (eq 19, ν̇ against the label, each component scaled by its training-set std)
+        + w_phys · L_phys (eq 12-18, normalised as eq 22)
+        + w_state · L_state (the predicted state after the step against the recorded one, each component scaled
+                             by the std of its one-step change; 0 turns it off and leaves the paper's eq 20),
+
+and the N losses are averaged (uniform weights: the "weighted average" of §2.2) before one Adam step
+(Algorithm 1, steps 8-9). N = 1 is plain one-step training. The state term is this project's addition: eq (20)
+compares derivatives only, and it is the state error that accumulates in a long forecast.
+
+Schedules: "constant" is the paper's (Adam, lr 1e-4, batch 128, §3.3); "cosine" (this project's default, see
+`TrainConfig`) starts higher and decays, which reaches the forecast targets in minutes on a CPU.
+
+References:
+    [paper] §2.2 eq (19)-(23), Algorithm 1, §3.2-3.3.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from export.checkpoint import Checkpoint, CheckpointError, save_checkpoint
+from export.model import Pinn, PinnConfig
+from export.physics import implied_tau, physics_loss
+from runtime.dataset import Dataset
+
+log = logging.getLogger(__name__)
+
+SCHEDULES = ("constant", "cosine")
+
+
+class TrainingDataError(ValueError):
+    """A dataset cannot train or evaluate this model: wrong profile for the variant, non-finite values, too short."""
+
+
+class TrainConfigError(ValueError):
+    """A training setting is outside its allowed range."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings, settled at construction.
+
+    Defaults are this project's fast schedule (cosine decay from lr 3e-3, 600 epochs, batch 128); `paper()` gives
+    §3.3's settings (constant lr 1e-4, batch 128, 10,000 epochs).
+    """
+
+    steps: int = 7
+    epochs: int = 600
+    batch_size: int = 128
+    lr: float = 3e-3
+    lr_min: float = 1e-5
+    schedule: str = "cosine"
+    w_data: float = 1.0
+    w_phys: float = 1.0
+    w_state: float = 1.0
+    seed: int = 0
+    time_budget_s: float = 0.0
+    checkpoint_every: int = 50
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.steps, int) and 1 <= self.steps <= 100):
+            raise TrainConfigError(f"steps (N)={self.steps!r}: expected an integer in 1..100")
+        if not (isinstance(self.epochs, int) and 0 <= self.epochs <= 1_000_000):
+            raise TrainConfigError(f"epochs={self.epochs!r}: expected an integer in 0..1000000")
+        if not (isinstance(self.batch_size, int) and 1 <= self.batch_size <= 65536):
+            raise TrainConfigError(f"batch_size={self.batch_size!r}: expected an integer in 1..65536")
+        for name in ("lr", "lr_min"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 < v <= 1):
+                raise TrainConfigError(f"{name}={v!r}: expected a value in (0, 1]")
+        if self.schedule not in SCHEDULES:
+            raise TrainConfigError(f"schedule={self.schedule!r}: expected one of {SCHEDULES}")
+        for name in ("w_data", "w_phys", "w_state", "time_budget_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise TrainConfigError(f"{name}={v!r}: expected a finite value >= 0")
+        if self.w_data + self.w_phys + self.w_state <= 0:
+            raise TrainConfigError("w_data, w_phys and w_state are all 0: nothing to train on")
+        if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1):
+            raise TrainConfigError(f"checkpoint_every={self.checkpoint_every!r}: expected an integer >= 1")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> TrainConfig:
+        """§3.3: Adam at a constant lr of 1e-4, batch 128, 10,000 epochs, N = 7."""
+        return replace(cls(schedule="constant", lr=1e-4, epochs=10_000), **overrides)
+
+    def lr_at(self, epoch: int) -> float:
+        if self.schedule == "constant" or self.epochs <= 1:
+            return self.lr
+        frac = min(epoch / (self.epochs - 1), 1.0)
+        return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1 + math.cos(math.pi * frac))
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """Rollout-ready arrays of one split, for one model variant.
+
+    Attributes:
+        x: (n, T, n_state) recorded rollout states ([η, ν] or [φ, θ, ψ, p, q, r]).
+        a: (n, T, 3) action held over [t_k, t_k+1).
+        a_prev: (n, T, 3) the action held over the previous step (a_prev[:, 0] = a[:, 0]).
+        nu_dot: (n, T, n_nu) derivative labels (true ν̇, or the rates' derivative from the measured gyro).
+        angle_index: indices of x that are angles (wrapped differences).
+    """
+
+    x: np.ndarray
+    a: np.ndarray
+    a_prev: np.ndarray
+    nu_dot: np.ndarray
+    angle_index: tuple[int, ...]
+
+
+def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
+    """The `split` of ds as rollout arrays for `variant`; TrainingDataError for the wrong profile or bad values."""
+    if variant == "6dof" and ds.profile != "simulation":
+        raise TrainingDataError(
+            f"a '6dof' model needs a 'simulation'-profile dataset (u, v, w measured); this one is {ds.profile!r}"
+        )
+    d = ds.split(split)
+    if ds.profile == "simulation":
+        if variant == "6dof":
+            x, nu_dot, angles = np.concatenate([d["eta"], d["nu"]], -1), d["nu_dot"], (3, 4, 5)
+        else:
+            x, nu_dot, angles = np.concatenate([d["eta"][..., 3:6], d["nu"][..., 3:6]], -1), d["nu_dot"][..., 3:6], (
+                0, 1, 2)  # fmt: skip
+    else:
+        x, nu_dot, angles = np.concatenate([d["att"], d["rates"]], -1), d["rates_dot"], (0, 1, 2)
+    a = d["action"]
+    for name, arr in (("state", x), ("action", a), ("derivative label", nu_dot)):
+        if not np.isfinite(arr).all():
+            bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+            raise TrainingDataError(f"{split} split: {name} holds a non-finite value at index {bad}")
+    if x.shape[1] < 2:
+        raise TrainingDataError(f"{split} split: {x.shape[1]} samples per trajectory, need at least 2")
+    a_prev = np.concatenate([a[:, :1], a[:, :-1]], 1)
+    return Trajectories(x=x, a=a, a_prev=a_prev, nu_dot=nu_dot, angle_index=angles)
+
+
+def wrap(d: Tensor) -> Tensor:
+    """Angle difference wrapped to (-π, π]."""
+    return torch.atan2(torch.sin(d), torch.cos(d))
+
+
+def fit_scaling(config: PinnConfig, tr: Trajectories) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Input and output mean/std on the training set (§3.1.2: each component equal weight).
+
+    τ has no label: its scale is that of the τ which eq (8)-(9) implies for the labels (what m, I, the measured
+    rates and their derivatives give), so the fit uses nothing the vehicle could not know.
+    """
+    probe = Pinn(config)
+    n_state = config.n_state
+    x = torch.as_tensor(tr.x.reshape(-1, n_state), dtype=torch.float32)
+    a = torch.as_tensor(tr.a.reshape(-1, 3), dtype=torch.float32)
+    ap = torch.as_tensor(tr.a_prev.reshape(-1, 3), dtype=torch.float32)
+    feats = probe.features(x, a, ap)
+    nu = x[:, 6:12] if config.variant == "6dof" else x[:, 3:6]
+    nu_dot = torch.as_tensor(tr.nu_dot.reshape(-1, nu.shape[1]), dtype=torch.float32)
+    out = torch.cat([nu_dot, implied_tau(nu, nu_dot)], -1)
+
+    def std(v: Tensor) -> Tensor:
+        return torch.clamp(v.std(0), min=1e-3)
+
+    return feats.mean(0), std(feats), out.mean(0), std(out)
+
+
+def state_scale(config: PinnConfig, tr: Trajectories) -> tuple[Tensor, Tensor]:
+    """(n_state,) std of each component's one-step change, and the mask of components in the state loss.
+
+    Positions are left out of the state loss: nothing in the network's input depends on them.
+    """
+    dx = np.diff(tr.x, axis=1)
+    for i in tr.angle_index:
+        dx[..., i] = np.arctan2(np.sin(dx[..., i]), np.cos(dx[..., i]))
+    scale = np.maximum(dx.reshape(-1, tr.x.shape[-1]).std(0), 1e-4)
+    mask = np.ones(config.n_state)
+    if config.variant == "6dof":
+        mask[0:3] = 0.0
+    return torch.as_tensor(scale, dtype=torch.float32), torch.as_tensor(mask, dtype=torch.float32)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a training run returns: the model, per-epoch history, wall time and the monitor's record."""
+
+    model: Pinn
+    history: list[dict[str, float]]
+    wall_s: float
+    epochs_done: int
+    time_to_target_s: float | None
+    epoch_to_target: int | None
+
+
+Monitor = Callable[[Pinn, int], tuple[dict[str, float], bool]]
+
+
+class Trainer:
+    """Algorithm 1 for one model on one dataset's train split.
+
+    Args:
+        model_config, train_config: the settings.
+        dataset: the training dataset (its train split is used).
+        resume: a checkpoint to continue from (same dataset content and variant).
+    """
+
+    def __init__(self, model_config: PinnConfig, train_config: TrainConfig, dataset: Dataset,
+                 resume: Checkpoint | None = None) -> None:  # fmt: skip
+        self.tc = train_config
+        self.dataset = dataset
+        if resume is not None:
+            if resume.model.config.variant != model_config.variant:
+                raise CheckpointError(
+                    f"resume: checkpoint holds a {resume.model.config.variant!r} model, not {model_config.variant!r}"
+                )
+            sha = resume.dataset.get("sha256")
+            if sha != dataset.content_sha256:
+                raise CheckpointError(
+                    f"resume: checkpoint was trained on dataset {str(sha)[:12]}…, not {dataset.content_sha256[:12]}…"
+                )
+            model_config = resume.model.config
+        self.mc = model_config
+        self.tr = trajectories(dataset, "train", model_config.variant)
+        if self.tr.x.shape[1] <= train_config.steps:
+            raise TrainingDataError(
+                f"trajectories of {self.tr.x.shape[1]} samples are too short for N={train_config.steps} steps"
+            )
+        torch.manual_seed(train_config.seed)
+        if resume is not None:
+            self.model = resume.model
+            self.model.train()
+        else:
+            self.model = Pinn(model_config, *fit_scaling(model_config, self.tr))
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=train_config.lr_at(0))
+        self.epoch = 0
+        self.history: list[dict[str, float]] = []
+        self.wall_s = 0.0
+        if resume is not None:
+            if resume.optimizer_state:
+                self.opt.load_state_dict(resume.optimizer_state)
+            self.epoch = resume.epoch
+            self.history = list(resume.history)
+            self.wall_s = resume.wall_s
+        self.x = torch.as_tensor(self.tr.x, dtype=torch.float32)
+        self.a = torch.as_tensor(self.tr.a, dtype=torch.float32)
+        self.a_prev = torch.as_tensor(self.tr.a_prev, dtype=torch.float32)
+        self.nu_dot = torch.as_tensor(self.tr.nu_dot, dtype=torch.float32)
+        self.scale, self.mask = state_scale(model_config, self.tr)
+        self.angle_mask = torch.zeros(model_config.n_state, dtype=torch.bool)
+        self.angle_mask[list(self.tr.angle_index)] = True
+        n_traj, n_t = self.tr.x.shape[:2]
+        starts = np.arange(n_t - train_config.steps)
+        self.windows = np.stack(np.meshgrid(np.arange(n_traj), starts, indexing="ij"), -1).reshape(-1, 2)
+
+    def dataset_record(self) -> dict[str, Any]:
+        h = self.dataset.header
+        return {"sha256": self.dataset.content_sha256, "profile": self.dataset.profile, "dt_s": self.dataset.dt_s,
+                "seed": h.get("seed"), "generator": h.get("generator", {})}  # fmt: skip
+
+    def window_loss(self, traj: Tensor, k0: Tensor) -> tuple[Tensor, dict[str, float]]:
+        """Loss of Algorithm 1 over a batch of windows (traj, k0): N RK4 steps from the recorded state at k0."""
+        m, tc = self.model, self.tc
+        n_nu = len(self.mc.nu_names)
+        out_std_nu = m.out_std[:n_nu]
+        nu_slice = slice(6, 12) if self.mc.variant == "6dof" else slice(3, 6)
+        x = self.x[traj, k0]
+        terms = {"data": torch.zeros(()), "phys": torch.zeros(()), "state": torch.zeros(())}
+        for j in range(tc.steps):
+            a, ap = self.a[traj, k0 + j], self.a_prev[traj, k0 + j]
+            rate0, out = m.rate_and_output(x, a, ap)
+            nu_dot, tau = out[:, :n_nu], out[:, n_nu:]
+            terms["data"] = terms["data"] + (((nu_dot - self.nu_dot[traj, k0 + j]) / out_std_nu) ** 2).sum(-1).mean()
+            if tc.w_phys > 0:
+                terms["phys"] = terms["phys"] + physics_loss(x[:, nu_slice], nu_dot, tau, m.vehicle)
+            x = m.step(x, a, ap, rate0)
+            if tc.w_state > 0:
+                err = x - self.x[traj, k0 + j + 1]
+                err = torch.where(self.angle_mask, wrap(err), err)
+                terms["state"] = terms["state"] + (((err / self.scale) ** 2) * self.mask).sum(-1).mean()
+        terms = {k: v / tc.steps for k, v in terms.items()}
+        loss = tc.w_data * terms["data"] + tc.w_phys * terms["phys"] + tc.w_state * terms["state"]
+        return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+    def run(self, checkpoint_path: str | Path | None = None, monitor: Monitor | None = None,
+            monitor_every: int = 25, progress: bool = True) -> TrainResult:  # fmt: skip
+        """Train to train_config.epochs (or the time budget); checkpoint every checkpoint_every epochs and at the end."""
+        from tqdm import tqdm
+
+        tc = self.tc
+        t0 = time.perf_counter() - self.wall_s
+        time_to_target: float | None = None
+        epoch_to_target: int | None = None
+        bar = tqdm(total=tc.epochs, initial=self.epoch, disable=not progress, desc=f"train {self.mc.variant}",
+                   dynamic_ncols=True, leave=False)  # fmt: skip
+        self.model.train()
+        while self.epoch < tc.epochs:
+            for g in self.opt.param_groups:
+                g["lr"] = tc.lr_at(self.epoch)
+            rng = np.random.default_rng([tc.seed, self.epoch])
+            order = self.windows[rng.permutation(len(self.windows))]
+            sums = {"loss": 0.0, "data": 0.0, "phys": 0.0, "state": 0.0}
+            n_batches = 0
+            for b in range(0, len(order), tc.batch_size):
+                idx = torch.as_tensor(order[b : b + tc.batch_size])
+                loss, parts = self.window_loss(idx[:, 0], idx[:, 1])
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                self.opt.step()
+                sums["loss"] += float(loss.detach())
+                for k, v in parts.items():
+                    sums[k] += v
+                n_batches += 1
+            self.epoch += 1
+            self.wall_s = time.perf_counter() - t0
+            rec = {k: v / n_batches for k, v in sums.items()}
+            rec.update(epoch=float(self.epoch), wall_s=self.wall_s, lr=tc.lr_at(self.epoch - 1))
+            if not math.isfinite(rec["loss"]):
+                raise TrainingDataError(f"epoch {self.epoch}: the loss became {rec['loss']} (diverged)")
+            if monitor is not None and (self.epoch % monitor_every == 0 or self.epoch == tc.epochs):
+                self.model.eval()
+                metrics, reached = monitor(self.model, self.epoch)
+                self.model.train()
+                rec.update(metrics)
+                if reached and time_to_target is None:
+                    time_to_target, epoch_to_target = self.wall_s, self.epoch
+                    log.info("target reached at epoch %d after %.1f s", self.epoch, self.wall_s)
+            self.history.append(rec)
+            bar.update(1)
+            bar.set_postfix(loss=f"{rec['loss']:.3g}", data=f"{rec['data']:.3g}", phys=f"{rec['phys']:.2g}",
+                            state=f"{rec['state']:.3g}")  # fmt: skip
+            if checkpoint_path is not None and self.epoch % tc.checkpoint_every == 0:
+                self.save(checkpoint_path)
+            if tc.time_budget_s > 0 and self.wall_s >= tc.time_budget_s:
+                log.info("time budget of %.0f s spent after %d epochs", tc.time_budget_s, self.epoch)
+                break
+        bar.close()
+        if checkpoint_path is not None:
+            self.save(checkpoint_path)
+        self.model.eval()
+        return TrainResult(self.model, self.history, self.wall_s, self.epoch, time_to_target, epoch_to_target)
+
+    def save(self, path: str | Path) -> Path:
+        return save_checkpoint(path, self.model, dataset=self.dataset_record(), train_config=self.tc.as_dict(),
+                               epoch=self.epoch, optimizer_state=self.opt.state_dict(), history=self.history,
+                               wall_s=self.wall_s)  # fmt: skip

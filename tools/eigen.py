@@ -1,0 +1,120 @@
+"""Trap 1: the plant's eigenvalues at a cruise point and what they mean for RK4 at the model's step.
+
+Linearises the simulator's vector field (`tools.sim.dynamics.plant_rate`) at a straight, level cruise by central
+differences, over the states that have dynamics of their own — (φ, θ, u, v, w, p, q, r) with the fins and the
+propeller held at their trim (their own servo and propeller lags are much faster than 1 s and are not part of
+what the PINN integrates) — and prints each eigenvalue λ with |hλ| and RK4's amplification |R(hλ)| for
+h = dt / substeps. RK4 is stable where |R(z)| ≤ 1, R(z) = 1 + z + z²/2 + z³/6 + z⁴/24 (on the real axis down to
+z ≈ −2.785, on the imaginary axis to |z| ≈ 2.83).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from tools.sim.dynamics import N_PLANT, S_PROP, plant_rate, propeller_speed_for_thrust
+from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
+
+# Plant-state indices linearised: φ, θ, u, v, w, p, q, r.
+LINEARISED = (3, 4, 6, 7, 8, 9, 10, 11)
+LINEARISED_NAMES = ("phi", "theta", "u", "v", "w", "p", "q", "r")
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One eigenvalue of the linearised plant and its RK4 consequences at step h."""
+
+    eigenvalue: complex
+    h_s: float
+
+    @property
+    def abs_h_lambda(self) -> float:
+        return abs(self.h_s * self.eigenvalue)
+
+    @property
+    def rk4_amplification(self) -> float:
+        return float(abs(rk4_amplification(self.h_s * self.eigenvalue)))
+
+
+def rk4_amplification(z: complex) -> complex:
+    """R(z) of classical RK4 for y' = λy, z = hλ: one step multiplies y by R(z)."""
+    return 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+
+
+def cruise_state(thrust_n: float, hp: HydroParams = MICRO_AUV_HYDRO) -> np.ndarray:
+    """(15,) plant state in steady straight, level flight at the given thrust (fins neutral)."""
+    d1, d2 = hp.linear_damping[0], hp.quadratic_damping[0]
+    u = (-d1 + math.sqrt(d1 * d1 + 4 * d2 * thrust_n)) / (2 * d2)
+    s = np.zeros(N_PLANT)
+    s[6] = u
+    s[S_PROP] = float(propeller_speed_for_thrust(np.array([thrust_n]), hp)[0])
+    return s
+
+
+def jacobian(s0: np.ndarray, cmd: np.ndarray, hp: HydroParams = MICRO_AUV_HYDRO, eps: float = 1e-6) -> np.ndarray:
+    """(8, 8) ∂ṡ/∂s over LINEARISED at s0 with the command held, by central differences."""
+    idx = list(LINEARISED)
+    n = len(idx)
+    plus = np.repeat(s0[None], n, 0)
+    minus = plus.copy()
+    for j, i in enumerate(idx):
+        plus[j, i] += eps
+        minus[j, i] -= eps
+    cmds = np.repeat(cmd[None], n, 0)
+    d = (plant_rate(plus, cmds, hp) - plant_rate(minus, cmds, hp)) / (2 * eps)
+    return d[:, idx].T
+
+
+def analyse(thrust_n: float, dt_s: float, substeps: tuple[int, ...]) -> tuple[np.ndarray, dict[int, list[Mode]]]:
+    s0 = cruise_state(thrust_n)
+    cmd = np.array([thrust_n, 0.0, 0.0])
+    lam = np.linalg.eigvals(jacobian(s0, cmd))
+    lam = lam[np.argsort(-np.abs(lam))]
+    return lam, {k: [Mode(complex(v), dt_s / k) for v in lam] for k in substeps}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="auv-eigen", description=__doc__.split("\n")[0])
+    parser.add_argument("--thrust", type=float, default=15.0, help="cruise thrust, N (default 15)")
+    parser.add_argument("--dt", type=float, default=1.0, help="model step, s (default 1)")
+    parser.add_argument("--substeps", type=int, nargs="+", default=[1, 2, 4], help="RK4 sub-steps to check")
+    args = parser.parse_args(argv)
+    if not (math.isfinite(args.thrust) and 0 < args.thrust <= 30):
+        print(f"auv-eigen: error: --thrust {args.thrust}: expected a value in (0, 30] N", file=sys.stderr)
+        return 2
+    if not (math.isfinite(args.dt) and args.dt > 0):
+        print(f"auv-eigen: error: --dt {args.dt}: expected a value > 0 s", file=sys.stderr)
+        return 2
+    if any(k < 1 for k in args.substeps):
+        print(f"auv-eigen: error: --substeps {args.substeps}: each must be >= 1", file=sys.stderr)
+        return 2
+    s0 = cruise_state(args.thrust)
+    lam, modes = analyse(args.thrust, args.dt, tuple(args.substeps))
+    print(
+        f"cruise: thrust {args.thrust:.1f} N, u = {s0[6]:.3f} m/s, fins neutral; states {', '.join(LINEARISED_NAMES)}"
+    )
+    header = "| λ (1/s) | " + " | ".join(f"|hλ|, |R(hλ)| at h={args.dt / k:g} s" for k in args.substeps) + " |"
+    print(header)
+    print("|" + "---|" * (1 + len(args.substeps)))
+    for i, v in enumerate(lam):
+        cells = []
+        for k in args.substeps:
+            m = modes[k][i]
+            flag = " UNSTABLE" if m.rk4_amplification > 1 + 1e-9 else ""
+            cells.append(f"{m.abs_h_lambda:.2f}, {m.rk4_amplification:.3f}{flag}")
+        print(f"| {v.real:+.3f}{v.imag:+.3f}i | " + " | ".join(cells) + " |")
+    for k in args.substeps:
+        worst = max(modes[k], key=lambda m: m.rk4_amplification)
+        verdict = "stable" if worst.rk4_amplification <= 1 + 1e-9 else "UNSTABLE"
+        print(f"substeps {k}: h = {args.dt / k:g} s, max |hλ| = {max(m.abs_h_lambda for m in modes[k]):.2f}, "
+              f"max |R(hλ)| = {worst.rk4_amplification:.3f} -> RK4 of the exact vector field is {verdict}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

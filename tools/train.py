@@ -1,0 +1,155 @@
+"""auv-train: train a PINN (§2.2, Algorithm 1) on a dataset's train split and save a checkpoint.
+
+Default: this project's fast schedule (Adam, cosine decay from lr 3e-3 to 1e-5, batch 128, 300 epochs, N = 7);
+`--paper` gives §3.3's settings (constant lr 1e-4, batch 128, 10,000 epochs). While training, every
+`--monitor-every` epochs the model forecasts the test split (monitoring only: nothing is selected on it), so the
+wall time to reach the R² target is printed along with the total.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from export.checkpoint import CheckpointError, load_checkpoint
+from export.evaluation import evaluate, noise_levels
+from export.model import ConfigError, Pinn, PinnConfig
+from export.training import TrainConfig, TrainConfigError, Trainer, TrainingDataError, TrainResult, trajectories
+from runtime.dataset import Dataset, DatasetError, load_dataset
+
+log = logging.getLogger(__name__)
+
+SHORT_EPOCHS = {"6dof": 60, "attitude": 150}
+
+
+def add_model_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("model (PinnConfig)")
+    g.add_argument("--variant", choices=("6dof", "attitude"), default="6dof")
+    g.add_argument("--hidden-layers", type=int, default=8)
+    g.add_argument("--width", type=int, default=64)
+    g.add_argument("--activation", default="tanh")
+    g.add_argument("--paper-inputs", action="store_true",
+                   help="the paper's exact input: no sin/cos(φ, θ), held command only")  # fmt: skip
+    g.add_argument("--no-attitude-inputs", action="store_true", help="leave sin/cos of φ, θ out of the input")
+    g.add_argument("--fin-inputs", choices=("held", "held+previous"), default="held+previous")
+    g.add_argument("--nu-dot-from-tau", action="store_true",
+                   help="physics constrains the prediction: ν̇ from the predicted τ through eq (8)-(9)")  # fmt: skip
+    g.add_argument("--substeps", type=int, default=1, help="RK4 sub-steps per dt (default 1)")
+
+
+def add_train_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("training (TrainConfig)")
+    g.add_argument("--paper", action="store_true", help="§3.3: constant lr 1e-4, batch 128, 10,000 epochs")
+    g.add_argument("--short", action="store_true", help="short demo budget (a fraction of the default; not converged)")
+    g.add_argument("--epochs", type=int)
+    g.add_argument("--steps", type=int, help="N of Algorithm 1 (default 7; 1 = one-step training)")
+    g.add_argument("--batch-size", type=int)
+    g.add_argument("--lr", type=float)
+    g.add_argument("--schedule", choices=("constant", "cosine"))
+    g.add_argument("--w-data", type=float)
+    g.add_argument("--w-phys", type=float)
+    g.add_argument("--w-state", type=float, help="weight of the rolled-out state error (0: the paper's eq 20)")
+    g.add_argument("--time-budget", type=float, help="stop after this many seconds of training")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest for batch 128 here)")
+
+
+def model_config(args: argparse.Namespace, dt_s: float) -> PinnConfig:
+    paper = args.paper_inputs
+    return PinnConfig(variant=args.variant, hidden_layers=args.hidden_layers, width=args.width,
+                      activation=args.activation, attitude_inputs=not (paper or args.no_attitude_inputs),
+                      fin_inputs="held" if paper else args.fin_inputs, nu_dot_from_tau=args.nu_dot_from_tau,
+                      substeps=args.substeps, dt_s=dt_s)  # fmt: skip
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    base = TrainConfig.paper() if args.paper else TrainConfig(epochs=300)
+    if args.short:
+        base = dataclasses.replace(base, epochs=SHORT_EPOCHS[args.variant])
+    over: dict[str, Any] = {}
+    for name in ("epochs", "steps", "batch_size", "lr", "schedule", "w_data", "w_phys", "w_state"):
+        v = getattr(args, name)
+        if v is not None:
+            over[name] = v
+    if args.time_budget is not None:
+        over["time_budget_s"] = args.time_budget
+    return dataclasses.replace(base, seed=args.seed, **over)
+
+
+def load_pair(data: str, test_data: str | None, variant: str) -> tuple[Dataset, Dataset]:
+    ds = load_dataset(data)
+    test_ds = load_dataset(test_data) if test_data else ds
+    trajectories(ds, "train", variant)
+    trajectories(test_ds, "test", variant)
+    return ds, test_ds
+
+
+def fit(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, *, out: Path | None,
+        resume: str | None = None, monitor_every: int = 25, progress: bool = True) -> TrainResult:  # fmt: skip
+    """Train with a test-set monitor that records the time to reach the variant's targets."""
+    test = trajectories(test_ds, "test", mc.variant)
+    noise = noise_levels(test_ds.header)
+
+    def monitor(model: Pinn, epoch: int) -> tuple[dict[str, float], bool]:
+        s, _ = evaluate(model, test, noise)
+        return {f"test_{k}": v for k, v in s.summary().items()}, all(s.targets_met().values())
+
+    ckpt = load_checkpoint(resume, variant=mc.variant) if resume else None
+    trainer = Trainer(mc, tc, ds, resume=ckpt)
+    return trainer.run(out, monitor=monitor, monitor_every=monitor_every, progress=progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="auv-train", description=__doc__.split("\n")[0],
+                                     epilog="Example: auv-train out/data/simulation.npz --out out/models/6dof.pt")  # fmt: skip
+    parser.add_argument("data", help="training dataset (.npz, runtime.dataset format)")
+    parser.add_argument("--test-data", help="dataset whose test split monitors training (default: the same file)")
+    parser.add_argument("--out", required=True, help="checkpoint to write")
+    parser.add_argument("--resume", help="checkpoint to continue from (same dataset and variant)")
+    parser.add_argument("--monitor-every", type=int, default=25, help="epochs between test forecasts (default 25)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_model_args(parser)
+    add_train_args(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        if args.threads < 1:
+            raise TrainConfigError(f"--threads {args.threads}: expected >= 1")
+        if args.monitor_every < 1:
+            raise TrainConfigError(f"--monitor-every {args.monitor_every}: expected >= 1")
+        torch.set_num_threads(args.threads)
+        ds, test_ds = load_pair(args.data, args.test_data, args.variant)
+        mc, tc = model_config(args, ds.dt_s), train_config(args)
+        if args.short:
+            print(f"auv-train: SHORT budget ({tc.epochs} epochs) for the demo; the model is not converged")
+        t0 = time.perf_counter()
+        res = fit(mc, tc, ds, test_ds, out=Path(args.out), resume=args.resume, monitor_every=args.monitor_every,
+                  progress=not args.no_progress)  # fmt: skip
+        wall = time.perf_counter() - t0
+    except (DatasetError, TrainingDataError, TrainConfigError, ConfigError, CheckpointError, OSError) as exc:
+        print(f"auv-train: error: {exc}", file=sys.stderr)
+        return 2
+    last = res.history[-1] if res.history else {}
+    print(f"wrote {args.out}: {mc.variant}, {res.epochs_done} epochs, loss {last.get('loss', float('nan')):.4g} "
+          f"(data {last.get('data', float('nan')):.4g}, phys {last.get('phys', float('nan')):.3g}, "
+          f"state {last.get('state', float('nan')):.4g})")  # fmt: skip
+    print(f"training wall time {res.wall_s:.1f} s (this call {wall:.1f} s, {torch.get_num_threads()} thread(s))")
+    if res.time_to_target_s is not None:
+        print(f"time to reach the {mc.variant} R² targets: {res.time_to_target_s:.1f} s (epoch {res.epoch_to_target})")
+    else:
+        print(f"{mc.variant} R² targets not reached at any monitored epoch")
+    shown = {k[5:]: round(v, 4) for k, v in last.items() if k.startswith("test_")}
+    if shown:
+        print(f"last test forecast: {shown}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
