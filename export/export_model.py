@@ -1,0 +1,465 @@
+"""Export a PINN checkpoint as two self-describing ONNX files, verified against torch on onnxruntime.
+
+    auv-export CHECKPOINT --out-dir DIR [--layout channels|batch] [--horizon 10] [--dataset PATH] [--no-verify]
+
+writes DIR/<name>.dynamics.onnx (F_PINN, eq 11) and DIR/<name>.rollout.onnx (the fused MPPI rollout-cost graph, eq
+23-24). Graph inputs and outputs (float32, SI units; `K` and `B` are the dynamic axes, everything else is fixed):
+
+    dynamics  features (B, n_in) -> outputs (B, n_out)        ν̇ block then τ block, PinnConfig's names and order
+    rollout   x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), q_s (n,), q_a (3,), q_v (3,)
+              -> costs (K,) [, states (K, H, n)]              H fixed at export (`horizon` in the metadata)
+
+The metadata (ONNX metadata_props, strings; JSON where structured) describes the file, see `build_metadata`.
+Verification (on by default) runs each file on onnxruntime against the torch model on random inputs and, when a
+dataset is found, on recorded states and actions, and fails beyond a relative error of 1e-5 (the largest absolute
+difference of each output component over the largest magnitude of that component).
+
+References:
+    [paper] eq (11), (23), (24).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from export.checkpoint import CheckpointError, load_checkpoint
+from export.model import Pinn
+from export.onnx_graphs import LAYOUTS, DynamicsGraph, LayoutError, RolloutGraph, rollout_graph
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from runtime.cli import OneLineParser, fail
+from runtime.cost import angle_mask
+from runtime.dataset import DatasetError, load_dataset
+from runtime.state import ACTION_NAMES, ACTION_UNITS, ETA_NAMES, ETA_UNITS, NU_DOT_UNITS, NU_NAMES, NU_UNITS, TAU_UNITS
+
+log = logging.getLogger(__name__)
+
+FORMAT = "auv-pinn-onnx"
+FORMAT_VERSION = 1
+EXPORTERS = ("torchscript", "dynamo")
+ROLLOUT_INPUTS = ("x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v")
+
+
+class ExportError(RuntimeError):
+    """A model could not be exported, or the exported file does not pass onnx.checker."""
+
+
+class VerificationError(ExportError):
+    """onnxruntime's outputs differ from torch's beyond the tolerance."""
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Export settings, validated when built.
+
+    Attributes:
+        horizon: H of the rollout graph (steps of dt_s), fixed in the graph.
+        layout: the rollout graph's network layout, "channels" (CPU default) or "batch" (see export.onnx_graphs).
+        opset: ONNX opset.
+        exporter: "torchscript" (torch.onnx legacy tracer, unrolls the loop) or "dynamo" (torch.export + onnxscript).
+        with_states: also output the predicted states (K, H, n) of the rollout.
+        verify: run onnxruntime against torch after export; rtol its tolerance.
+        verify_samples: K (rollout) and B (dynamics) of the random verification inputs.
+        seed: of the random verification inputs.
+    """
+
+    horizon: int = 10
+    layout: str = "channels"
+    opset: int = 17
+    exporter: str = "torchscript"
+    with_states: bool = True
+    verify: bool = True
+    rtol: float = 1e-5
+    verify_samples: int = 256
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 1000):
+            raise ExportError(f"horizon={self.horizon!r}: expected an integer in 1..1000")
+        if self.layout not in LAYOUTS:
+            raise ExportError(f"layout={self.layout!r}: expected one of {LAYOUTS}")
+        if not (isinstance(self.opset, int) and 17 <= self.opset <= 21):
+            raise ExportError(f"opset={self.opset!r}: expected an integer in 17..21")
+        if self.exporter not in EXPORTERS:
+            raise ExportError(f"exporter={self.exporter!r}: expected one of {EXPORTERS}")
+        if not (math.isfinite(self.rtol) and 0 < self.rtol < 1):
+            raise ExportError(f"rtol={self.rtol!r}: expected a value in (0, 1)")
+        if not (isinstance(self.verify_samples, int) and 1 <= self.verify_samples <= 100_000):
+            raise ExportError(f"verify_samples={self.verify_samples!r}: expected an integer in 1..100000")
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where the model came from, recorded in the metadata: the training dataset record and training settings."""
+
+    dataset: dict[str, Any] = field(default_factory=dict)
+    train_config: dict[str, Any] = field(default_factory=dict)
+    checkpoint: str = ""
+
+
+# -- metadata ----------------------------------------------------------------------------------------------------
+def _feature_units(name: str) -> str:
+    if name in NU_NAMES:
+        return NU_UNITS[NU_NAMES.index(name)]
+    if name in ACTION_NAMES:
+        return ACTION_UNITS[ACTION_NAMES.index(name)]
+    if name.endswith("_prev"):
+        return ACTION_UNITS[ACTION_NAMES.index(name[: -len("_prev")])]
+    return "1"
+
+
+def state_layout(variant: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Names and units of the rollout state of a variant (runtime.state)."""
+    if variant == "6dof":
+        return ETA_NAMES + NU_NAMES, ETA_UNITS + NU_UNITS
+    return ETA_NAMES[3:] + NU_NAMES[3:], ETA_UNITS[3:] + NU_UNITS[3:]
+
+
+def _tensor(name: str, shape: list[int | str], units: Any, components: Any = None) -> dict[str, Any]:
+    return {"name": name, "shape": shape, "dtype": "float32", "units": units, "components": components}
+
+
+Spec = list[dict[str, Any]]
+
+
+def io_spec(pinn: Pinn, kind: str, horizon: int, with_states: bool) -> tuple[Spec, Spec]:
+    """Inputs and outputs of a graph in order: name, shape (str entries are dynamic axes), dtype, units, components."""
+    c = pinn.config
+    if kind == "dynamics":
+        out_units = list(NU_DOT_UNITS if c.variant == "6dof" else NU_DOT_UNITS[3:])
+        out_units += list(TAU_UNITS if c.variant == "6dof" else TAU_UNITS[3:])
+        inputs = [_tensor("features", ["B", c.n_in], [_feature_units(n) for n in c.input_names], list(c.input_names))]
+        outputs = [_tensor("outputs", ["B", c.n_out], out_units, list(c.output_names))]
+        return inputs, outputs
+    names, units = state_layout(c.variant)
+    n, h, acts = c.n_state, horizon, list(ACTION_NAMES)
+    inputs = [
+        _tensor("x0", [n], list(units), list(names)),
+        _tensor("actions", ["K", h, 3], list(ACTION_UNITS), acts),
+        _tensor("reference", [h, n], list(units), list(names)),
+        _tensor("a_prev", [3], list(ACTION_UNITS), acts),
+        _tensor("q_s", [n], [f"1/({u})^2" for u in units], list(names)),
+        _tensor("q_a", [3], [f"1/({u})^2" for u in ACTION_UNITS], acts),
+        _tensor("q_v", [3], [f"1/({u})^2" for u in ACTION_UNITS], acts),
+    ]
+    outputs = [_tensor("costs", ["K"], "1", None)]
+    if with_states:
+        outputs.append(_tensor("states", ["K", h, n], list(units), list(names)))
+    return inputs, outputs
+
+
+def dynamic_axes(spec: list[dict[str, Any]]) -> dict[str, dict[int, str]]:
+    """{tensor: {axis: name}} of the str entries of each shape."""
+    return {t["name"]: {i: d for i, d in enumerate(t["shape"]) if isinstance(d, str)} for t in spec
+            if any(isinstance(d, str) for d in t["shape"])}  # fmt: skip
+
+
+def build_metadata(pinn: Pinn, kind: str, cfg: ExportConfig, provenance: Provenance) -> dict[str, str]:
+    """The metadata_props of an exported graph (every value a string; JSON for structured values).
+
+    Keys: format, format_version, kind ("dynamics" | "rollout"), variant, layout, inputs, outputs, dynamic_axes,
+    feature_names, output_names, state_names, state_units, action_names, action_units, dt_s, substeps, horizon
+    (rollout), cost (rollout), scaling {in_mean, in_std, out_mean, out_std}, scaling_folded, vehicle {m, I, ρ, L, V, …},
+    actuators, model_config, dataset {sha256, profile, …}, dataset_sha256, train_config, checkpoint, exporter,
+    torch_version, onnx_version, onnxruntime_version, opset.
+    """
+    c = pinn.config
+    layout = cfg.layout if kind == "rollout" else "batch"
+    inputs, outputs = io_spec(pinn, kind, cfg.horizon, cfg.with_states)
+    names, units = state_layout(c.variant)
+    lim = MICRO_AUV_ACTUATORS
+    meta: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": kind,
+        "variant": c.variant,
+        "layout": layout,
+        "inputs": inputs,
+        "outputs": outputs,
+        "dynamic_axes": {k: {str(a): n for a, n in v.items()} for k, v in dynamic_axes(inputs + outputs).items()},
+        "feature_names": list(c.input_names),
+        "output_names": list(c.output_names),
+        "state_names": list(names),
+        "state_units": list(units),
+        "action_names": list(ACTION_NAMES),
+        "action_units": list(ACTION_UNITS),
+        "dt_s": c.dt_s,
+        "substeps": c.substeps,
+        "scaling": {k: getattr(pinn, k).tolist() for k in ("in_mean", "in_std", "out_mean", "out_std")},
+        "scaling_folded": layout == "channels",
+        "vehicle": pinn.vehicle.as_dict(),
+        "actuators": {"thrust_max_n": lim.thrust_max_n, "fin_max_rad": lim.fin_max_rad,
+                      "fin_slew_rad_s": lim.fin_slew_rad_s},  # fmt: skip
+        "model_config": c.as_dict(),
+        "dataset": provenance.dataset,
+        "dataset_sha256": str(provenance.dataset.get("sha256", "")),
+        "train_config": provenance.train_config,
+        "checkpoint": provenance.checkpoint,
+        "exporter": f"auv-pinn export.export_model via torch.onnx ({cfg.exporter})",
+        "torch_version": torch.__version__,
+        "onnx_version": onnx.__version__,
+        "onnxruntime_version": ort.__version__,
+        "opset": cfg.opset,
+    }
+    if kind == "rollout":
+        meta["horizon"] = cfg.horizon
+        meta["cost"] = {"equation": "eq (24) over S_1..S_H and A_0..A_{H-1}; V_i = A_i - A_{i-1}, V_0 = A_0 - a_prev",
+                        "angle_mask": angle_mask(c.n_state).tolist(), "angle_wrap": "[-pi, pi)"}  # fmt: skip
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()}
+
+
+# -- export ------------------------------------------------------------------------------------------------------
+def _trace_inputs(pinn: Pinn, kind: str, horizon: int) -> tuple[torch.Tensor, ...]:
+    c = pinn.config
+    if kind == "dynamics":
+        return (torch.zeros(4, c.n_in),)
+    n = c.n_state
+    return (torch.zeros(n), torch.zeros(4, horizon, 3), torch.zeros(horizon, n), torch.zeros(3), torch.ones(n),
+            torch.ones(3), torch.ones(3))  # fmt: skip
+
+
+def export_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig, provenance: Provenance) -> Path:
+    """Trace the dynamics ("dynamics") or rollout ("rollout") graph of pinn to path, attach metadata, check it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pinn = pinn.eval()
+    if kind == "dynamics":
+        module: torch.nn.Module = DynamicsGraph(pinn).eval()
+    elif kind == "rollout":
+        try:
+            module = rollout_graph(pinn, cfg.layout, cfg.horizon, cfg.with_states)
+        except LayoutError as exc:
+            raise ExportError(str(exc)) from exc
+    else:
+        raise ExportError(f"kind={kind!r}: expected 'dynamics' or 'rollout'")
+    inputs, outputs = io_spec(pinn, kind, cfg.horizon, cfg.with_states)
+    args = _trace_inputs(pinn, kind, cfg.horizon)
+    tmp = path.with_name(path.name + ".tmp")
+    kwargs: dict[str, Any] = {"input_names": [t["name"] for t in inputs], "output_names": [t["name"] for t in outputs],
+                              "opset_version": cfg.opset}  # fmt: skip
+    axes = dynamic_axes(inputs + outputs)
+    if cfg.exporter == "dynamo":
+        dim = {n: torch.export.Dim(n, min=1, max=1_000_000) for n in ("B", "K")}
+        kwargs["dynamic_shapes"] = {t["name"]: {i: dim[d] for i, d in axes[t["name"]].items()} if t["name"] in axes
+                                    else None for t in inputs}  # fmt: skip
+    else:
+        kwargs["dynamic_axes"] = axes
+    for p in pinn.parameters():
+        p.requires_grad_(False)
+    try:
+        with torch.no_grad():
+            torch.onnx.export(module, args, str(tmp), dynamo=cfg.exporter == "dynamo", **kwargs)
+    except Exception as exc:  # torch.onnx raises many types; re-raised with the graph named
+        raise ExportError(f"{path}: torch.onnx.export ({cfg.exporter}) failed: {str(exc).splitlines()[0]}") from exc
+    model = onnx.load(str(tmp))
+    del model.metadata_props[:]
+    for key, value in build_metadata(pinn, kind, cfg, provenance).items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    model.producer_name = "auv-pinn"
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except onnx.checker.ValidationError as exc:
+        raise ExportError(f"{path}: onnx.checker: {str(exc).splitlines()[0]}") from exc
+    onnx.save(model, str(tmp))
+    tmp.replace(path)
+    for extra in path.parent.glob(path.name + ".tmp*"):
+        extra.unlink()
+    log.info("wrote %s (%s, %s layout)", path, kind, cfg.layout if kind == "rollout" else "batch")
+    return path
+
+
+# -- verification ------------------------------------------------------------------------------------------------
+def _components(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, np.float64)
+    return a.reshape(-1, 1) if a.ndim == 1 else a.reshape(-1, a.shape[-1])
+
+
+def component_scale(want: np.ndarray) -> np.ndarray:
+    """Largest magnitude of each component (last axis; one component for 1-D arrays)."""
+    return np.abs(_components(want)).max(0)
+
+
+def relative_error(got: np.ndarray, want: np.ndarray, scale: np.ndarray | None = None) -> float:
+    """max over components of max|got − want| / scale (default: max|want| of the component, at least 1e-12)."""
+    if np.shape(got) != np.shape(want):
+        return math.inf
+    s = component_scale(want) if scale is None else scale
+    return float((np.abs(_components(got) - _components(want)).max(0) / np.maximum(s, 1e-12)).max())
+
+
+@dataclass(frozen=True)
+class VerifyCase:
+    """One set of inputs for verification: a label and the arrays by graph input name."""
+
+    label: str
+    feeds: dict[str, np.ndarray]
+
+
+def dynamics_cases(pinn: Pinn, samples: int, seed: int, recorded: dict[str, np.ndarray] | None) -> list[VerifyCase]:
+    """Random features around the training scaling (and a batch of 1), plus recorded features when given."""
+    g = np.random.default_rng(seed)
+    mean, std = pinn.in_mean.numpy(), pinn.in_std.numpy()
+    arrays = [("random", mean + 2.0 * std * g.standard_normal((samples, len(mean)))),
+              ("random B=1", mean + std * g.standard_normal((1, len(mean))))]  # fmt: skip
+    if recorded is not None:
+        idx = g.choice(recorded["x"].shape[0], size=min(samples, recorded["x"].shape[0]), replace=False)
+        x, a, ap = (torch.as_tensor(recorded[k][idx], dtype=torch.float32) for k in ("x", "a", "a_prev"))
+        with torch.no_grad():
+            arrays.append(("dataset", pinn.features(x, a, ap).numpy()))
+    return [VerifyCase(label, {"features": np.asarray(v, dtype=np.float32)}) for label, v in arrays]
+
+
+def rollout_cases(pinn: Pinn, horizon: int, samples: int, seed: int,
+                  recorded: dict[str, np.ndarray] | None) -> list[VerifyCase]:  # fmt: skip
+    """Random start states, actions within the actuator ranges, references and weights; plus recorded windows."""
+    g = np.random.default_rng(seed)
+    n = pinn.config.n_state
+    scale = MICRO_AUV_ACTUATORS.scale
+    f32 = np.float32
+
+    def case(label: str, x0: np.ndarray, actions: np.ndarray, reference: np.ndarray, a_prev: np.ndarray) -> VerifyCase:
+        weights = {"q_s": g.uniform(0.1, 2.0, n), "q_a": g.uniform(0, 1, 3) / scale**2,
+                   "q_v": g.uniform(0, 1, 3) / scale**2}  # fmt: skip
+        feeds = {"x0": x0, "actions": actions, "reference": reference, "a_prev": a_prev, **weights}
+        return VerifyCase(label, {k: np.asarray(v, dtype=f32) for k, v in feeds.items()})
+
+    x0 = 0.3 * g.standard_normal(n)
+    cases = [case("random", x0, g.uniform(-1, 1, (samples, horizon, 3)) * scale, x0 + g.standard_normal((horizon, n)),
+                  g.uniform(-1, 1, 3) * scale)]  # fmt: skip
+    if recorded is not None and recorded["x"].shape[0] > horizon + 1:
+        x, a, ap = recorded["x"], recorded["a"], recorded["a_prev"]
+        k0 = int(g.integers(0, x.shape[0] - horizon - 1))
+        noise = 0.1 * g.standard_normal((samples, horizon, 3)) * scale
+        actions = np.clip(a[k0 : k0 + horizon][None] + noise, -scale, scale)
+        cases.append(case("dataset", x[k0], actions, x[k0 + 1 : k0 + horizon + 1], ap[k0]))
+    return cases
+
+
+def recorded_samples(dataset_path: str | Path, variant: str) -> dict[str, np.ndarray]:
+    """States x, actions a, previous actions a_prev of the dataset's test split, flattened over trajectories.
+
+    Only contiguous windows within one trajectory are used for rollouts: the first test trajectory is returned for
+    those ("x", "a", "a_prev" of shape (T, ·)); the dynamics cases sample rows of it too.
+    """
+    from export.training import trajectories  # training pulls the physics module; needed only here
+
+    tr = trajectories(load_dataset(dataset_path), "test", variant)
+    return {"x": tr.x[0], "a": tr.a[0], "a_prev": tr.a_prev[0]}
+
+
+def _session(path: Path) -> ort.InferenceSession:
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.log_severity_level = 3
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
+                 recorded: dict[str, np.ndarray] | None = None) -> dict[str, float]:  # fmt: skip
+    """onnxruntime against torch on each case; returns {case/output: relative error}; VerificationError beyond rtol.
+
+    The rollout file is checked against the torch model's own `Pinn.step` rollout (layout "batch"), whatever layout
+    the file holds.
+    """
+    path = Path(path)
+    sess = _session(path)
+    if kind == "dynamics":
+        cases = dynamics_cases(pinn, cfg.verify_samples, cfg.seed, recorded)
+        reference: torch.nn.Module = DynamicsGraph(pinn)
+        names = ["outputs"]
+    else:
+        cases = rollout_cases(pinn, cfg.horizon, cfg.verify_samples, cfg.seed, recorded)
+        reference = RolloutGraph(pinn, cfg.horizon, with_states=True)
+        names = ["costs", "states"] if cfg.with_states else ["costs"]
+    results = []
+    for case in cases:
+        got = sess.run(names, case.feeds)
+        with torch.no_grad():
+            want = reference(*(torch.as_tensor(case.feeds[i.name]) for i in sess.get_inputs()))
+        want = (want,) if isinstance(want, torch.Tensor) else want
+        results.append((case.label, got, [w.numpy() for w in want]))
+    # each component's scale over all cases, so that a batch of one is not judged against its own tiny values
+    scales = [np.max([component_scale(r[2][j]) for r in results], 0) for j in range(len(names))]
+    errors = {f"{label}/{name}": relative_error(g_, w_, scales[j]) for label, got, want in results
+              for j, (name, g_, w_) in enumerate(zip(names, got, want, strict=False))}  # fmt: skip
+    worst = max(errors, key=lambda k: errors[k])
+    log.info("verified %s: worst relative error %.2e (%s)", path.name, errors[worst], worst)
+    if not errors[worst] <= cfg.rtol:
+        raise VerificationError(f"{path}: onnxruntime differs from torch by {errors[worst]:.3e} relative on {worst} "
+                                f"(tolerance {cfg.rtol:g})")  # fmt: skip
+    return errors
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """The files written and the verification errors by graph ({} when not verified)."""
+
+    dynamics: Path
+    rollout: Path
+    errors: dict[str, dict[str, float]]
+
+
+def export_model(pinn: Pinn, out_dir: str | Path, name: str, cfg: ExportConfig, provenance: Provenance | None = None,
+                 dataset_path: str | Path | None = None) -> ExportResult:  # fmt: skip
+    """Export both graphs of pinn to out_dir/<name>.{dynamics,rollout}.onnx and verify them (cfg.verify)."""
+    provenance = provenance or Provenance()
+    out = Path(out_dir)
+    paths = {k: export_graph(pinn, k, out / f"{name}.{k}.onnx", cfg, provenance) for k in ("dynamics", "rollout")}
+    errors: dict[str, dict[str, float]] = {}
+    if cfg.verify:
+        recorded = recorded_samples(dataset_path, pinn.config.variant) if dataset_path is not None else None
+        if recorded is None:
+            log.info("no dataset given or found: verifying on random inputs only")
+        errors = {k: verify_graph(pinn, k, p, cfg, recorded) for k, p in paths.items()}
+    return ExportResult(paths["dynamics"], paths["rollout"], errors)
+
+
+def _dataset_path(arg: str | None, record: dict[str, Any]) -> Path | None:
+    if arg:
+        return Path(arg)
+    stored = record.get("path")
+    return Path(stored) if stored and Path(stored).is_file() else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = OneLineParser(prog="auv-export", description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint", help="checkpoint file written by training (auv-train)")
+    parser.add_argument("--out-dir", default="out/models", help="folder for the .onnx files (default out/models)")
+    parser.add_argument("--name", help="file stem (default: the checkpoint's stem)")
+    parser.add_argument("--variant", choices=("6dof", "attitude"), help="refuse a checkpoint of another variant")
+    parser.add_argument("--layout", choices=LAYOUTS, default="channels", help="rollout network layout")
+    parser.add_argument("--horizon", type=int, default=10, help="H of the rollout graph (default 10)")
+    parser.add_argument("--opset", type=int, default=17)
+    parser.add_argument("--exporter", choices=EXPORTERS, default="torchscript")
+    parser.add_argument("--no-states", action="store_true", help="rollout graph outputs the costs only")
+    parser.add_argument("--dataset", help="dataset for verification on recorded inputs (default: the checkpoint's)")
+    parser.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        cfg = ExportConfig(horizon=args.horizon, layout=args.layout, opset=args.opset, exporter=args.exporter,
+                           with_states=not args.no_states, verify=not args.no_verify)  # fmt: skip
+        ckpt = load_checkpoint(args.checkpoint, variant=args.variant)
+        provenance = Provenance(dataset=ckpt.dataset, train_config=ckpt.train_config, checkpoint=str(args.checkpoint))
+        result = export_model(ckpt.model, args.out_dir, args.name or Path(args.checkpoint).stem, cfg, provenance,
+                              _dataset_path(args.dataset, ckpt.dataset))  # fmt: skip
+    except (ExportError, CheckpointError, DatasetError, OSError) as exc:
+        return fail(parser.prog, exc)
+    for kind, path in (("dynamics", result.dynamics), ("rollout", result.rollout)):
+        worst = max(result.errors[kind].values()) if result.errors else float("nan")
+        log.info("%s: %s (worst relative error vs torch %.2e)", kind, path, worst)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,253 @@
+"""The torch modules traced into ONNX: the dynamics graph F_PINN and the fused MPPI rollout-cost graph.
+
+Layouts of the network inside the rollout graph (chosen at export, recorded in the metadata as `layout`):
+    batch     the Pinn as trained: (B, C) activations, MatMul/Gemm nodes. Runs as is on every execution provider.
+    channels  the same weights as 1x1 convolutions over activations laid out (1, C, 1, B), the input and output
+              scaling folded into the first and last layer, and the output rows the rollout needs (ν̇, or τ when
+              ν̇ follows from τ) padded with zero rows to a multiple of 16 channels. onnxruntime's CPU provider then
+              runs its blocked (NCHWc) convolution kernels with the activation fused; Conv 1x1 is a standard op
+              that the CUDA and TensorRT providers run too. Same fp32 arithmetic up to rounding.
+
+The rollout graph reuses `Pinn.features`, `Pinn.rate` and `Pinn.step` (eq 1, 3, 23) and `runtime.cost` (eq 24), so the
+graph holds the training code's own rollout and the runtime's own objective.
+
+References:
+    [paper] eq (11), (23), (24).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from export.model import Pinn
+from runtime.cost import angle_mask, rollout_cost
+from runtime.integrators import rk4_step
+from runtime.kinematics import attitude_rate, position_rate
+from runtime.state import ACTION_NAMES
+
+LAYOUTS = ("batch", "channels")
+CHANNEL_PAD = 16
+
+
+class LayoutError(ValueError):
+    """An unknown network layout, or a network the channel layout cannot fold."""
+
+
+class DynamicsGraph(nn.Module):
+    """F_PINN of eq (11): (B, n_in) physical features -> (B, n_out) physical outputs (ν̇ block, τ block)."""
+
+    def __init__(self, pinn: Pinn) -> None:
+        super().__init__()
+        self.pinn = pinn
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.pinn(features)
+
+
+def _pad_rows(w: Tensor, b: Tensor, multiple: int) -> tuple[Tensor, Tensor]:
+    n = -(-w.shape[0] // multiple) * multiple
+    wp = torch.zeros(n, w.shape[1], dtype=w.dtype)
+    bp = torch.zeros(n, dtype=b.dtype)
+    wp[: w.shape[0]] = w
+    bp[: b.shape[0]] = b
+    return wp, bp
+
+
+class FoldedNet(nn.Module):
+    """The Pinn's MLP as 1x1 convolutions over (1, C, 1, B), scaling folded in, inputs in a chosen channel order.
+
+    forward((1, n_in, 1, B) physical features, channel j holding input_names[order[j]])
+        -> (1, P, 1, B) physical ν̇ in channels 0..n_nu-1 (P = n_nu padded to a multiple of CHANNEL_PAD).
+    The folding is done in float64 and rounded once to float32.
+    """
+
+    def __init__(self, pinn: Pinn, order: list[int]) -> None:
+        super().__init__()
+        c = pinn.config
+        if c.nu_dot_from_tau:
+            raise LayoutError("the channels layout needs a network that predicts nu_dot (nu_dot_from_tau=False); "
+                              "export this model with layout 'batch'")  # fmt: skip
+        if sorted(order) != list(range(c.n_in)):
+            raise LayoutError(f"channel order {order} is not a permutation of the {c.n_in} inputs")
+        linears = [m for m in pinn.net if isinstance(m, nn.Linear)]
+        self.acts = nn.ModuleList([m for m in pinn.net if not isinstance(m, nn.Linear)])
+        if len(linears) != c.hidden_layers + 1 or len(self.acts) != c.hidden_layers:
+            raise LayoutError(f"network of {len(linears)} linear layers: expected {c.hidden_layers + 1}")
+        n_nu = len(c.nu_names)
+        with torch.no_grad():
+            ws = [m.weight.double().clone() for m in linears]
+            bs = [m.bias.double().clone() for m in linears]
+            in_mean, in_std = pinn.in_mean.double()[order], pinn.in_std.double()[order]
+            out_mean, out_std = pinn.out_mean.double()[:n_nu], pinn.out_std.double()[:n_nu]
+            ws[0] = ws[0][:, order]
+            # (f - μ)/σ into layer 1; y·s + m into the last layer, keeping the ν̇ rows only (τ is not integrated)
+            bs[0] = bs[0] - ws[0] @ (in_mean / in_std)
+            ws[0] = ws[0] / in_std
+            ws[-1], bs[-1] = ws[-1][:n_nu] * out_std[:, None], bs[-1][:n_nu] * out_std + out_mean
+            ws[-1], bs[-1] = _pad_rows(ws[-1], bs[-1], CHANNEL_PAD)
+        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            self.register_buffer(f"w{i}", w.float()[:, :, None, None].contiguous())
+            self.register_buffer(f"b{i}", b.float().contiguous())
+        self.n_layers = len(ws)
+
+    def forward(self, z: Tensor) -> Tensor:
+        for i in range(self.n_layers):
+            z = nn.functional.conv2d(z, getattr(self, f"w{i}"), getattr(self, f"b{i}"))
+            if i < self.n_layers - 1:
+                z = self.acts[i](z)
+        return z
+
+
+def rk4_stage_matrices(horizon: int, substeps: int, h: float) -> tuple[Tensor, Tensor]:
+    """Weights that give a quantity with no feedback into its own rate (ψ, position) from the rates at the stages.
+
+    With G = 4·horizon·substeps stages in order (substep j, stage s at index 4j + s) and RK4 (eq 23) for y' = r:
+    y at every stage = y_0 + M_stage @ r (M_stage (G, G)), y after each step = y_0 + M_step @ r (M_step (H, G)).
+    """
+    n_sub = horizon * substeps
+    g = 4 * n_sub
+    m_stage = torch.zeros(g, g, dtype=torch.float64)
+    m_step = torch.zeros(horizon, g, dtype=torch.float64)
+    base = torch.zeros(g, dtype=torch.float64)
+    b = torch.tensor([1.0, 2.0, 2.0, 1.0], dtype=torch.float64) * (h / 6.0)
+    for j in range(n_sub):
+        for s, c in enumerate((0.0, 0.5, 0.5, 1.0)):
+            m_stage[4 * j + s] = base
+            if s:
+                m_stage[4 * j + s, 4 * j + s - 1] += c * h
+        base = base.clone()
+        base[4 * j : 4 * j + 4] += b
+        if (j + 1) % substeps == 0:
+            m_step[(j + 1) // substeps - 1] = base
+    return m_stage.float(), m_step.float()
+
+
+class ChannelRollout(nn.Module):
+    """The rollout of `RolloutGraph` restructured for few, wide graph nodes (same equations, same outputs).
+
+    Only the attitude angles φ, θ and the velocities ν feed back into the rates (features and eq 3's φ̇, θ̇);
+    ψ and the position do not. So the RK4 loop (eq 23) carries Z = [φ, θ, ν] in the channel layout (1, C, 1, K)
+    through the folded network, and ψ and the position are integrated after the loop, for all stages at once: their
+    rates at every stage (eq 3's ψ̇, eq 1 through `runtime.kinematics`) in one batch, then the RK4 sums as two
+    constant matrices (`rk4_stage_matrices`). The φ̇, θ̇ rows of eq (3) are written here a second time, in the
+    channel layout; the tests hold the whole rollout equal to the numpy one built on `runtime.kinematics`.
+    """
+
+    def __init__(self, pinn: Pinn, horizon: int, with_states: bool = True) -> None:
+        super().__init__()
+        c = pinn.config
+        if not (isinstance(horizon, int) and 1 <= horizon <= 1000):
+            raise LayoutError(f"horizon={horizon!r}: expected an integer in 1..1000")
+        self.config, self.horizon, self.with_states = c, horizon, with_states
+        self.six = c.variant == "6dof"
+        self.n_nu = len(c.nu_names)
+        self.prev = c.fin_inputs == "held+previous"
+        # channel order of the features: ν, (sin φ, sin θ, cos φ, cos θ), held action, (previous action)
+        names = list(c.nu_names)
+        if c.attitude_inputs:
+            names += ["sin_phi", "sin_theta", "cos_phi", "cos_theta"]
+        names += list(ACTION_NAMES) + ([f"{n}_prev" for n in ACTION_NAMES] if self.prev else [])
+        self.attitude_inputs = c.attitude_inputs
+        self.net = FoldedNet(pinn, [c.input_names.index(n) for n in names])
+        # Z = [φ, θ, ν]: indices into the rollout state x
+        self.z_index = [3, 4, *range(6, 12)] if self.six else [0, 1, 3, 4, 5]
+        self.h = c.dt_s / c.substeps
+        m_stage, m_step = rk4_stage_matrices(horizon, c.substeps, self.h)
+        self.register_buffer("m_stage", m_stage)
+        self.register_buffer("m_step", m_step)
+        self.register_buffer("mask", torch.as_tensor(angle_mask(c.n_state), dtype=torch.float32))
+
+    def _rate(self, z: Tensor, act: Tensor) -> Tensor:
+        """(1, n_z, 1, K) Z and (1, 3 or 6, 1, K) actions -> (1, n_z, 1, K) Ż: eq (3) for φ, θ and the network."""
+        trig_s, trig_c = torch.sin(z[:, 0:2]), torch.cos(z[:, 0:2])
+        nu = z[:, 2:]
+        parts = [nu, trig_s, trig_c, act] if self.attitude_inputs else [nu, act]
+        nu_dot = self.net(torch.cat(parts, 1))[:, : self.n_nu]
+        s_phi, s_theta, c_phi, c_theta = trig_s[:, 0:1], trig_s[:, 1:2], trig_c[:, 0:1], trig_c[:, 1:2]
+        p, q, r = nu[:, -3:-2], nu[:, -2:-1], nu[:, -1:]
+        # eq (3): φ̇ = p + (sφ q + cφ r) tθ,  θ̇ = cφ q − sφ r
+        phi_dot = p + (s_phi * q + c_phi * r) * (s_theta / c_theta)
+        theta_dot = c_phi * q - s_phi * r
+        return torch.cat([phi_dot, theta_dot, nu_dot], 1)
+
+    def forward(self, x0: Tensor, actions: Tensor, reference: Tensor, a_prev: Tensor, q_s: Tensor, q_a: Tensor,
+                q_v: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+        k, n_z = actions.shape[0], len(self.z_index)
+        a_rows = actions.permute(1, 2, 0)  # (H, 3, K)
+        if self.prev:
+            prev = torch.cat([a_prev.reshape(1, 3, 1).expand(1, 3, k), a_rows[:-1]], 0)
+            a_rows = torch.cat([a_rows, prev], 1)
+        a_rows = a_rows.unsqueeze(2)  # (H, 3 or 6, 1, K)
+        z = x0[self.z_index].reshape(1, n_z, 1, 1).expand(1, n_z, 1, k)
+        stages: list[Tensor] = []
+
+        def f(zz: Tensor, aa: Tensor) -> Tensor:
+            stages.append(zz)
+            return self._rate(zz, aa)
+
+        ends = []
+        for t in range(self.horizon):
+            act = a_rows[t : t + 1]
+            for _ in range(self.config.substeps):
+                z = rk4_step(f, z, act, self.h)
+            ends.append(z)
+        # ψ and position: rates at all G stages at once, then the RK4 sums as matrices
+        zs = torch.cat(stages, 0).reshape(len(stages), n_z, k).permute(0, 2, 1)  # (G, K, n_z)
+        att0 = torch.cat([zs[..., 0:2], torch.zeros_like(zs[..., 0:1])], -1)
+        psi_dot = attitude_rate(att0, zs[..., -3:])[..., 2]  # (G, K); ψ̇ does not depend on ψ
+        psi0 = x0[5] if self.six else x0[2]
+        z_end = torch.cat(ends, 0).reshape(self.horizon, n_z, k).permute(0, 2, 1)  # (H, K, n_z)
+        psi_end = (psi0 + self.m_step @ psi_dot).unsqueeze(-1)  # (H, K, 1)
+        if self.six:
+            psi_stage = psi0 + self.m_stage @ psi_dot
+            att = torch.cat([zs[..., 0:2], psi_stage.unsqueeze(-1)], -1)
+            pos_dot = position_rate(att, zs[..., 2:5])  # (G, K, 3), eq (1)
+            pos_end = x0[0:3] + (self.m_step @ pos_dot.reshape(pos_dot.shape[0], -1)).reshape(self.horizon, k, 3)
+            traj = torch.cat([pos_end, z_end[..., 0:2], psi_end, z_end[..., 2:]], -1)
+        else:
+            traj = torch.cat([z_end[..., 0:2], psi_end, z_end[..., 2:]], -1)
+        traj = traj.permute(1, 0, 2)  # (K, H, n)
+        costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask)
+        return (costs, traj) if self.with_states else (costs,)
+
+
+class RolloutGraph(nn.Module):
+    """MPPI rollout and eq (24) scoring of K action sequences over a horizon of H steps fixed at export.
+
+    forward(x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), q_s (n,), q_a (3,), q_v (3,))
+        -> costs (K,), states (K, H, n) [states only when built with_states].
+    Step i integrates eq (23) from S_i under A_i with A_{i-1} as the previous action (a_prev for i = 0).
+    """
+
+    def __init__(self, model: Pinn, horizon: int, with_states: bool = True) -> None:
+        super().__init__()
+        if not (isinstance(horizon, int) and 1 <= horizon <= 1000):
+            raise LayoutError(f"horizon={horizon!r}: expected an integer in 1..1000")
+        self.model = model
+        self.horizon = horizon
+        self.with_states = with_states
+        self.register_buffer("mask", torch.as_tensor(angle_mask(model.config.n_state), dtype=torch.float32))
+
+    def forward(self, x0: Tensor, actions: Tensor, reference: Tensor, a_prev: Tensor, q_s: Tensor, q_a: Tensor,
+                q_v: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+        k = actions.shape[0]
+        x = x0.unsqueeze(0).expand(k, -1)
+        prev = a_prev.unsqueeze(0).expand(k, -1)
+        states = []
+        for t in range(self.horizon):
+            a = actions[:, t]
+            x = self.model.step(x, a, prev)
+            states.append(x)
+            prev = a
+        traj = torch.stack(states, 1)
+        costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask)
+        return (costs, traj) if self.with_states else (costs,)
+
+
+def rollout_graph(pinn: Pinn, layout: str, horizon: int, with_states: bool = True) -> nn.Module:
+    """The rollout-cost module for `layout` ("batch": `RolloutGraph`, "channels": `ChannelRollout`), eval mode."""
+    if layout not in LAYOUTS:
+        raise LayoutError(f"layout={layout!r}: expected one of {LAYOUTS}")
+    g = RolloutGraph(pinn, horizon, with_states) if layout == "batch" else ChannelRollout(pinn, horizon, with_states)
+    return g.eval()
