@@ -14,6 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import serial
+from pymavlink.dialects.v20 import common as mavlink2
+
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 20.0
 
@@ -72,3 +75,55 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float, step: Callable[[], 
             return value
     raise TimeoutError(f"condition not met within {timeout_s} s")
 
+
+
+class RawClient:
+    """A plain pymavlink MAVLink 2 (`common`) endpoint on a pyserial port: no project code on the wire path.
+
+    Used to send what the project's link never would: commands before heartbeats, wrong targets, NaN, bad
+    signatures, replays.
+    """
+
+    def __init__(self, path: str, system_id: int = 1, component_id: int = 191, key: bytes | None = None) -> None:
+        self.serial = serial.Serial(path, 115200, timeout=0)
+        self.mav = mavlink2.MAVLink(self.serial, system_id, component_id)
+        self.mav.robust_parsing = True
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+
+    def __enter__(self) -> RawClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.serial.close()
+
+    def heartbeat(self) -> None:
+        self.mav.heartbeat_send(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+
+    def command(self, controls: list[float], target: tuple[int, int] = (1, 1), group: int = 0) -> bytes:
+        """Send SET_ACTUATOR_CONTROL_TARGET; returns the frame's bytes (to replay them)."""
+        msg = self.mav.set_actuator_control_target_encode(0, group, target[0], target[1], controls)
+        frame = bytes(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.serial.write(frame)
+        return frame
+
+    def receive(self, duration_s: float, types: set[str] | None = None) -> list[Any]:
+        """Good messages read over duration_s (wall)."""
+        out: list[Any] = []
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            ready, _, _ = select.select([self.serial.fileno()], [], [], max(0.0, end - time.monotonic()))
+            if not ready:
+                break
+            for msg in self.mav.parse_buffer(self.serial.read(max(1, self.serial.in_waiting))) or []:
+                if msg.get_type() != "BAD_DATA" and (types is None or msg.get_type() in types):
+                    out.append(msg)
+        return out
+
+
+def thrust_controls(normalised: float) -> list[float]:
+    """The 8 controls of a thrust-only command (controls[3] is thrust)."""
+    return [0.0, 0.0, 0.0, normalised, 0.0, 0.0, 0.0, 0.0]

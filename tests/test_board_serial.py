@@ -1,0 +1,182 @@
+"""The emulated board and the runtime's link at the two ends of a pty, each end a real process.
+
+The board runs as `python -m tools.board_emulator` (the `auv-board` entry point) on a pty it opens; the test
+process is the runtime end (RuntimeLink) or a plain pymavlink client. Board time runs at --speed times wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega
+from pymavlink.dialects.v20 import common as mavlink2
+
+from firmware_bridge.link import LinkConfig, RuntimeLink
+from firmware_bridge.messages import ActuatorCommand, BoardState, SensorProfile
+from tests.board_fixtures import ROOT, RawClient, running_board, thrust_controls, wait_for
+
+SPEED = 10.0
+PWM_PER_N = 400.0 / 30.0
+
+STOCK_CLIENT = """
+import json, sys
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega
+from pymavlink.dialects.v20 import common as mavlink2
+m = mavutil.mavlink_connection(sys.argv[1], baud=115200)
+hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+att = m.recv_match(type="ATTITUDE", blocking=True, timeout=10)
+print(json.dumps({"type": hb.type, "autopilot": hb.autopilot, "att_ms": att.time_boot_ms, "roll": att.roll}))
+"""
+
+
+def _link(path: str, **kwargs: object) -> RuntimeLink:
+    return RuntimeLink(LinkConfig(port=path, reconnect_initial_s=0.05, reconnect_max_s=0.4, **kwargs))  # type: ignore[arg-type]
+
+
+def _pump(link: RuntimeLink) -> None:
+    link.poll(0.005)
+
+
+def test_help_and_bad_arguments() -> None:
+    exe = ROOT / ".venv" / "bin" / "auv-board"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "tools.board_emulator"]
+    assert subprocess.run([*cmd, "--help"], capture_output=True, timeout=30).returncode == 0
+    bad = subprocess.run([*cmd, "--failsafe-timeout", "-1"], capture_output=True, text=True, timeout=30)
+    assert bad.returncode != 0 and bad.stderr.count("\n") == 1 and "command_timeout_s=-1.0" in bad.stderr
+
+
+def test_stock_pymavlink_client_sees_a_submarine_and_its_attitude(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    with running_board("--speed", "5") as board:
+        out = subprocess.run([sys.executable, "-c", STOCK_CLIENT, board.path], cwd=tmp_path, capture_output=True,
+                             text=True, timeout=30)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        seen = json.loads(out.stdout)
+        assert seen["type"] == mavutil.mavlink.MAV_TYPE_SUBMARINE and seen["roll"] == pytest.approx(0.0)
+
+
+def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
+    with running_board("--speed", str(SPEED), "--initial-speed", "1.0", "--initial-thrust", "15") as board:
+        with _link(board.path) as link:
+            first = wait_for(lambda: link.read_state(0.05), 10.0)
+            assert link.profile is SensorProfile.SIMULATION and first.has_velocity and first.u_m_s > 0.5
+            t0_wall, t0_board = time.monotonic(), first.board_time_s
+            cmd = ActuatorCommand(15.0, math.radians(20.0), math.radians(-5.0))
+            link.send_actuators(cmd)
+            wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1700, 5.0, lambda: _pump(link))
+            start = link.servo_output
+            assert link.board_state is BoardState.ACTIVE or wait_for(
+                lambda: link.board_state is BoardState.ACTIVE, 3.0, lambda: _pump(link)
+            )
+            # Keep commanding for 1 board second; the elevator drive follows at the 10°/s slew limit.
+            end_wall = time.monotonic() + 1.0 / SPEED
+            while time.monotonic() < end_wall:
+                link.send_actuators(cmd)
+                link.poll(0.01)
+            record = wait_for(lambda: link.read_state(0.05), 5.0)
+            out = link.servo_output
+            assert out is not None and start is not None
+            dt_board = (out.time_usec - start.time_usec) / 1e6
+            rate_deg_s = math.degrees(out.command.elevator_rad - start.command.elevator_rad) / dt_board
+            assert 8.0 < rate_deg_s <= 10.0 + 0.1 / dt_board  # PWM quantisation: 0.1° per µs
+            wall = time.monotonic() - t0_wall
+            assert record.board_time_s - t0_board == pytest.approx(SPEED * wall, rel=0.35)
+            # Out of range: 60 N is twice the thrust range; the board clamps to 30 N (1900 µs) and says so.
+            link.send_actuators(ActuatorCommand(60.0, 0.0, 0.0))
+            wait_for(lambda: link.servo_output.pwm_us[0] == 1900, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
+            wait_for(lambda: any("clamped" in t for _, t in link.statustexts), 5.0, lambda: _pump(link))
+            link.send_actuators(cmd)
+            wait_for(lambda: link.board_report and link.board_report.clamped_commands == 1, 5.0, lambda: _pump(link))
+        stats = board.stop()
+    assert stats["commands_clamped"] == 1 and stats["commands_applied"] >= 3
+    assert stats["link"]["crc_errors"] == 0 and stats["overruns"] == 0
+
+
+def _command_log(path) -> list[tuple[float, float, float, float]]:  # type: ignore[no-untyped-def]
+    return [tuple(map(float, line.split(","))) for line in path.read_text().splitlines()]  # type: ignore[misc]
+
+
+def test_failsafe_neutral_after_the_command_timeout_and_resume(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    log = tmp_path / "applied.csv"
+    timeout_s = 3.0
+    with running_board("--speed", str(SPEED), "--failsafe-timeout", str(timeout_s), "--command-log", str(log)) as board:
+        with _link(board.path) as link:
+            wait_for(lambda: link.read_state(0.05), 10.0)
+            cmd = ActuatorCommand(15.0, 0.0, math.radians(5.0))
+            for _ in range(5):
+                link.send_actuators(cmd)
+                link.poll(0.01)
+            last_sent_wall = time.monotonic()
+            wait_for(lambda: link.board_state is BoardState.FAILSAFE, 3.0 * timeout_s / SPEED + 3.0, lambda: _pump(link))
+            seen_wall = time.monotonic()
+            neutral = link.servo_output
+            assert neutral is not None and neutral.pwm_us == (1500, 1500, 1500)
+            wait_for(lambda: any("failsafe: no valid command" in t for _, t in link.statustexts), 3.0,
+                     lambda: _pump(link))  # fmt: skip
+            link.send_actuators(cmd)  # resume
+            wait_for(lambda: link.board_state is BoardState.ACTIVE, 3.0, lambda: _pump(link))
+            wait_for(lambda: link.servo_output.pwm_us[0] == 1700, 3.0, lambda: _pump(link))  # type: ignore[union-attr]
+            assert any("failsafe cleared" in t for _, t in link.statustexts) or wait_for(
+                lambda: any("failsafe cleared" in t for _, t in link.statustexts), 3.0, lambda: _pump(link)
+            )
+        stats = board.stop()
+    applied = _command_log(log)
+    last_before = max(t for t, *_ in applied if t * 1e6 < neutral.time_usec)
+    to_neutral_s = neutral.time_usec / 1e6 - last_before
+    print(f"failsafe: last command to neutral {to_neutral_s:.3f} board s (timeout {timeout_s} s)")
+    assert timeout_s <= to_neutral_s <= timeout_s + 0.25
+    assert (seen_wall - last_sent_wall) * SPEED == pytest.approx(timeout_s, rel=0.4)
+    assert stats["failsafe_entries"] == 1 and stats["state"] == "ACTIVE"
+
+
+def test_failsafe_on_lost_controller_heartbeat() -> None:
+    with running_board("--speed", str(SPEED), "--heartbeat-timeout", "0.5", "--failsafe-timeout", "100") as board:
+        with RawClient(board.path) as client:
+            client.heartbeat()
+            heartbeat_wall = time.monotonic()
+            critical_wall = None
+            while time.monotonic() - heartbeat_wall < 3.0 and critical_wall is None:
+                client.command(thrust_controls(0.5))  # commands keep coming, heartbeats do not
+                for msg in client.receive(0.02, {"HEARTBEAT"}):
+                    if msg.system_status == mavlink2.MAV_STATE_CRITICAL and critical_wall is None:
+                        critical_wall = time.monotonic()
+            assert critical_wall is not None, "no failsafe after the heartbeat stopped"
+            assert 0.45 <= critical_wall - heartbeat_wall <= 1.5
+            client.command(thrust_controls(0.5))  # refused: the sender's heartbeat is gone
+            texts = [m.text for m in client.receive(0.3, {"STATUSTEXT"})]
+        stats = board.stop()
+    assert stats["failsafe_entries"] == 1 and stats["commands_applied"] >= 1 and stats["state"] == "FAILSAFE"
+    assert stats["rejected"]["NO_HEARTBEAT"] >= 1  # commands after the loss are refused
+    assert any("no live heartbeat" in t for t in texts)
+
+
+def test_bad_input_is_rejected_counted_and_never_applied(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    log = tmp_path / "applied.csv"
+    with running_board("--speed", str(SPEED), "--failsafe-timeout", "100", "--command-log", str(log)) as board:
+        with RawClient(board.path) as client:
+            client.command(thrust_controls(0.9))  # before any heartbeat
+            time.sleep(0.05)
+            client.heartbeat()
+            client.command(thrust_controls(0.8), target=(2, 1))  # wrong target system
+            client.command(thrust_controls(0.7), target=(1, 5))  # wrong target component
+            client.command(thrust_controls(0.6), group=1)
+            apm = ardupilotmega.MAVLink(None, 1, 191)
+            client.serial.write(apm.sensor_offsets_encode(1, 2, 3, 4, 5, 6, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0).pack(apm))
+            client.command(thrust_controls(0.2))  # valid: 6 N, PWM 1580
+            client.command(thrust_controls(math.nan))
+            client.command([0.0, math.inf, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0])
+            seen = client.receive(1.0, {"SERVO_OUTPUT_RAW", "STATUSTEXT"})
+        stats = board.stop()
+    thrust_pwm = {m.servo1_raw for m in seen if m.get_type() == "SERVO_OUTPUT_RAW"}
+    texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]
+    assert 1580 in thrust_pwm and max(thrust_pwm) == 1580  # neither NaN nor inf nor the rejected ones drove it
+    assert stats["rejected"] == {"WRONG_TARGET": 2, "WRONG_GROUP": 1, "NO_HEARTBEAT": 1, "NON_FINITE": 2}
+    assert stats["link"]["unknown_messages"] == 1 and stats["commands_applied"] == 1
+    assert [round(row[1], 4) for row in _command_log(log)] == [6.0]
+    assert any("non-finite" in t for t in texts) and any("rejected" in t for t in texts)
