@@ -30,7 +30,8 @@ StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # Sensor noise (1σ) per DOF, for the low-variance flag: a DVL's ≈1 cm/s, the field profile's gyro and INS figures
 # (tools/datagen.py defaults), and a position fix of ≈0.1 m. A header's generator figures replace the defaults.
 DEFAULT_NOISE = {"x_n": 0.1, "y_e": 0.1, "z_d": 0.02, "phi": math.radians(0.2), "theta": math.radians(0.2),
-                 "psi": math.radians(0.5), "u": 0.01, "v": 0.01, "w": 0.01, "p": 0.005, "q": 0.005, "r": 0.005}  # fmt: skip
+                 "psi": math.radians(0.5), "u": 0.01, "v": 0.01, "w": 0.01,
+                 "p": 0.005, "q": 0.005, "r": 0.005}  # fmt: skip
 STATE_NAMES = {"6dof": ("x_n", "y_e", "z_d", "phi", "theta", "psi", "u", "v", "w", "p", "q", "r"),
                "attitude": ("phi", "theta", "psi", "p", "q", "r")}  # fmt: skip
 TARGETS = {"6dof": {"pooled_mean_nu": 0.92, "median_traj_mean_nu": 0.9, "min_meaningful_nu": 0.8},
@@ -177,7 +178,8 @@ def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[
                           noise_std=noise_std, low_variance=var < noise_std**2, diverged=diverged)  # fmt: skip
 
 
-def evaluate(model: Pinn, test: Trajectories, noise: dict[str, float] | None = None) -> tuple[ForecastScores, np.ndarray]:
+def evaluate(model: Pinn, test: Trajectories,
+             noise: dict[str, float] | None = None) -> tuple[ForecastScores, np.ndarray]:  # fmt: skip
     """Forecast every test trajectory with the model and score it; returns the scores and the (n, T, n) forecast."""
     model.eval()
     pred = forecast(model.step, test.x[:, 0], test.a, test.a_prev)

@@ -305,7 +305,7 @@ class Trainer:
 
     def run(self, checkpoint_path: str | Path | None = None, monitor: Monitor | None = None,
             monitor_every: int = 25, progress: bool = True) -> TrainResult:  # fmt: skip
-        """Train to train_config.epochs (or the time budget); checkpoint every checkpoint_every epochs and at the end."""
+        """Train to train_config.epochs (or the time budget); checkpoint periodically and at the end."""
         from tqdm import tqdm
 
         tc = self.tc

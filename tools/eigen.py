@@ -10,13 +10,13 @@ z ≈ −2.785, on the imaginary axis to |z| ≈ 2.83).
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.cli import OneLineParser
 from tools.sim.dynamics import N_PLANT, S_PROP, plant_rate, propeller_speed_for_thrust
 from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
 
@@ -79,7 +79,7 @@ def analyse(thrust_n: float, dt_s: float, substeps: tuple[int, ...]) -> tuple[np
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="auv-eigen", description=__doc__.split("\n")[0])
+    parser = OneLineParser(prog="auv-eigen", description=__doc__.split("\n")[0])
     parser.add_argument("--thrust", type=float, default=15.0, help="cruise thrust, N (default 15)")
     parser.add_argument("--dt", type=float, default=1.0, help="model step, s (default 1)")
     parser.add_argument("--substeps", type=int, nargs="+", default=[1, 2, 4], help="RK4 sub-steps to check")

@@ -7,7 +7,6 @@ PNG plots like the paper's Fig 8 (observed vs predicted, per DOF) and Fig 9 (dis
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -19,7 +18,8 @@ import torch
 from export.checkpoint import CheckpointError, load_checkpoint
 from export.evaluation import TARGETS, ForecastScores, evaluate, noise_levels
 from export.model import Pinn
-from export.training import Trajectories, TrainingDataError, trajectories
+from export.training import TrainingDataError, Trajectories, trajectories
+from runtime.cli import OneLineParser
 from runtime.dataset import DatasetError, load_dataset
 
 log = logging.getLogger(__name__)
@@ -113,7 +113,7 @@ def evaluate_model(model: Pinn, test: Trajectories, header: dict) -> tuple[Forec
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="auv-eval", description=__doc__.split("\n")[0],
+    parser = OneLineParser(prog="auv-eval", description=__doc__.split("\n")[0],
                                      epilog="Example: auv-eval out/models/6dof.pt out/data/simulation.npz "
                                             "--plots out/plots/pinn_6dof")  # fmt: skip
     parser.add_argument("checkpoint", help="trained model (auv-train output)")
@@ -141,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"auv-eval: error: {exc}", file=sys.stderr)
         return 2
     c = model.config
-    print(f"{args.checkpoint}: {c.variant}, {c.hidden_layers}x{c.width} {c.activation}, inputs {', '.join(c.input_names)}; "
-          f"ν̇ from τ: {c.nu_dot_from_tau}; RK4 substeps {c.substeps}; trained {ckpt.epoch} epochs in {ckpt.wall_s:.0f} s")  # fmt: skip
+    print(f"{args.checkpoint}: {c.variant}, {c.hidden_layers}x{c.width} {c.activation}, "
+          f"inputs {', '.join(c.input_names)}; ν̇ from τ: {c.nu_dot_from_tau}; RK4 substeps {c.substeps}; "
+          f"trained {ckpt.epoch} epochs in {ckpt.wall_s:.0f} s")
     print(f"test split of {args.data}: {test.x.shape[0]} trajectories x {test.x.shape[1]} samples, forecast open loop")
     print(report(scores))
     if args.json:

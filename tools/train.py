@@ -22,6 +22,7 @@ from export.checkpoint import CheckpointError, load_checkpoint
 from export.evaluation import evaluate, noise_levels
 from export.model import ConfigError, Pinn, PinnConfig
 from export.training import TrainConfig, TrainConfigError, Trainer, TrainingDataError, TrainResult, trajectories
+from runtime.cli import OneLineParser
 from runtime.dataset import Dataset, DatasetError, load_dataset
 
 log = logging.getLogger(__name__)
@@ -107,8 +108,8 @@ def fit(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, *, out: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="auv-train", description=__doc__.split("\n")[0],
-                                     epilog="Example: auv-train out/data/simulation.npz --out out/models/6dof.pt")  # fmt: skip
+    parser = OneLineParser(prog="auv-train", description=__doc__.split("\n")[0],
+                           epilog="Example: auv-train out/data/simulation.npz --out out/models/6dof.pt")
     parser.add_argument("data", help="training dataset (.npz, runtime.dataset format)")
     parser.add_argument("--test-data", help="dataset whose test split monitors training (default: the same file)")
     parser.add_argument("--out", required=True, help="checkpoint to write")

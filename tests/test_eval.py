@@ -1,0 +1,98 @@
+"""Forecast evaluation: an exact model scores R² = 1, a wrong one less, divergence and low variance are flagged."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from export.evaluation import forecast, noise_levels, r2, score
+from export.model import Pinn, PinnConfig
+from export.training import trajectories
+from tools import evaluate as eval_cli
+from tools.datagen import GeneratorConfig, generate
+
+
+@pytest.fixture(scope="module")
+def sim_ds():
+    return generate(GeneratorConfig(n_trajectories=4, duration_s=60.0, n_train=2, seed=2))
+
+
+def oracle(test):
+    """A model that is exact on the recorded trajectories: step k returns the recorded state k + 1."""
+    k = [0]
+
+    def step(x, a, a_prev):
+        k[0] += 1
+        return torch.as_tensor(test.x[:, k[0]], dtype=torch.float64)
+
+    return step
+
+
+def test_exact_model_scores_r2_of_one(sim_ds):
+    test = trajectories(sim_ds, "test", "6dof")
+    pred = forecast(oracle(test), test.x[:, 0], test.a, test.a_prev)
+    s = score("6dof", test.x, pred, test.angle_index, noise_levels(sim_ds.header))
+    np.testing.assert_allclose(s.r2_pooled, 1.0, atol=1e-6)
+    np.testing.assert_allclose(s.r2_per_traj, 1.0, atol=1e-6)
+    assert s.summary()["pooled_mean_nu"] == pytest.approx(1.0, abs=1e-6)
+    assert all(s.targets_met().values())
+    assert np.all(s.mse < 1e-10)
+
+
+def test_wrong_model_scores_below_one_and_divergence_is_flagged(sim_ds):
+    test = trajectories(sim_ds, "test", "6dof")
+    held = forecast(lambda x, a, ap: x, test.x[:, 0], test.a, test.a_prev)  # the state frozen at its start
+    s = score("6dof", test.x, held, test.angle_index)
+    nu = s.index(("u", "v", "w", "p", "q", "r"))
+    assert np.all(s.r2_pooled[nu] < 0.5)
+    assert not s.targets_met()["pooled_mean_nu"]
+
+    def blow_up(x, a, ap):
+        return x * 10.0
+
+    s = score("6dof", test.x, forecast(blow_up, test.x[:, 0], test.a, test.a_prev), test.angle_index)
+    assert s.diverged.all() and not s.targets_met()["no_divergence"]
+    assert np.all(np.isneginf(s.r2_pooled[nu]))
+
+
+def test_r2_pooled_differs_from_mean_and_low_variance_flag():
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(3, 50, 12))
+    y[..., 3] *= 1e-4  # φ barely moves: below its sensor noise
+    yhat = y + rng.normal(scale=0.3, size=y.shape)
+    yhat[0] += 2.0
+    s = score("6dof", y, yhat, (3, 4, 5))
+    assert s.low_variance[3] and not s.low_variance[6]
+    assert s.r2_pooled[6] != pytest.approx(s.r2_mean[6])
+    np.testing.assert_allclose(r2(y[0, :, 6], y[0, :, 6], axis=0), 1.0)
+
+
+def test_psi_wrap_is_not_an_error():
+    t = np.linspace(0, 4 * np.pi, 200)
+    psi = np.mod(t, 2 * np.pi)
+    truth = np.zeros((1, 200, 6))
+    truth[0, :, 2] = psi
+    truth[0, :, 5] = 1.0 + np.sin(t)
+    pred = truth.copy()
+    pred[0, :, 2] = t  # the same heading, unwrapped
+    s = score("attitude", truth, pred, (0, 1, 2))
+    assert s.r2_pooled[2] == pytest.approx(1.0)
+
+
+def test_eval_cli_runs_and_plots(sim_ds, tmp_path, capsys):
+    from export.checkpoint import save_checkpoint
+    from runtime.dataset import save_dataset
+
+    path = save_dataset(sim_ds, tmp_path / "sim.npz")
+    torch.manual_seed(0)
+    ck = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8)), dataset={}, train_config={},
+                         epoch=0)  # fmt: skip
+    assert eval_cli.main([str(ck), str(path), "--plots", str(tmp_path / "plots")]) == 0
+    out = capsys.readouterr().out
+    assert "R² pooled" in out and "pooled_mean_nu" in out
+    assert sorted(p.name for p in (tmp_path / "plots").glob("*.png")) == [
+        "forecast_angles_positions.png", "forecast_velocities.png", "r2_distribution.png"]  # fmt: skip
+    assert eval_cli.main([str(ck), str(path), "--variant", "attitude"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("auv-eval: error:") and "\n" not in err

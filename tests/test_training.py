@@ -1,0 +1,110 @@
+"""Multi-step training: the loss falls, resume continues, bad data and bad settings are refused in one line."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from export.checkpoint import CheckpointError, load_checkpoint
+from export.model import PinnConfig
+from export.training import TrainConfig, TrainConfigError, Trainer, TrainingDataError, trajectories
+from runtime.dataset import Dataset, save_dataset
+from tools import train as train_cli
+from tools.datagen import GeneratorConfig, generate
+
+SMALL = PinnConfig(hidden_layers=2, width=16)
+
+
+@pytest.fixture(scope="module")
+def sim_ds():
+    return generate(GeneratorConfig(n_trajectories=3, duration_s=40.0, n_train=2, seed=5))
+
+
+@pytest.fixture(scope="module")
+def field_ds():
+    return generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5))
+
+
+def test_tiny_training_run_lowers_the_loss(sim_ds, tmp_path):
+    torch.set_num_threads(1)
+    tc = TrainConfig(steps=3, epochs=30, batch_size=32, lr=3e-3, seed=0)
+    res = Trainer(SMALL, tc, sim_ds).run(tmp_path / "m.pt", progress=False)
+    losses = [h["loss"] for h in res.history]
+    assert len(losses) == 30 and all(np.isfinite(losses))
+    assert losses[-1] < 0.7 * losses[0]
+    ck = load_checkpoint(tmp_path / "m.pt", variant="6dof")
+    assert ck.epoch == 30 and ck.dataset["sha256"] == sim_ds.content_sha256
+    assert ck.optimizer_state is not None and len(ck.history) == 30
+
+
+def test_training_is_seeded(sim_ds):
+    tc = TrainConfig(steps=2, epochs=2, batch_size=64, seed=7)
+    a = Trainer(SMALL, tc, sim_ds).run(progress=False).history
+    b = Trainer(SMALL, tc, sim_ds).run(progress=False).history
+    assert [h["loss"] for h in a] == [h["loss"] for h in b]
+
+
+def test_resume_continues_where_it_stopped(sim_ds, tmp_path):
+    tc = TrainConfig(steps=2, epochs=4, batch_size=64, seed=1, schedule="constant")  # cosine depends on epochs
+    full = Trainer(SMALL, tc, sim_ds).run(progress=False).history
+    half = dataclasses.replace(tc, epochs=2)
+    Trainer(SMALL, half, sim_ds).run(tmp_path / "h.pt", progress=False)
+    resumed = Trainer(SMALL, tc, sim_ds, resume=load_checkpoint(tmp_path / "h.pt")).run(progress=False).history
+    assert len(resumed) == 4
+    np.testing.assert_allclose([h["loss"] for h in resumed], [h["loss"] for h in full], rtol=1e-5)
+
+
+def test_resume_refuses_other_dataset_or_variant(sim_ds, field_ds, tmp_path):
+    tc = TrainConfig(steps=2, epochs=1, batch_size=64)
+    Trainer(SMALL, tc, sim_ds).run(tmp_path / "m.pt", progress=False)
+    ck = load_checkpoint(tmp_path / "m.pt")
+    other = generate(GeneratorConfig(n_trajectories=3, duration_s=40.0, n_train=2, seed=6))
+    with pytest.raises(CheckpointError, match="trained on dataset"):
+        Trainer(SMALL, tc, other, resume=ck)
+    with pytest.raises(CheckpointError, match="'6dof' model"):
+        Trainer(PinnConfig(variant="attitude"), tc, field_ds, resume=ck)
+
+
+def test_attitude_variant_trains_on_field_data(field_ds):
+    tc = TrainConfig(steps=3, epochs=6, batch_size=32, lr=3e-3)
+    res = Trainer(dataclasses.replace(SMALL, variant="attitude"), tc, field_ds).run(progress=False)
+    assert res.history[-1]["loss"] < res.history[0]["loss"]
+
+
+def test_wrong_variant_and_nan_dataset_refused(sim_ds, field_ds):
+    with pytest.raises(TrainingDataError, match="'6dof' model needs a 'simulation'"):
+        trajectories(field_ds, "train", "6dof")
+    arrays = {k: v.copy() for k, v in sim_ds.arrays.items()}
+    arrays["nu"][0, 5, 2] = np.nan
+    bad = Dataset(header=sim_ds.header, arrays=arrays)  # bypasses load_dataset's own check on purpose
+    with pytest.raises(TrainingDataError) as exc:
+        trajectories(bad, "train", "6dof")
+    assert "non-finite" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_train_config_validated():
+    for bad in ({"steps": 0}, {"lr": -1.0}, {"schedule": "warp"}, {"w_phys": float("nan")}):
+        with pytest.raises(TrainConfigError) as exc:
+            TrainConfig(**bad)
+        assert next(iter(bad)) in str(exc.value)
+    assert TrainConfig.paper().lr == 1e-4 and TrainConfig.paper().batch_size == 128
+    assert TrainConfig.paper().epochs == 10_000 and TrainConfig.paper().steps == 7
+
+
+def test_cli_one_line_errors(sim_ds, field_ds, tmp_path, capsys):
+    field_path = save_dataset(field_ds, tmp_path / "field.npz")
+    assert train_cli.main([str(field_path), "--out", str(tmp_path / "x.pt"), "--variant", "6dof"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("auv-train: error:") and "\n" not in err and "simulation" in err
+    nan_path = tmp_path / "nan.npz"
+    nan_path.write_bytes(b"\x00" * 64)
+    assert train_cli.main([str(nan_path), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "\n" not in capsys.readouterr().err.strip()
+    with pytest.raises(SystemExit) as exc:
+        train_cli.main([str(field_path), "--out", "x.pt", "--width", "abc"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "abc" in err
