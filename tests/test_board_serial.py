@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -19,7 +20,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import ActuatorCommand, BoardState, SensorProfile
+from firmware_bridge.port import open_serial
 from tests.board_fixtures import ROOT, RawClient, running_board, thrust_controls, wait_for
+from tools.fault_port import FaultConfig, faulty_factory
 
 SPEED = 10.0
 PWM_PER_N = 400.0 / 30.0
@@ -113,7 +116,7 @@ def test_failsafe_neutral_after_the_command_timeout_and_resume(tmp_path) -> None
                 link.send_actuators(cmd)
                 link.poll(0.01)
             last_sent_wall = time.monotonic()
-            wait_for(lambda: link.board_state is BoardState.FAILSAFE, 3.0 * timeout_s / SPEED + 3.0, lambda: _pump(link))
+            wait_for(lambda: link.board_state is BoardState.FAILSAFE, 3 * timeout_s / SPEED + 3, lambda: _pump(link))
             seen_wall = time.monotonic()
             neutral = link.servo_output
             assert neutral is not None and neutral.pwm_us == (1500, 1500, 1500)
@@ -180,3 +183,90 @@ def test_bad_input_is_rejected_counted_and_never_applied(tmp_path) -> None:  # t
     assert stats["link"]["unknown_messages"] == 1 and stats["commands_applied"] == 1
     assert [round(row[1], 4) for row in _command_log(log)] == [6.0]
     assert any("non-finite" in t for t in texts) and any("rejected" in t for t in texts)
+
+
+def test_signing_rejects_unsigned_wrong_key_and_replayed_commands(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    key = bytes(range(32))
+    key_file = tmp_path / "link.key"
+    key_file.write_text(key.hex() + "\n")
+    log = tmp_path / "applied.csv"
+    args = ("--speed", str(SPEED), "--failsafe-timeout", "100", "--signing-key", str(key_file))
+    with running_board(*args, "--command-log", str(log)) as board:
+        with _link(board.path, signing_key=key) as link:
+            wait_for(lambda: link.read_state(0.05), 10.0)
+            link.send_actuators(ActuatorCommand(3.0, 0.0, 0.0))
+            wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1540, 5.0, lambda: _pump(link))
+            with RawClient(board.path, component_id=192, key=key) as good:
+                good.heartbeat()
+                captured = good.command(thrust_controls(0.15))  # 4.5 N, validly signed: applied
+            wait_for(lambda: link.servo_output.pwm_us[0] == 1560, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
+            link.send_actuators(ActuatorCommand(3.0, 0.0, 0.0))
+            wait_for(lambda: link.servo_output.pwm_us[0] == 1540, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
+            with RawClient(board.path, component_id=193) as unsigned:
+                unsigned.heartbeat()
+                unsigned.command(thrust_controls(0.3))
+                unsigned.serial.write(captured)  # the replay
+            with RawClient(board.path, component_id=194, key=bytes(32)) as wrong:
+                wrong.heartbeat()
+                wrong.command(thrust_controls(0.4))
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end:
+                link.poll(0.01)
+                assert link.servo_output is not None and link.servo_output.pwm_us[0] == 1540
+            wait_for(lambda: link.board_report and link.board_report.rejected_commands >= 5, 5.0, lambda: _pump(link))
+            assert link.stats().link.signature_rejected == 0 and link.stats().telemetry_records > 0
+        stats = board.stop()
+    assert (stats["link"]["unsigned_rejected"], stats["link"]["bad_signature"], stats["link"]["replayed"]) == (2, 2, 1)
+    assert sorted({round(row[1], 3) for row in _command_log(log)}) == [3.0, 4.5]
+    assert stats["commands_applied"] == 3
+
+
+def test_corrupted_link_rejects_counts_and_never_applies_a_corrupted_command(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    log = tmp_path / "applied.csv"
+    faults = FaultConfig(byte_flip_rate=0.005, garbage_rate=0.02, truncate_rate=0.02, drop_rate=0.02, seed=7)
+    factory, opened = faulty_factory(faults, open_serial)
+    sent: list[ActuatorCommand] = []
+    with running_board("--speed", str(SPEED), "--failsafe-timeout", "100", "--command-log", str(log)) as board:
+        with RuntimeLink(LinkConfig(port=board.path, heartbeat_period_s=0.2), port_factory=factory) as link:
+            end = time.monotonic() + 2.0
+            k = 0
+            while time.monotonic() < end:
+                k += 1
+                cmd = ActuatorCommand(0.25 * (k % 200) - 25.0, math.radians(k % 71 - 35), math.radians(-(k % 53) + 26))
+                sent.append(cmd)
+                link.send_actuators(cmd)
+                link.poll(0.01)
+            link_stats = link.stats()
+        assert board.proc.poll() is None  # the board survived
+        stats = board.stop()
+    applied = _command_log(log)
+    sent_set = {tuple(round(v, 4) for v in c.as_tuple()) for c in sent}
+    corrupted = [row for row in applied if tuple(round(v, 4) for v in row[1:]) not in sent_set]
+    board_loss, runtime_loss = stats["link"]["lost_frames"], link_stats.link.loss_rate
+    rx = stats["link"]["frames_received"]
+    print(f"faults: {opened[0].frames_corrupted} of {opened[0].frames_written} frames to the board corrupted or "
+          f"dropped; board lost {board_loss} of {rx + board_loss} ({board_loss / (rx + board_loss):.1%}), "
+          f"CRC errors {stats['link']['crc_errors']}; runtime lost {runtime_loss:.1%} of telemetry frames, "
+          f"CRC errors {link_stats.link.crc_errors}; {len(applied)} of {len(sent)} commands applied")  # fmt: skip
+    assert corrupted == []
+    assert 0.3 * len(sent) < len(applied) < len(sent)
+    assert stats["link"]["crc_errors"] > 0 and board_loss > 0 and link_stats.link.crc_errors > 0
+    assert 0.0 < runtime_loss < 0.5 and link_stats.telemetry_records > 0 and link_stats.board_alive
+
+
+def test_runtime_reconnects_when_the_port_goes_away_and_when_the_board_restarts(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    stable = str(tmp_path / "auv-board")
+    with running_board("--speed", str(SPEED), "--link", stable) as board:
+        with _link(stable) as link:
+            before = wait_for(lambda: link.read_state(0.05), 10.0)
+            board.signal(signal.SIGUSR1)  # the cable is pulled and put back: a new pty behind the same path
+            wait_for(lambda: link.stats().disconnects == 1 and link.stats().connects == 2, 10.0, lambda: _pump(link))
+            after = wait_for(lambda: link.read_state(0.05), 10.0)
+            assert after.time_boot_ms > before.time_boot_ms and link.stats().board_restarts == 0
+            board.stop()
+            with running_board("--speed", str(SPEED), "--link", stable):  # the emulator restarted
+                wait_for(lambda: link.stats().connects == 3, 10.0, lambda: _pump(link))
+                wait_for(lambda: link.stats().board_restarts == 1, 10.0, lambda: _pump(link))
+                assert link.read_state(2.0) is not None
+                assert link.send_actuators(ActuatorCommand(6.0, 0.0, 0.0))
+                wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1580, 5.0, lambda: _pump(link))
