@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -256,7 +257,9 @@ def export_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig, pro
     for p in pinn.parameters():
         p.requires_grad_(False)
     try:
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            # the TorchScript exporter is deprecated but traces the unrolled loop in seconds (README, export)
+            warnings.simplefilter("ignore", DeprecationWarning)
             torch.onnx.export(module, args, str(tmp), dynamo=cfg.exporter == "dynamo", **kwargs)
     except Exception as exc:  # torch.onnx raises many types; re-raised with the graph named
         raise ExportError(f"{path}: torch.onnx.export ({cfg.exporter}) failed: {str(exc).splitlines()[0]}") from exc
