@@ -1,0 +1,117 @@
+"""auv-sweep: convergence sweeps of §3.2 (Figs 6-7) — network width, depth and the number N of multi-step iterations.
+
+For each setting a model is trained on the train split and scored on the test split; the train error (the last
+epoch's loss) and the test error (MSE of the open-loop forecast over u … r) are written as a Markdown table and
+a PNG like Figs 6-7. As in §3.2: width swept at depth 2, depth at width 100, N at 8 x 64. The default budget is
+short (a CPU-friendly fraction: the curves show the trend, not the converged values); `--full` gives the paper's
+2000 epochs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from export.evaluation import evaluate, noise_levels
+from export.model import ConfigError, PinnConfig
+from export.training import TrainConfig, TrainConfigError, Trainer, TrainingDataError, trajectories
+from runtime.cli import OneLineParser, fail
+from runtime.dataset import DatasetError, load_dataset
+
+log = logging.getLogger(__name__)
+
+SWEEPS = {"width": [10, 32, 64, 128, 256], "depth": [2, 4, 8, 12], "steps": [1, 3, 5, 7, 9, 11]}
+PAPER_EPOCHS = 2000
+
+
+def settings(which: str, value: int, base: PinnConfig, tc: TrainConfig) -> tuple[PinnConfig, TrainConfig]:
+    if which == "width":
+        return dataclasses.replace(base, hidden_layers=2, width=value), tc
+    if which == "depth":
+        return dataclasses.replace(base, hidden_layers=value, width=100), tc
+    return dataclasses.replace(base, hidden_layers=8, width=64), dataclasses.replace(tc, steps=value)
+
+
+def sweep(which: str, values: list[int], ds: Any, base: PinnConfig, tc: TrainConfig) -> list[dict[str, Any]]:
+    test = trajectories(ds, "test", base.variant)
+    noise = noise_levels(ds.header)
+    out = []
+    for v in values:
+        mc, t = settings(which, v, base, tc)
+        t0 = time.perf_counter()
+        res = Trainer(mc, t, ds).run(progress=False)
+        s, _ = evaluate(res.model, test, noise)
+        summ = s.summary()
+        out.append({"value": v, "train_loss": res.history[-1]["loss"], "test_mse": summ["mse_nu"],
+                    "test_r2": summ["pooled_mean_nu"], "test_r2_median": summ["median_traj_mean_nu"],
+                    "wall_s": time.perf_counter() - t0})  # fmt: skip
+        log.info("%s=%d: train loss %.4g, test MSE %.4g, R² pooled %.3f (%.0f s)", which, v, out[-1]["train_loss"],
+                 out[-1]["test_mse"], out[-1]["test_r2"], out[-1]["wall_s"])  # fmt: skip
+    return out
+
+
+def plot(results: dict[str, list[dict[str, Any]]], path: Path, epochs: int) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 3.6), squeeze=False)
+    xlabel = {"width": "width (depth 2)", "depth": "hidden layers (width 100)", "steps": "N (8 x 64)"}
+    for ax, (which, rs) in zip(axes[0], results.items(), strict=True):
+        x = [r["value"] for r in rs]
+        ax.semilogy(x, [r["train_loss"] for r in rs], "o-", label="train loss (last epoch)")
+        ax.semilogy(x, [r["test_mse"] for r in rs], "s--", label="test forecast MSE (ν)")
+        ax.set_xlabel(xlabel[which])
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Convergence sweeps (§3.2, Figs 6-7), {epochs} epochs each")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = OneLineParser(prog="auv-sweep", description=__doc__.split("\n")[0])
+    parser.add_argument("data", help="simulation-profile dataset (.npz)")
+    parser.add_argument("--which", nargs="+", choices=sorted(SWEEPS), default=["width", "depth", "steps"])
+    parser.add_argument("--epochs", type=int, default=20, help="epochs per setting (default 20: short)")
+    parser.add_argument("--full", action="store_true", help=f"the paper's budget: {PAPER_EPOCHS} epochs per setting")
+    parser.add_argument("--out", default="out/sweep", help="folder for the table and plot")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(1)
+    epochs = PAPER_EPOCHS if args.full else args.epochs
+    try:
+        ds = load_dataset(args.data)
+        base = PinnConfig(dt_s=ds.dt_s)
+        tc = TrainConfig(epochs=epochs, seed=args.seed)
+        results = {w: sweep(w, SWEEPS[w], ds, base, tc) for w in args.which}
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+    except (DatasetError, TrainingDataError, TrainConfigError, ConfigError, OSError) as exc:
+        return fail("auv-sweep", exc)
+    lines = [f"{epochs} epochs per setting{' (SHORT budget: trends only)' if not args.full else ''}", "",
+             "| sweep | value | train loss | test MSE (ν) | test R² pooled | test R² median | time (s) |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for which, rs in results.items():
+        for r in rs:
+            lines.append(f"| {which} | {r['value']} | {r['train_loss']:.4g} | {r['test_mse']:.4g} | "
+                         f"{r['test_r2']:.3f} | {r['test_r2_median']:.3f} | {r['wall_s']:.0f} |")  # fmt: skip
+    text = "\n".join(lines)
+    (out / "sweep.md").write_text(text + "\n")
+    print(text)
+    print(f"wrote {out / 'sweep.md'} and {plot(results, out / 'sweep.png', epochs)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
