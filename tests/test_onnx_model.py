@@ -1,0 +1,138 @@
+"""The on-vehicle loader (issue 4): refusal of truncated, corrupt, mismatched and under-described files, provider
+selection established by a real run, configuration validation, sharded scoring equal to one session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export.export_model import ExportConfig, Provenance, export_graph, rollout_cases
+from export.model import Pinn, PinnConfig
+from runtime.cost import CostWeights, CostWeightsError
+from runtime.onnx_model import (
+    ConfigError,
+    Expectation,
+    ModelFileError,
+    ModelInputError,
+    ModelMetadataError,
+    ModelMismatchError,
+    ProviderError,
+    SessionConfig,
+    open_model,
+)
+
+H = 2
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    torch.manual_seed(0)
+    pinn = Pinn(PinnConfig(variant="attitude", hidden_layers=2, width=8)).eval()
+    out = tmp_path_factory.mktemp("models")
+    cfg = ExportConfig(horizon=H)
+    return {k: export_graph(pinn, k, out / f"{k}.onnx", cfg, Provenance()) for k in ("dynamics", "rollout")}
+
+
+ROLLOUT = Expectation("rollout", "attitude", dt_s=1.0)
+
+
+def edited(src: Path, dst: Path, drop: str | None = None, set_: tuple[str, str] | None = None) -> Path:
+    model = onnx.load(str(src))
+    props = {p.key: p.value for p in model.metadata_props}
+    if drop:
+        del props[drop]
+    if set_:
+        props[set_[0]] = set_[1]
+    del model.metadata_props[:]
+    onnx.helper.set_model_props(model, props)
+    onnx.save(model, str(dst))
+    return dst
+
+
+def test_opens_and_reports_the_executing_provider(files: dict[str, Path]) -> None:
+    cfg = SessionConfig(providers=("NoSuchExecutionProvider", "CPUExecutionProvider"))
+    with open_model(files["dynamics"], Expectation("dynamics", "attitude", 1.0), cfg) as m:
+        assert m.provider == "CPUExecutionProvider"
+        assert m.provider_nodes["CPUExecutionProvider"] >= 3  # 3 Gemm layers at least ran in the probe
+        out = m.evaluate(np.zeros((5, len(m.metadata.feature_names))))
+        assert out.shape == (5, len(m.metadata.output_names)) and np.isfinite(out).all()
+        with pytest.raises(ModelInputError, match="expected"):
+            m.evaluate(np.zeros((5, 2)))
+
+
+def test_refuses_truncated_empty_and_missing_files(files: dict[str, Path], tmp_path: Path) -> None:
+    data = files["rollout"].read_bytes()
+    (tmp_path / "cut.onnx").write_bytes(data[: len(data) // 2])
+    (tmp_path / "empty.onnx").write_bytes(b"")
+    (tmp_path / "junk.onnx").write_bytes(b"\x08\x07not a model at all" * 10)
+    for name, pattern in (("cut", "truncated or corrupt"), ("empty", "empty"), ("junk", "truncated or corrupt"),
+                          ("nothere", "no such")):  # fmt: skip
+        with pytest.raises(ModelFileError, match=pattern) as info:
+            open_model(tmp_path / f"{name}.onnx", ROLLOUT)
+        assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "expect, pattern",
+    [
+        (Expectation("rollout", "6dof", 1.0), "variant 'attitude', expected '6dof'"),
+        (Expectation("dynamics", "attitude", 1.0), "kind 'rollout', expected 'dynamics'"),
+        (Expectation("rollout", "attitude", 0.5), "dt_s 1.0 s, expected 0.5 s"),
+        (Expectation("rollout", "attitude", 1.0, layout="batch"), "layout 'channels', expected 'batch'"),
+        (Expectation("rollout", "attitude", 1.0, horizon=10), "horizon 2, expected 10"),
+    ],
+)
+def test_refuses_a_mismatch(files: dict[str, Path], expect: Expectation, pattern: str) -> None:
+    with pytest.raises(ModelMismatchError, match=pattern):
+        open_model(files["rollout"], expect)
+
+
+@pytest.mark.parametrize("key", ["variant", "dt_s", "scaling", "vehicle", "dataset_sha256", "horizon", "format"])
+def test_refuses_missing_metadata(files: dict[str, Path], tmp_path: Path, key: str) -> None:
+    path = edited(files["rollout"], tmp_path / "m.onnx", drop=key)
+    with pytest.raises(ModelMetadataError, match=key if key != "format" else "not an exported"):
+        open_model(path, ROLLOUT)
+
+
+def test_refuses_malformed_metadata(files: dict[str, Path], tmp_path: Path) -> None:
+    for key, value, pattern in (("dt_s", '"fast"', "dt_s"), ("format_version", "2", "format_version 2"),
+                                ("variant", '"submarine"', "variant"), ("substeps", "0", "substeps")):  # fmt: skip
+        path = edited(files["rollout"], tmp_path / f"{key}.onnx", set_=(key, value))
+        with pytest.raises(ModelMetadataError, match=pattern):
+            open_model(path, ROLLOUT)
+
+
+def test_no_runnable_provider(files: dict[str, Path]) -> None:
+    with pytest.raises(ProviderError, match="none of the providers"):
+        open_model(files["rollout"], ROLLOUT, SessionConfig(providers=("NoSuchExecutionProvider",)))
+
+
+def test_config_validation() -> None:
+    for kwargs, pattern in (({"providers": ()}, "providers"), ({"intra_op_threads": 0}, "intra_op_threads"),
+                            ({"shards": 100}, "shards"), ({"optimization": "max"}, "optimization")):  # fmt: skip
+        with pytest.raises(ConfigError, match=pattern):
+            SessionConfig(**kwargs)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="variant"):
+        Expectation("rollout", "car", 1.0)
+    with pytest.raises(CostWeightsError, match="q_a"):
+        CostWeights(q_s=(1.0,) * 6, q_a=(1.0, -1.0, 0.0), q_v=(0.0,) * 3)
+
+
+def test_shards_score_like_one_session(files: dict[str, Path]) -> None:
+    torch.manual_seed(0)
+    pinn = Pinn(PinnConfig(variant="attitude", hidden_layers=2, width=8)).eval()  # the model of the fixture
+    c = rollout_cases(pinn, H, 37, seed=1, recorded=None)[0].feeds
+    w = CostWeights(tuple(c["q_s"].tolist()), tuple(c["q_a"].tolist()), tuple(c["q_v"].tolist()))
+    args = (c["x0"], c["actions"], c["reference"], c["a_prev"], w)
+    with open_model(files["rollout"], ROLLOUT) as one, open_model(files["rollout"], ROLLOUT,
+                                                                  SessionConfig(shards=2)) as two:  # fmt: skip
+        c1, s1 = one.score(*args, with_states=True)
+        c2 = two.score(*args)
+        assert c1.shape == (37,) and s1.shape == (37, H, 6)
+        np.testing.assert_allclose(c1, c2, rtol=1e-6)  # a row at another position in a kernel block: 1 ulp
+        with pytest.raises(ModelInputError, match="actions have shape"):
+            one.score(c["x0"], c["actions"][:, :1], c["reference"], c["a_prev"], w)
