@@ -45,7 +45,8 @@ class SerialPort:
     Args:
         url: device path or pyserial URL.
         baud: baud rate (ignored by ptys and sockets, which carry bytes as fast as they can).
-        write_timeout_s: how long a write may wait for room in the output buffer.
+        write_timeout_s: how long a write may wait for room in the output buffer (0: never wait; a frame that does
+            not fit whole counts as dropped, and the part written is rejected by the peer's CRC check).
     """
 
     def __init__(self, url: str, baud: int = DEFAULT_BAUD, write_timeout_s: float = 0.05) -> None:
@@ -89,12 +90,12 @@ class SerialPort:
 
     def write(self, data: bytes) -> bool:
         try:
-            self._serial.write(data)
+            written = self._serial.write(data)
         except serial.SerialTimeoutException:
             return False
         except (serial.SerialException, OSError) as exc:
             raise PortError(f"port {self.url!r}: write failed: {exc}") from exc
-        return True
+        return written is None or written == len(data)  # non-blocking ports may take part of a frame
 
     def close(self) -> None:
         try:
