@@ -8,10 +8,15 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import pty
+import select
 import signal
+import statistics
 import subprocess
 import sys
 import time
+import tty
 
 import pytest
 from pymavlink import mavutil
@@ -257,16 +262,54 @@ def test_corrupted_link_rejects_counts_and_never_applies_a_corrupted_command(tmp
 def test_runtime_reconnects_when_the_port_goes_away_and_when_the_board_restarts(tmp_path) -> None:  # type: ignore[no-untyped-def]
     stable = str(tmp_path / "auv-board")
     with running_board("--speed", str(SPEED), "--link", stable) as board:
-        with _link(stable) as link:
+        with _link(stable, board_timeout_s=0.5) as link:
             before = wait_for(lambda: link.read_state(0.05), 10.0)
             board.signal(signal.SIGUSR1)  # the cable is pulled and put back: a new pty behind the same path
             wait_for(lambda: link.stats().disconnects == 1 and link.stats().connects == 2, 10.0, lambda: _pump(link))
             after = wait_for(lambda: link.read_state(0.05), 10.0)
             assert after.time_boot_ms > before.time_boot_ms and link.stats().board_restarts == 0
             board.stop()
+            wait_for(lambda: not link.board_alive, 5.0, lambda: _pump(link))  # link loss detected
             with running_board("--speed", str(SPEED), "--link", stable):  # the emulator restarted
                 wait_for(lambda: link.stats().connects == 3, 10.0, lambda: _pump(link))
                 wait_for(lambda: link.stats().board_restarts == 1, 10.0, lambda: _pump(link))
                 assert link.read_state(2.0) is not None
                 assert link.send_actuators(ActuatorCommand(6.0, 0.0, 0.0))
                 wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1580, 5.0, lambda: _pump(link))
+
+
+class _MasterPort:
+    """The test's end of a pty pair it opened itself (the board opens the slave path with pyserial)."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+
+    def read(self, max_wait_s: float) -> bytes:
+        ready, _, _ = select.select([self.fd], [], [], max_wait_s)
+        return os.read(self.fd, 4096) if ready else b""
+
+    def write(self, data: bytes) -> bool:
+        return os.write(self.fd, data) == len(data)
+
+    def close(self) -> None:
+        pass
+
+
+def test_field_profile_on_a_given_port_has_no_velocity_and_noisy_sensors() -> None:
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    try:
+        args = ("--port", os.ttyname(slave), "--profile", "field", "--speed", str(SPEED), "--seed", "4")
+        with running_board(*args) as board:
+            with RuntimeLink(LinkConfig(port="test-pty"), port_factory=lambda url, baud: _MasterPort(master)) as link:
+                records = []
+                wait_for(lambda: len(records) >= 10, 10.0, lambda: records.extend(link.poll(0.01)))
+            stats = board.stop()
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert link.profile is SensorProfile.FIELD and not any(r.has_velocity for r in records)
+    depths = [r.depth_m for r in records]
+    assert max(depths) > min(depths) and abs(statistics.mean(depths)) < 0.05  # 2 cm noise about the surface
+    assert all(abs(r.accel_z_m_s2 + 9.81) < 0.5 for r in records)
+    assert stats["telemetry_sets"] >= 10
