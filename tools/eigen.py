@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.cli import OneLineParser
+from runtime.cli import OneLineParser, fail
 from tools.sim.dynamics import N_PLANT, S_PROP, plant_rate, propeller_speed_for_thrust
 from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
 
@@ -78,11 +78,53 @@ def analyse(thrust_n: float, dt_s: float, substeps: tuple[int, ...]) -> tuple[np
     return lam, {k: [Mode(complex(v), dt_s / k) for v in lam] for k in substeps}
 
 
+def jacobians(s: np.ndarray, cmd: np.ndarray, hp: HydroParams = MICRO_AUV_HYDRO, eps: float = 1e-6) -> np.ndarray:
+    """(B, 8, 8) ∂ṡ/∂s over LINEARISED at each of the (B, 15) states with its (B, 3) command."""
+    idx = list(LINEARISED)
+    n, b = len(idx), s.shape[0]
+    plus = np.repeat(s[:, None], n, 1)
+    minus = plus.copy()
+    for j, i in enumerate(idx):
+        plus[:, j, i] += eps
+        minus[:, j, i] -= eps
+    cmds = np.repeat(cmd[:, None], n, 1).reshape(b * n, 3)
+    d = (plant_rate(plus.reshape(b * n, -1), cmds, hp) - plant_rate(minus.reshape(b * n, -1), cmds, hp)) / (2 * eps)
+    return np.swapaxes(d.reshape(b, n, -1)[:, :, idx], 1, 2)
+
+
+def along_dataset(path: str, dt_s: float, substeps: tuple[int, ...]) -> None:
+    """Linearise at every recorded sample of a simulation dataset and print where RK4 at h would be unstable."""
+    from runtime.dataset import load_dataset
+
+    ds = load_dataset(path, profile="simulation")
+    n_traj, n_t = ds["t"].shape
+    s = np.zeros((n_traj * n_t, N_PLANT))
+    s[:, 0:6] = ds["eta"].reshape(-1, 6)
+    s[:, 6:12] = ds["nu"].reshape(-1, 6)
+    s[:, 12:14] = ds["fins"].reshape(-1, 2)
+    s[:, S_PROP] = propeller_speed_for_thrust(ds["thrust"].reshape(-1), MICRO_AUV_HYDRO)
+    lam = np.linalg.eigvals(jacobians(s, ds["action"].reshape(-1, 3)))
+    print(f"along {path}: {s.shape[0]} recorded samples linearised (fins and propeller as recorded)")
+    worst = np.argmax(np.abs(lam).max(1))
+    w = lam[worst][np.argmax(np.abs(lam[worst]))]
+    traj, k = divmod(int(worst), n_t)
+    print(f"largest |λ| = {abs(w):.2f} 1/s (λ = {w.real:+.2f}{w.imag:+.2f}i) at trajectory {traj}, "
+          f"t = {k * ds.dt_s:g} s, u = {s[worst, 6]:.2f} m/s, r = {s[worst, 11]:+.3f} rad/s")
+    for m in substeps:
+        h = dt_s / m
+        amp = np.abs(rk4_amplification(h * lam)).max(1)
+        bad = amp > 1 + 1e-9
+        trajs = sorted({int(i) // n_t for i in np.flatnonzero(bad)})
+        print(f"substeps {m}: h = {h:g} s, max |hλ| = {np.abs(h * lam).max():.2f}, max |R(hλ)| = {amp.max():.3f}; "
+              f"{int(bad.sum())} of {bad.size} samples outside RK4's stability region (trajectories {trajs})")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(prog="auv-eigen", description=__doc__.split("\n")[0])
     parser.add_argument("--thrust", type=float, default=15.0, help="cruise thrust, N (default 15)")
     parser.add_argument("--dt", type=float, default=1.0, help="model step, s (default 1)")
     parser.add_argument("--substeps", type=int, nargs="+", default=[1, 2, 4], help="RK4 sub-steps to check")
+    parser.add_argument("--data", help="also linearise at every sample of this simulation dataset")
     args = parser.parse_args(argv)
     if not (math.isfinite(args.thrust) and 0 < args.thrust <= 30):
         print(f"auv-eigen: error: --thrust {args.thrust}: expected a value in (0, 30] N", file=sys.stderr)
@@ -113,6 +155,11 @@ def main(argv: list[str] | None = None) -> int:
         verdict = "stable" if worst.rk4_amplification <= 1 + 1e-9 else "UNSTABLE"
         print(f"substeps {k}: h = {args.dt / k:g} s, max |hλ| = {max(m.abs_h_lambda for m in modes[k]):.2f}, "
               f"max |R(hλ)| = {worst.rk4_amplification:.3f} -> RK4 of the exact vector field is {verdict}")  # fmt: skip
+    if args.data:
+        try:
+            along_dataset(args.data, args.dt, tuple(args.substeps))
+        except (ValueError, OSError) as exc:
+            return fail("auv-eigen", exc)
     return 0
 
 

@@ -1,0 +1,96 @@
+"""auv-traps: the two traps measured with the simulator's exact vector field (no learning involved).
+
+Forecasts every test trajectory open loop with the plant's own eq (25), integrated by RK4 at the dataset's
+dt = 1 s (with 1 or more sub-steps), the propeller at the speed of the held thrust command, and the fins at
+    held        the command held over the interval (what a model fed only the held command can know),
+    previous    the previous interval's command (where slew-limited fins mostly still are at t_k),
+    mean(k,k+1) the mean of the recorded fin positions at t_k and t_k+1 (an estimate of the interval mean:
+                known only in hindsight, the upper bound of what fin information can give).
+The R² of these forecasts shows (1) whether RK4 at h = 1 s is stable on this plant (trap 1; see also auv-eigen)
+and (2) how much the fin lag behind the held command costs a perfect vector field (trap 2).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import numpy as np
+
+from export.evaluation import forecast, noise_levels, score
+from export.training import TrainingDataError, trajectories
+from runtime.cli import OneLineParser, fail
+from runtime.dataset import DatasetError, load_dataset
+from runtime.integrators import rk4_step
+from runtime.kinematics import eta_rate
+from tools.sim.dynamics import control_forces, nu_dot, propeller_speed_for_thrust
+from tools.sim.params import MICRO_AUV_HYDRO
+
+log = logging.getLogger(__name__)
+
+
+def exact_rate(x: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(B, 12) [η, ν] and (B, 3) [thrust, elevator, rudder] with the fins there -> (B, 12) ẋ of eq (1), (3), (25)."""
+    eta, nu = x[:, 0:6], x[:, 6:12]
+    tau = control_forces(nu, a[:, 1:3], propeller_speed_for_thrust(a[:, 0], MICRO_AUV_HYDRO), MICRO_AUV_HYDRO)
+    return np.concatenate([eta_rate(eta, nu), nu_dot(eta, nu, tau, MICRO_AUV_HYDRO)], -1)
+
+
+def exact_forecast(x0: np.ndarray, fins_by_step: np.ndarray, thrust: np.ndarray, dt_s: float,
+                   substeps: int) -> np.ndarray:  # fmt: skip
+    """Open-loop forecast with the exact vector field: (B, T, 2) fins and (B, T) thrust per interval -> (B, T, 12)."""
+    import torch
+
+    a = np.concatenate([thrust[..., None], fins_by_step], -1)
+    h = dt_s / substeps
+
+    def step(x: torch.Tensor, ak: torch.Tensor, _prev: torch.Tensor) -> torch.Tensor:
+        y = x.double().numpy()
+        for _ in range(substeps):
+            y = rk4_step(exact_rate, y, ak.double().numpy(), h)
+        return torch.as_tensor(y)
+
+    return forecast(step, x0, a, a)
+
+
+def _diverged(flags: np.ndarray, pred: np.ndarray) -> str:
+    out = [f"{i}: {np.nanmax(np.abs(pred[i, :, 6][np.abs(pred[i, :, 6]) < 10])):.2f} m/s"
+           for i in np.flatnonzero(flags)]  # fmt: skip
+    return f"{len(out)}" + (f" ({'; '.join(out)})" if out else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = OneLineParser(prog="auv-traps", description=__doc__.split("\n")[0])
+    parser.add_argument("data", help="simulation-profile dataset (.npz)")
+    parser.add_argument("--substeps", type=int, nargs="+", default=[1, 4], help="RK4 sub-steps per dt (default 1 4)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    np.seterr(over="ignore", invalid="ignore")  # a diverging forecast overflows on purpose; it is reported
+    try:
+        if any(k < 1 for k in args.substeps):
+            raise ValueError(f"--substeps {args.substeps}: each must be >= 1")
+        ds = load_dataset(args.data)
+        test = trajectories(ds, "test", "6dof")
+    except (DatasetError, TrainingDataError, ValueError, OSError) as exc:
+        return fail("auv-traps", exc)
+    fins = ds.split("test")["fins"]
+    fins_mean = np.concatenate([0.5 * (fins[:, :-1] + fins[:, 1:]), fins[:, -1:]], 1)
+    cases = {"held": test.a[..., 1:3], "previous": test.a_prev[..., 1:3], "mean(k,k+1)": fins_mean}
+    noise = noise_levels(ds.header)
+    print("Exact vector field (the simulator's eq 25), RK4 at dt = 1 s, test split, open loop over whole trajectories")
+    print("| fins over each interval | substeps | R² pooled u v w p q r | R² q pooled | R² median (6-DOF mean) "
+          "| diverged (test index: max u before) |")
+    print("|---|---|---|---|---|---|")
+    for label, f in cases.items():
+        for k in args.substeps:
+            pred = exact_forecast(test.x[:, 0], f, test.a[..., 0], ds.dt_s, k)
+            s = score("6dof", test.x, pred, test.angle_index, noise)
+            summ = s.summary()
+            pooled = " ".join(f"{v:.3f}" for v in s.r2_pooled[6:12])
+            print(f"| {label} | {k} | {pooled} (mean {summ['pooled_mean_nu']:.3f}) | {s.r2_pooled[10]:.3f} | "
+                  f"{summ['median_traj_mean_nu']:.3f} | {_diverged(s.diverged, pred)} |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
