@@ -295,7 +295,7 @@ class Board:
                 self._send_heartbeat()
                 self._next_heartbeat = max(self._next_heartbeat + self.config.heartbeat_period_s, now)
             if now >= self._next_status:
-                self._send_status(now)
+                self._send_status()
                 self._next_status = max(self._next_status + self.config.status_period_s, now)
             self._text_tokens = min(self.config.statustext_per_s, self._text_tokens)
             deadline = min(next_tick, self._next_heartbeat, self._next_status, self._failsafe_wall())
@@ -427,7 +427,7 @@ class Board:
             )
         )
 
-    def _send_status(self, now: float) -> None:
+    def _send_status(self) -> None:
         c = self.endpoint.counters
         report = BoardReport(
             crc_errors=c.crc_errors,
@@ -437,7 +437,7 @@ class Board:
             nonfinite_commands=self._rejected[RejectReason.NON_FINITE],
             failsafe_entries=self._counts["failsafes"],
         )
-        self.endpoint.send(encode_board_report(self.endpoint.mav, report, 0.0))
+        self.endpoint.send(encode_board_report(self.endpoint.mav, report))
 
     def _statustext(self, severity: int, text: str, force: bool = False) -> None:
         if not force and self._text_tokens < 1.0:

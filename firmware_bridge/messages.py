@@ -339,8 +339,8 @@ def decode_servo_output(msg: mavlink2.MAVLink_message, limits: ActuatorLimits) -
     return ServoOutput(int(msg.time_usec), pwm, ActuatorCommand(float(thrust), float(elevator), float(rudder)))
 
 
-def encode_board_report(mav: mavlink2.MAVLink, report: BoardReport, load_percent: float) -> mavlink2.MAVLink_message:
-    """SYS_STATUS carrying the board's link and command counters (saturated to uint16)."""
+def encode_board_report(mav: mavlink2.MAVLink, report: BoardReport) -> mavlink2.MAVLink_message:
+    """SYS_STATUS carrying the board's link and command counters (saturated to uint16); load, battery not measured."""
 
     def u16(value: float) -> int:
         return max(0, min(65535, int(value)))
@@ -352,7 +352,7 @@ def encode_board_report(mav: mavlink2.MAVLink, report: BoardReport, load_percent
         | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     )
     return mav.sys_status_encode(
-        sensors, sensors, sensors, u16(load_percent * 10), 65535, -1, -1,
+        sensors, sensors, sensors, 0, 65535, -1, -1,
         u16(report.frame_loss_percent * 100), u16(report.crc_errors), u16(report.rejected_commands),
         u16(report.clamped_commands), u16(report.nonfinite_commands), u16(report.failsafe_entries),
     )  # fmt: skip
