@@ -1,0 +1,239 @@
+"""Benchmark: one PINN evaluation at batch 1000 and one MPPI rollout scoring (K = 1000, H = 10), onnxruntime
+against torch eager and pytorch_mppi, side by side in one run, with the speed levers of the exported graph.
+
+    auv-bench-inference [--checkpoint PATH] [--repeats 30] [--samples 1000] [--horizon 10]
+
+Without a checkpoint the model is a random 8 x 64 tanh PINN of the default configuration with its scaling fitted on a
+small simulated dataset (the time of a rollout does not depend on the weights); rollouts start from recorded states
+and perturb recorded actions. The variants run interleaved, one call each per round, so that load from other
+processes falls on all of them alike; the table gives the median and the 10th-90th percentiles over the rounds,
+and each variant's largest relative difference in the costs from torch eager's (fp32 exactness).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export.checkpoint import load_checkpoint
+from export.export_model import ExportConfig, Provenance, export_graph, relative_error, rollout_cases
+from export.model import Pinn, PinnConfig
+from export.onnx_graphs import RolloutGraph
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from runtime.cli import OneLineParser, fail
+from runtime.cost import CostWeights, angle_mask, wrap_errors
+from runtime.onnx_model import Expectation, OnnxModel, SessionConfig, open_model
+from runtime.rollout import RolloutSpec, score
+
+log = logging.getLogger(__name__)
+TARGET_MS = 12.0
+
+
+@dataclass(frozen=True)
+class Row:
+    """One benchmarked variant: a label, the call to time, and the output to compare (costs or model outputs)."""
+
+    group: str
+    label: str
+    call: Callable[[], np.ndarray]
+
+
+def _pytorch_mppi(pinn: Pinn, feeds: dict[str, np.ndarray], k: int, horizon: int) -> tuple[Callable[[], np.ndarray],
+                                                                                             Callable[[], np.ndarray]]:
+    """pytorch_mppi's MPPI on Pinn.step with eq (24) as its running cost: (command() to time, scoring of our actions).
+
+    The state handed to pytorch_mppi is [x, A_t, A_{t-1}] so that the running cost sees the action change of eq (24)
+    and the dynamics the previous action the PINN takes as input.
+    """
+    from pytorch_mppi import MPPI
+
+    n = pinn.config.n_state
+    t = {k_: torch.as_tensor(v) for k_, v in feeds.items()}
+    mask = torch.as_tensor(angle_mask(n), dtype=torch.float32)
+
+    def dynamics(s: torch.Tensor, u: torch.Tensor, step: int) -> torch.Tensor:
+        return torch.cat([pinn.step(s[:, :n], u, s[:, n : n + 3]), u, s[:, n : n + 3]], -1)
+
+    def running_cost(s: torch.Tensor, u: torch.Tensor, step: int) -> torch.Tensor:
+        # eq (24) for one step: the state after it against the reference, its action, the change from A_{t-1}
+        err = wrap_errors(t["reference"][step] - s[:, :n], mask)
+        dv = u - s[:, n + 3 :]
+        return 0.5 * ((err**2 * t["q_s"]).sum(-1) + (u**2 * t["q_a"]).sum(-1) + (dv**2 * t["q_v"]).sum(-1))
+
+    scale = torch.as_tensor(MICRO_AUV_ACTUATORS.scale, dtype=torch.float32)
+    mppi = MPPI(dynamics, running_cost, n + 6, noise_sigma=torch.diag(0.1 * scale**2), num_samples=k, horizon=horizon,
+                lambda_=1.0, u_min=-scale, u_max=scale, step_dependent_dynamics=True)  # fmt: skip
+    s0 = torch.cat([t["x0"], t["a_prev"], t["a_prev"]])
+
+    def command() -> np.ndarray:
+        with torch.no_grad():
+            return mppi.command(s0).numpy()
+
+    def scoring() -> np.ndarray:
+        mppi.state = s0
+        with torch.no_grad():
+            return mppi._compute_rollout_costs(t["actions"])[0].numpy()
+
+    return command, scoring
+
+
+def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
+    """The model (a checkpoint's, or a random one of the default shape with the scaling fitted on a small simulated
+    dataset, so that its outputs are of physical size) and recorded states and actions to roll out from."""
+    from export.training import fit_scaling, trajectories
+    from tools.datagen import GeneratorConfig, generate
+
+    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=60.0, n_train=1, seed=0))
+    if checkpoint:
+        pinn = load_checkpoint(checkpoint).model
+    else:
+        torch.manual_seed(0)
+        config = PinnConfig()
+        pinn = Pinn(config, *fit_scaling(config, trajectories(ds, "train", config.variant))).eval()
+    profile_ok = pinn.config.variant == "attitude" or ds.profile == "simulation"
+    tr = trajectories(ds, "test", pinn.config.variant) if profile_ok else None
+    recorded = {"x": tr.x[0], "a": tr.a[0], "a_prev": tr.a_prev[0]} if tr is not None else {}
+    return pinn, recorded
+
+
+def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int, horizon: int,
+               batch: int) -> tuple[list[Row], dict[str, np.ndarray], list[OnnxModel]]:  # fmt: skip
+    """Export the graphs into folder and make every timed call; returns rows, reference outputs, models to close."""
+    feeds = rollout_cases(pinn, horizon, k, seed=0, recorded=recorded)[-1].feeds
+    weights = CostWeights(*(tuple(feeds[q].tolist()) for q in ("q_s", "q_a", "q_v")))
+    args = (feeds["x0"], feeds["actions"], feeds["reference"], feeds["a_prev"], weights)
+    c = pinn.config
+    g = np.random.default_rng(1)
+    features = (pinn.in_mean.numpy() + pinn.in_std.numpy() * g.standard_normal((batch, c.n_in))).astype(np.float32)
+    paths = {}
+    t0 = time.perf_counter()
+    for name, kind, layout in (("dyn", "dynamics", "batch"), ("batch", "rollout", "batch"),
+                               ("channels", "rollout", "channels")):  # fmt: skip
+        cfg = ExportConfig(horizon=horizon, layout=layout, with_states=False)
+        paths[name] = export_graph(pinn, kind, folder / f"{name}.onnx", cfg, Provenance())
+    log.info("exported the graphs in %.1f s", time.perf_counter() - t0)
+    exp_r = Expectation("rollout", c.variant, c.dt_s, horizon=horizon)
+    exp_d = Expectation("dynamics", c.variant, c.dt_s)
+    models: list[OnnxModel] = []
+
+    def model(path: Path, expect: Expectation, **cfg: object) -> OnnxModel:
+        m = open_model(path, expect, SessionConfig(**cfg))  # type: ignore[arg-type]
+        models.append(m)
+        return m
+
+    dyn1, dyn2 = model(paths["dyn"], exp_d), model(paths["dyn"], exp_d, intra_op_threads=2)
+    spec = RolloutSpec(c.variant, c.input_names, c.dt_s, c.substeps)
+    per_stage = model(paths["dyn"], exp_d)
+    torch_rollout = RolloutGraph(pinn, horizon, with_states=False)
+    tf = torch.as_tensor(features)
+    targs = [torch.as_tensor(feeds[n]) for n in ("x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v")]
+    mppi_command, mppi_scoring = _pytorch_mppi(pinn, feeds, k, horizon)
+
+    def threads(n: int, fn: Callable[[], np.ndarray]) -> Callable[[], np.ndarray]:
+        def call() -> np.ndarray:
+            torch.set_num_threads(n)
+            with torch.no_grad():
+                return fn()
+
+        return call
+
+    def torch_eval() -> np.ndarray:
+        return pinn(tf).numpy()
+
+    def torch_score() -> np.ndarray:
+        return torch_rollout(*targs)[0].numpy()
+
+    def fused(m: OnnxModel) -> Callable[[], np.ndarray]:
+        return lambda: m.score(*args)
+
+    rows = [
+        Row("eval", "torch eager, 1 thread", threads(1, torch_eval)),
+        Row("eval", "torch eager, 2 threads", threads(2, torch_eval)),
+        Row("eval", "onnxruntime, 1 intra-op thread", lambda: dyn1.evaluate(features)),
+        Row("eval", "onnxruntime, 2 intra-op threads", lambda: dyn2.evaluate(features)),
+        Row("rollout", "torch eager, Pinn.step, 1 thread", threads(1, torch_score)),
+        Row("rollout", "torch eager, Pinn.step, 2 threads", threads(2, torch_score)),
+        Row("rollout", "pytorch_mppi MPPI.command (same dynamics and cost), 1 thread", threads(1, mppi_command)),
+        Row("rollout", "onnxruntime per RK4 stage (dynamics graph + numpy RK4)",
+            lambda: score(spec, per_stage.evaluate, *args[:4], *weights.arrays(np.float64))[0]),  # fmt: skip
+        Row("rollout", "fused graph, batch layout, 1 thread", fused(model(paths["batch"], exp_r))),
+        Row("rollout", "fused graph, batch layout, 2 shards x 1 thread", fused(model(paths["batch"], exp_r, shards=2))),
+        Row("rollout", "fused channels layout, ORT_ENABLE_EXTENDED (no NCHWc), 1 thread",
+            fused(model(paths["channels"], exp_r, optimization="extended"))),  # fmt: skip
+        Row("rollout", "fused channels layout, ORT_ENABLE_ALL, 1 thread", fused(model(paths["channels"], exp_r))),
+        Row("rollout", "fused channels layout, 2 intra-op threads",
+            fused(model(paths["channels"], exp_r, intra_op_threads=2))),  # fmt: skip
+        Row("rollout", "fused channels layout, 2 shards x 1 thread", fused(model(paths["channels"], exp_r, shards=2))),
+    ]
+    ref = {"eval": threads(1, torch_eval)(), "rollout": threads(1, torch_score)(), "mppi": threads(1, mppi_scoring)()}
+    return rows, ref, models
+
+
+def run(pinn: Pinn, recorded: dict[str, np.ndarray], k: int, horizon: int, batch: int,
+        repeats: int) -> list[tuple[Row, np.ndarray, float]]:  # fmt: skip
+    """Time every row `repeats` times, interleaved; returns (row, times in s, relative error vs torch eager)."""
+    with tempfile.TemporaryDirectory(prefix="auv-bench-") as tmp:
+        rows, ref, models = build_rows(pinn, recorded, Path(tmp), k, horizon, batch)
+        try:
+            errors = [relative_error(r.call(), ref[r.group]) if "MPPI.command" not in r.label
+                      else relative_error(ref["mppi"], ref["rollout"]) for r in rows]  # fmt: skip
+            for r in rows:  # warm-up
+                r.call()
+            times = np.zeros((len(rows), repeats))
+            for i in range(repeats):
+                for j, r in enumerate(rows):
+                    t0 = time.perf_counter()
+                    r.call()
+                    times[j, i] = time.perf_counter() - t0
+        finally:
+            for m in models:
+                m.close()
+    return [(r, times[j], errors[j]) for j, r in enumerate(rows)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = OneLineParser(prog="auv-bench-inference", description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", help="a trained checkpoint (default: a random model of the default shape)")
+    parser.add_argument("--samples", type=int, default=1000, help="K (default 1000)")
+    parser.add_argument("--horizon", type=int, default=10, help="H (default 10)")
+    parser.add_argument("--batch", type=int, default=1000, help="batch of the model evaluation (default 1000)")
+    parser.add_argument("--repeats", type=int, default=30, help="timed rounds (default 30)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    if min(args.samples, args.horizon, args.batch, args.repeats) < 1:
+        parser.error("--samples, --horizon, --batch and --repeats must be >= 1")
+    try:
+        pinn, recorded = bench_model(args.checkpoint)
+        load0 = os.getloadavg()[0]
+        results = run(pinn, recorded, args.samples, args.horizon, args.batch, args.repeats)
+        load1 = os.getloadavg()[0]
+    except (OSError, ValueError, RuntimeError) as exc:
+        return fail(parser.prog, exc)
+    c = pinn.config
+    print(f"model: {c.variant}, {c.hidden_layers} x {c.width} {c.activation}, {c.n_in} inputs, substeps {c.substeps}; "
+          f"K = {args.samples}, H = {args.horizon}, batch {args.batch}; {args.repeats} interleaved rounds; "
+          f"{os.cpu_count()} CPUs, load average {load0:.2f} before, {load1:.2f} after")  # fmt: skip
+    print(f"{'':<86} {'median ms':>9} {'p10-p90 ms':>13} {'vs torch':>8} {'rel err':>8}")
+    base = {}
+    for row, ts, err in results:
+        med = 1e3 * float(np.median(ts))
+        base.setdefault(row.group, med)
+        p10, p90 = 1e3 * np.percentile(ts, [10, 90])
+        title = "model evaluation" if row.group == "eval" else "rollout scoring"
+        print(f"{title + ': ' + row.label:<86} {med:9.2f} {f'{p10:.1f}-{p90:.1f}':>13} {base[row.group] / med:7.2f}x "
+              f"{err:8.1e}")  # fmt: skip
+    best = min(1e3 * float(np.median(ts)) for row, ts, _ in results if row.group == "rollout" and "fused" in row.label)
+    print(f"best onnxruntime rollout scoring: {best:.2f} ms median (target <= {TARGET_MS:g} ms)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
