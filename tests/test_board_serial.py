@@ -313,3 +313,36 @@ def test_field_profile_on_a_given_port_has_no_velocity_and_noisy_sensors() -> No
     assert max(depths) > min(depths) and abs(statistics.mean(depths)) < 0.05  # 2 cm noise about the surface
     assert all(abs(r.accel_z_m_s2 + 9.81) < 0.5 for r in records)
     assert stats["telemetry_sets"] >= 10
+
+
+def test_mavproxy_headless_detects_the_board_and_logs_its_attitude(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    pytest.importorskip("MAVProxy")
+    mavproxy = ROOT / ".venv" / "bin" / "mavproxy.py"
+    if not mavproxy.exists():
+        pytest.skip("mavproxy.py is not installed")
+    tlog = tmp_path / "mav.tlog"
+    with running_board("--speed", "2") as board:
+        cmd = [sys.executable, str(mavproxy), f"--master={board.path}", "--baudrate", "115200", "--non-interactive",
+               f"--state-basedir={tmp_path}", f"--logfile={tlog}"]  # fmt: skip
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            assert proc.stdout is not None
+            lines: list[str] = []
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline and not any("Detected vehicle 1:1" in line for line in lines):
+                ready, _, _ = select.select([proc.stdout], [], [], 0.5)
+                if ready:
+                    lines.append(proc.stdout.readline())
+            assert any("Detected vehicle 1:1" in line for line in lines), "".join(lines)
+            time.sleep(0.5)  # a few telemetry sets into the log
+        finally:
+            proc.terminate()
+            try:
+                proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate(timeout=5)
+    log = mavutil.mavlink_connection(str(tlog))
+    heartbeat = log.recv_match(type="HEARTBEAT", condition="HEARTBEAT.get_srcSystem()==1")
+    assert heartbeat is not None and heartbeat.type == mavlink2.MAV_TYPE_SUBMARINE
+    assert log.recv_match(type="ATTITUDE") is not None
