@@ -287,9 +287,9 @@ class Board:
                 self.endpoint.reattach(port)
             now = time.monotonic()
             next_tick = self._tick_wall + self.plant.dt_s / self.config.speed
-            if now >= next_tick:
+            if now >= next_tick:  # behind schedule, this repeats at once, but input is still read in between
                 self._step(now, next_tick)
-                continue
+                next_tick = self._tick_wall + self.plant.dt_s / self.config.speed
             self._check_failsafe(now)
             if now >= self._next_heartbeat:
                 self._send_heartbeat()

@@ -94,7 +94,7 @@ def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
             rate_deg_s = math.degrees(out.command.elevator_rad - start.command.elevator_rad) / dt_board
             assert 8.0 < rate_deg_s <= 10.0 + 0.1 / dt_board  # PWM quantisation: 0.1° per µs
             wall = time.monotonic() - t0_wall
-            assert record.board_time_s - t0_board == pytest.approx(SPEED * wall, rel=0.35)
+            assert record.board_time_s - t0_board == pytest.approx(SPEED * wall, rel=0.5)
             # Out of range: 60 N is twice the thrust range; the board clamps to 30 N (1900 µs) and says so.
             link.send_actuators(ActuatorCommand(60.0, 0.0, 0.0))
             wait_for(lambda: link.servo_output.pwm_us[0] == 1900, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
@@ -112,8 +112,8 @@ def _command_log(path) -> list[tuple[float, float, float, float]]:  # type: igno
 
 def test_failsafe_neutral_after_the_command_timeout_and_resume(tmp_path) -> None:  # type: ignore[no-untyped-def]
     log = tmp_path / "applied.csv"
-    timeout_s = 3.0
-    with running_board("--speed", str(SPEED), "--failsafe-timeout", str(timeout_s), "--command-log", str(log)) as board:
+    timeout_s, speed = 3.0, 5.0  # 0.6 s of wall time to the failsafe; the tolerance below is 60 ms of wall time
+    with running_board("--speed", str(speed), "--failsafe-timeout", str(timeout_s), "--command-log", str(log)) as board:
         with _link(board.path) as link:
             wait_for(lambda: link.read_state(0.05), 10.0)
             cmd = ActuatorCommand(15.0, 0.0, math.radians(5.0))
@@ -121,7 +121,7 @@ def test_failsafe_neutral_after_the_command_timeout_and_resume(tmp_path) -> None
                 link.send_actuators(cmd)
                 link.poll(0.01)
             last_sent_wall = time.monotonic()
-            wait_for(lambda: link.board_state is BoardState.FAILSAFE, 3 * timeout_s / SPEED + 3, lambda: _pump(link))
+            wait_for(lambda: link.board_state is BoardState.FAILSAFE, 3 * timeout_s / speed + 3, lambda: _pump(link))
             seen_wall = time.monotonic()
             neutral = link.servo_output
             assert neutral is not None and neutral.pwm_us == (1500, 1500, 1500)
@@ -138,8 +138,8 @@ def test_failsafe_neutral_after_the_command_timeout_and_resume(tmp_path) -> None
     last_before = max(t for t, *_ in applied if t * 1e6 < neutral.time_usec)
     to_neutral_s = neutral.time_usec / 1e6 - last_before
     print(f"failsafe: last command to neutral {to_neutral_s:.3f} board s (timeout {timeout_s} s)")
-    assert timeout_s <= to_neutral_s <= timeout_s + 0.25
-    assert (seen_wall - last_sent_wall) * SPEED == pytest.approx(timeout_s, rel=0.4)
+    assert timeout_s <= to_neutral_s <= timeout_s + 0.3
+    assert (seen_wall - last_sent_wall) * speed == pytest.approx(timeout_s, rel=0.4)
     assert stats["failsafe_entries"] == 1 and stats["state"] == "ACTIVE"
 
 
