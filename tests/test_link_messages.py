@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -220,3 +222,12 @@ def test_fault_wrapper_injects_at_the_set_rates() -> None:
     assert sum(len(w) < 40 for w in sink.written) == port.frames_truncated
     flipped = sum(bin(a ^ b).count("1") for w in sink.written for a, b in zip(w, frame, strict=False))
     assert flipped == port.bytes_flipped_tx and 0.03 < flipped / sum(map(len, sink.written)) < 0.07
+
+
+def test_firmware_bridge_imports_only_its_own_layer() -> None:
+    code = (
+        "import sys, firmware_bridge.board, firmware_bridge.link, firmware_bridge.sensors; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'tools', 'runtime', 'export', 'torch'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]"
