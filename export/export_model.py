@@ -40,6 +40,7 @@ from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.cli import OneLineParser, fail
 from runtime.cost import angle_mask
 from runtime.dataset import DatasetError, load_dataset
+from runtime.kinematics import pitch_out_of_bounds
 from runtime.state import ACTION_NAMES, ACTION_UNITS, ETA_NAMES, ETA_UNITS, NU_DOT_UNITS, NU_NAMES, NU_UNITS, TAU_UNITS
 
 log = logging.getLogger(__name__)
@@ -386,11 +387,13 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
         names = ["costs", "states"] if cfg.with_states else ["costs"]
     results = []
     for case in cases:
-        got = sess.run(names, case.feeds)
+        got = sess.run(["costs", "states"] if kind == "rollout" else names, case.feeds)
         with torch.no_grad():
             want = reference(*(torch.as_tensor(case.feeds[i.name]) for i in sess.get_inputs()))
-        want = (want,) if isinstance(want, torch.Tensor) else want
-        results.append((case.label, got, [w.numpy() for w in want]))
+        want = [w.numpy() for w in ((want,) if isinstance(want, torch.Tensor) else want)]
+        if kind == "rollout":
+            got, want = _regular_samples(case.label, path, pinn, got, want)
+        results.append((case.label, got[: len(names)], want[: len(names)]))
     # each component's scale over all cases, so that a batch of one is not judged against its own tiny values
     scales = [np.max([component_scale(r[2][j]) for r in results], 0) for j in range(len(names))]
     errors = {f"{label}/{name}": relative_error(g_, w_, scales[j]) for label, got, want in results
@@ -401,6 +404,26 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
         raise VerificationError(f"{path}: onnxruntime differs from torch by {errors[worst]:.3e} relative on {worst} "
                                 f"(tolerance {cfg.rtol:g})")  # fmt: skip
     return errors
+
+
+def _regular_samples(label: str, path: Path, pinn: Pinn, got: list[np.ndarray],
+                     want: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:  # fmt: skip
+    """Keep the rollouts whose torch states stay finite and clear of θ = ±π/2, the singularity of eq (3) and (6).
+
+    Near it the Euler-angle rates diverge and any two fp32 evaluation orders part ways, so such samples say nothing
+    about the export; a random, untrained model reaches it easily. VerificationError if fewer than a quarter remain.
+    """
+    states = want[1]
+    eta = np.zeros(states.shape[:2] + (6,))
+    eta[..., 4] = states[..., 4 if pinn.config.variant == "6dof" else 1]  # θ into the η layout
+    ok = np.isfinite(states).all((1, 2)) & ~pitch_out_of_bounds(eta).any(1)
+    if ok.sum() < max(1, len(ok) // 4):
+        raise VerificationError(f"{path}: only {int(ok.sum())} of {len(ok)} {label} rollouts stay clear of "
+                                "theta = +-pi/2 (eq 6 singular): cannot verify on these inputs")  # fmt: skip
+    if not ok.all():
+        log.info("%s: %s: %d of %d rollouts reach theta = +-pi/2 and are left out", path.name, label,
+                 int((~ok).sum()), len(ok))  # fmt: skip
+    return [g[ok] for g in got], [w[ok] for w in want]
 
 
 @dataclass(frozen=True)
