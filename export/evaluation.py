@@ -112,6 +112,13 @@ class ForecastScores:
     low_variance: np.ndarray
     diverged: np.ndarray
 
+    @property
+    def r2_ceiling(self) -> np.ndarray:
+        """(n_dof,) 1 − σ²/variance: the pooled R² a perfect model reaches against truth measured with noise σ
+        (meaningful where the truth is a measurement, as in the field profile)."""
+        with np.errstate(divide="ignore"):
+            return 1.0 - self.noise_std**2 / self.variance
+
     def index(self, names: tuple[str, ...]) -> list[int]:
         return [self.names.index(n) for n in names]
 
@@ -147,11 +154,13 @@ class ForecastScores:
 
     def table(self) -> str:
         """Markdown table: per DOF variance, noise flag, R² (mean, median, pooled) and MSE."""
-        lines = ["| DOF | variance | R² mean | R² median | R² pooled | MSE | note |", "|---|---|---|---|---|---|---|"]
+        lines = ["| DOF | variance | noise σ | R² ceiling | R² mean | R² median | R² pooled | MSE | note |",
+                 "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for i, n in enumerate(self.names):
-            note = f"variance below sensor noise ({self.noise_std[i]:.3g}²)" if self.low_variance[i] else ""
-            lines.append(f"| {n} | {self.variance[i]:.3g} | {self.r2_mean[i]:.3f} | {self.r2_median[i]:.3f} | "
-                         f"{self.r2_pooled[i]:.3f} | {self.mse[i]:.3g} | {note} |")  # fmt: skip
+            note = "variance below sensor noise: R² means little" if self.low_variance[i] else ""
+            lines.append(f"| {n} | {self.variance[i]:.3g} | {self.noise_std[i]:.3g} | {self.r2_ceiling[i]:.3f} | "
+                         f"{self.r2_mean[i]:.3f} | {self.r2_median[i]:.3f} | {self.r2_pooled[i]:.3f} | "
+                         f"{self.mse[i]:.3g} | {note} |")  # fmt: skip
         return "\n".join(lines)
 
 
