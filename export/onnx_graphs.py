@@ -23,7 +23,6 @@ from torch import Tensor, nn
 from export.model import Pinn
 from runtime.cost import angle_mask, rollout_cost
 from runtime.integrators import rk4_step
-from runtime.kinematics import attitude_rate, position_rate
 from runtime.state import ACTION_NAMES
 
 LAYOUTS = ("batch", "channels")
@@ -129,9 +128,10 @@ class ChannelRollout(nn.Module):
     Only the attitude angles φ, θ and the velocities ν feed back into the rates (features and eq 3's φ̇, θ̇);
     ψ and the position do not. So the RK4 loop (eq 23) carries Z = [φ, θ, ν] in the channel layout (1, C, 1, K)
     through the folded network, and ψ and the position are integrated after the loop, for all stages at once: their
-    rates at every stage (eq 3's ψ̇, eq 1 through `runtime.kinematics`) in one batch, then the RK4 sums as two
-    constant matrices (`rk4_stage_matrices`). The φ̇, θ̇ rows of eq (3) are written here a second time, in the
-    channel layout; the tests hold the whole rollout equal to the numpy one built on `runtime.kinematics`.
+    rates at every stage (eq 3's ψ̇, eq 1) in one batch, then the RK4 sums as two constant matrices
+    (`rk4_stage_matrices`). Eq (1) and (3) are written here a second time, channel-first (component slices are
+    contiguous there; the last-axis indexing of `runtime.kinematics` becomes slow strided Gathers in onnxruntime);
+    the tests hold the whole rollout equal to the numpy one built on `runtime.kinematics`.
     """
 
     def __init__(self, pinn: Pinn, horizon: int, with_states: bool = True) -> None:
@@ -192,22 +192,31 @@ class ChannelRollout(nn.Module):
             for _ in range(self.config.substeps):
                 z = rk4_step(f, z, act, self.h)
             ends.append(z)
-        # ψ and position: rates at all G stages at once, then the RK4 sums as matrices
-        zs = torch.cat(stages, 0).reshape(len(stages), n_z, k).permute(0, 2, 1)  # (G, K, n_z)
-        att0 = torch.cat([zs[..., 0:2], torch.zeros_like(zs[..., 0:1])], -1)
-        psi_dot = attitude_rate(att0, zs[..., -3:])[..., 2]  # (G, K); ψ̇ does not depend on ψ
+        # ψ and position: rates at all G stages at once, (G, K) per component, then the RK4 sums as matrices
+        zs = torch.cat(stages, 0).reshape(len(stages), n_z, k)  # (G, n_z, K)
+        s_phi, c_phi = torch.sin(zs[:, 0]), torch.cos(zs[:, 0])
+        s_theta, c_theta = torch.sin(zs[:, 1]), torch.cos(zs[:, 1])
+        psi_dot = (s_phi * zs[:, -2] + c_phi * zs[:, -1]) / c_theta  # eq (3): ψ̇ = (sφ q + cφ r) / cθ
         psi0 = x0[5] if self.six else x0[2]
-        z_end = torch.cat(ends, 0).reshape(self.horizon, n_z, k).permute(0, 2, 1)  # (H, K, n_z)
-        psi_end = (psi0 + self.m_step @ psi_dot).unsqueeze(-1)  # (H, K, 1)
+        z_end = torch.cat(ends, 0).reshape(self.horizon, n_z, k)  # (H, n_z, K)
+        psi_end = (psi0 + self.m_step @ psi_dot).unsqueeze(1)  # (H, 1, K)
         if self.six:
-            psi_stage = psi0 + self.m_stage @ psi_dot
-            att = torch.cat([zs[..., 0:2], psi_stage.unsqueeze(-1)], -1)
-            pos_dot = position_rate(att, zs[..., 2:5])  # (G, K, 3), eq (1)
-            pos_end = x0[0:3] + (self.m_step @ pos_dot.reshape(pos_dot.shape[0], -1)).reshape(self.horizon, k, 3)
-            traj = torch.cat([pos_end, z_end[..., 0:2], psi_end, z_end[..., 2:]], -1)
+            psi = psi0 + self.m_stage @ psi_dot
+            s_psi, c_psi = torch.sin(psi), torch.cos(psi)
+            u, v, w = zs[:, 2], zs[:, 3], zs[:, 4]
+            # eq (1), T1 of eq (5) in Fossen's zyx form (runtime.kinematics.position_rate, channel-first here)
+            pos_dot = torch.stack([
+                c_psi * c_theta * u + (c_psi * s_theta * s_phi - s_psi * c_phi) * v
+                + (c_psi * s_theta * c_phi + s_psi * s_phi) * w,
+                s_psi * c_theta * u + (s_psi * s_theta * s_phi + c_psi * c_phi) * v
+                + (s_psi * s_theta * c_phi - c_psi * s_phi) * w,
+                -s_theta * u + c_theta * s_phi * v + c_theta * c_phi * w,
+            ], 1)  # (G, 3, K)  # fmt: skip
+            pos_end = x0[0:3, None] + (self.m_step @ pos_dot.reshape(len(stages), -1)).reshape(self.horizon, 3, k)
+            traj = torch.cat([pos_end, z_end[:, 0:2], psi_end, z_end[:, 2:]], 1)
         else:
-            traj = torch.cat([z_end[..., 0:2], psi_end, z_end[..., 2:]], -1)
-        traj = traj.permute(1, 0, 2)  # (K, H, n)
+            traj = torch.cat([z_end[:, 0:2], psi_end, z_end[:, 2:]], 1)
+        traj = traj.permute(2, 0, 1)  # (H, n, K) -> (K, H, n)
         costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask)
         return (costs, traj) if self.with_states else (costs,)
 
