@@ -104,8 +104,8 @@ def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
     return pinn, recorded
 
 
-def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int, horizon: int,
-               batch: int) -> tuple[list[Row], dict[str, np.ndarray], list[OnnxModel]]:  # fmt: skip
+def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int, horizon: int, batch: int,
+               torch_threads: tuple[int, ...]) -> tuple[list[Row], dict[str, np.ndarray], list[OnnxModel]]:  # fmt: skip
     """Export the graphs into folder and make every timed call; returns rows, reference outputs, models to close."""
     feeds = rollout_cases(pinn, horizon, k, seed=0, recorded=recorded)[-1].feeds
     weights = CostWeights(*(tuple(feeds[q].tolist()) for q in ("q_s", "q_a", "q_v")))
@@ -154,13 +154,13 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     def fused(m: OnnxModel) -> Callable[[], np.ndarray]:
         return lambda: m.score(*args)
 
-    rows = [
-        Row("eval", "torch eager, 1 thread", threads(1, torch_eval)),
-        Row("eval", "torch eager, 2 threads", threads(2, torch_eval)),
+    rows = [Row("eval", f"torch eager, {n} thread(s)", threads(n, torch_eval)) for n in torch_threads]
+    rows += [
         Row("eval", "onnxruntime, 1 intra-op thread", lambda: dyn1.evaluate(features)),
         Row("eval", "onnxruntime, 2 intra-op threads", lambda: dyn2.evaluate(features)),
-        Row("rollout", "torch eager, Pinn.step, 1 thread", threads(1, torch_score)),
-        Row("rollout", "torch eager, Pinn.step, 2 threads", threads(2, torch_score)),
+    ]
+    rows += [Row("rollout", f"torch eager, Pinn.step, {n} thread(s)", threads(n, torch_score)) for n in torch_threads]
+    rows += [
         Row("rollout", "pytorch_mppi MPPI.command (same dynamics and cost), 1 thread", threads(1, mppi_command)),
         Row("rollout", "onnxruntime per RK4 stage (dynamics graph + numpy RK4)",
             lambda: score(spec, per_stage.evaluate, *args[:4], *weights.arrays(np.float64))[0]),  # fmt: skip
@@ -177,11 +177,11 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     return rows, ref, models
 
 
-def run(pinn: Pinn, recorded: dict[str, np.ndarray], k: int, horizon: int, batch: int,
-        repeats: int) -> list[tuple[Row, np.ndarray, float]]:  # fmt: skip
+def run(pinn: Pinn, recorded: dict[str, np.ndarray], k: int, horizon: int, batch: int, repeats: int,
+        torch_threads: tuple[int, ...] = (1, 2)) -> list[tuple[Row, np.ndarray, float]]:  # fmt: skip
     """Time every row `repeats` times, interleaved; returns (row, times in s, relative error vs torch eager)."""
     with tempfile.TemporaryDirectory(prefix="auv-bench-") as tmp:
-        rows, ref, models = build_rows(pinn, recorded, Path(tmp), k, horizon, batch)
+        rows, ref, models = build_rows(pinn, recorded, Path(tmp), k, horizon, batch, torch_threads)
         try:
             errors = [relative_error(r.call(), ref[r.group]) if "MPPI.command" not in r.label
                       else relative_error(ref["mppi"], ref["rollout"]) for r in rows]  # fmt: skip
@@ -206,14 +206,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=10, help="H (default 10)")
     parser.add_argument("--batch", type=int, default=1000, help="batch of the model evaluation (default 1000)")
     parser.add_argument("--repeats", type=int, default=30, help="timed rounds (default 30)")
+    parser.add_argument("--torch-threads", default="1,2",
+                        help="torch eager rows at these thread counts (default 1,2; torch at 2 threads can take "
+                             "seconds per call when another process holds a core)")  # fmt: skip
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     if min(args.samples, args.horizon, args.batch, args.repeats) < 1:
         parser.error("--samples, --horizon, --batch and --repeats must be >= 1")
     try:
+        torch_threads = tuple(int(n) for n in args.torch_threads.split(","))
+    except ValueError:
+        parser.error(f"--torch-threads {args.torch_threads!r}: expected integers separated by commas")
+    if not torch_threads or min(torch_threads) < 1:
+        parser.error(f"--torch-threads {args.torch_threads!r}: expected thread counts >= 1")
+    try:
         pinn, recorded = bench_model(args.checkpoint)
         load0 = os.getloadavg()[0]
-        results = run(pinn, recorded, args.samples, args.horizon, args.batch, args.repeats)
+        results = run(pinn, recorded, args.samples, args.horizon, args.batch, args.repeats, torch_threads)
         load1 = os.getloadavg()[0]
     except (OSError, ValueError, RuntimeError) as exc:
         return fail(parser.prog, exc)
