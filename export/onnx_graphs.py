@@ -58,7 +58,10 @@ class FoldedNet(nn.Module):
 
     forward((1, n_in, 1, B) physical features, channel j holding input_names[order[j]])
         -> (1, P, 1, B) physical ν̇ in channels 0..n_nu-1 (P = n_nu padded to a multiple of CHANNEL_PAD).
-    The folding is done in float64 and rounded once to float32.
+    The folding is done in float64 and rounded once to float32. Only the factors are folded: 1/σ into the first
+    layer's weights, the output std and mean into the last layer. The input mean stays a subtraction before the first
+    layer: folded into its bias as b − W μ/σ, it cancels against W f/σ in float32 where σ is small against μ (cos φ,
+    cos θ, the cruise speed) and cost a trained model a tenfold larger rollout error than torch's own.
     """
 
     def __init__(self, pinn: Pinn, order: list[int]) -> None:
@@ -80,17 +83,19 @@ class FoldedNet(nn.Module):
             in_mean, in_std = pinn.in_mean.double()[order], pinn.in_std.double()[order]
             out_mean, out_std = pinn.out_mean.double()[:n_nu], pinn.out_std.double()[:n_nu]
             ws[0] = ws[0][:, order]
-            # (f - μ)/σ into layer 1; y·s + m into the last layer, keeping the ν̇ rows only (τ is not integrated)
-            bs[0] = bs[0] - ws[0] @ (in_mean / in_std)
+            # 1/σ into layer 1 (μ is subtracted in forward); y·s + m into the last layer, ν̇ rows only (τ is not
+            # integrated)
             ws[0] = ws[0] / in_std
             ws[-1], bs[-1] = ws[-1][:n_nu] * out_std[:, None], bs[-1][:n_nu] * out_std + out_mean
             ws[-1], bs[-1] = _pad_rows(ws[-1], bs[-1], CHANNEL_PAD)
+        self.register_buffer("in_mean", in_mean.float()[None, :, None, None].contiguous())
         for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
             self.register_buffer(f"w{i}", w.float()[:, :, None, None].contiguous())
             self.register_buffer(f"b{i}", b.float().contiguous())
         self.n_layers = len(ws)
 
     def forward(self, z: Tensor) -> Tensor:
+        z = z - self.in_mean
         for i in range(self.n_layers):
             z = nn.functional.conv2d(z, getattr(self, f"w{i}"), getattr(self, f"b{i}"))
             if i < self.n_layers - 1:
