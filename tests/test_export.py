@@ -189,3 +189,23 @@ def test_cli_exports_and_verifies_a_checkpoint(tmp_path: Path, dataset_path: Pat
     assert main([str(ckpt), "--out-dir", str(tmp_path / "o"), "--variant", "6dof"]) == 2
     with pytest.raises(ExportError, match="horizon"):
         ExportConfig(horizon=0)
+
+
+def test_channel_layout_is_as_precise_as_torch_with_trained_like_scaling(dataset_path: Path, tmp_path: Path) -> None:
+    """Parity of the folded channel graph under data-fitted scaling, σ of cos φ, cos θ at the floor (μ/σ ≈ 1000).
+
+    (The cancellation that folding μ into the bias caused was found on a trained checkpoint; random weights do not
+    amplify it past 1e-5, so this is a parity check on realistic scaling, not a reproduction of that failure.)"""
+    from export.training import fit_scaling, trajectories
+    from runtime.dataset import load_dataset
+
+    torch.manual_seed(3)
+    config = PinnConfig(variant="6dof", hidden_layers=3, width=32)
+    in_mean, in_std, out_mean, out_std = fit_scaling(config, trajectories(load_dataset(dataset_path), "train", "6dof"))
+    for name in ("cos_phi", "cos_theta"):  # σ at fit_scaling's floor, as a longer run of small roll and pitch gives
+        i = config.input_names.index(name)
+        in_mean[i], in_std[i] = 0.9995, 1e-3
+    pinn = Pinn(config, in_mean, in_std, out_mean, out_std).eval()
+    path = export_graph(pinn, "rollout", tmp_path / "r.onnx", ExportConfig(horizon=6), PROVENANCE)
+    errors = verify_graph(pinn, "rollout", path, ExportConfig(horizon=6), recorded_samples(dataset_path, "6dof"))
+    assert errors["dataset/states"] <= 1e-5 and errors["dataset/costs"] <= 1e-5, errors
