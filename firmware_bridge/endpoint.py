@@ -164,9 +164,15 @@ class MavEndpoint:
         return mav
 
     def reattach(self, port: Port) -> None:
-        """Continue on a new port (after a reconnect): fresh parser, same counters, sequence and signing clock."""
+        """Continue on a new port (after a reconnect): fresh parser, same counters, sequence and signing clock.
+
+        The peers' stream timestamps are kept: a fresh parser would take any frame up to a minute old as a new
+        stream, so a recorded command could be replayed right after a reconnect.
+        """
+        streams = dict(self.mav.signing.stream_timestamps)
         self.port = port
         self.mav = self._new_parser(self.mav.seq, self.mav.signing.timestamp)
+        self.mav.signing.stream_timestamps.update(streams)
         self._last_seq.clear()
 
     def send(self, msg: mavlink2.MAVLink_message) -> bool:

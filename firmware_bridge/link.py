@@ -159,6 +159,7 @@ class RuntimeLink:
         self.board_state: BoardState | None = None
         self.board_report: BoardReport | None = None
         self.servo_output: ServoOutput | None = None
+        self.servo_outputs: deque[ServoOutput] = deque(maxlen=256)  # the latest ones, oldest first
         self.statustexts: deque[tuple[int, str]] = deque(maxlen=100)
         self._statustext_count = 0
         self._connect()
@@ -296,6 +297,7 @@ class RuntimeLink:
                                msg.custom_mode, msg.system_status)  # fmt: skip
         elif kind == "SERVO_OUTPUT_RAW":
             self.servo_output = decode_servo_output(msg, self.config.limits)
+            self.servo_outputs.append(self.servo_output)
         elif kind == "SYS_STATUS":
             self.board_report = decode_board_report(msg)
         elif kind == "STATUSTEXT":

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import select
+import termios
 import time
 from typing import Protocol
 
@@ -59,7 +60,11 @@ class SerialPort:
             self._fd: int | None = self._serial.fileno()
         except (AttributeError, OSError, serial.SerialException):  # io.UnsupportedOperation is an OSError
             self._fd = None  # loop:// has no file descriptor; poll it instead
-        self._serial.reset_input_buffer()  # bytes left from before we opened are stale
+        try:
+            self._serial.reset_input_buffer()  # bytes left from before we opened are stale
+        except (serial.SerialException, OSError, termios.error) as exc:  # the device went away since the open
+            self._serial.close()
+            raise PortError(f"cannot open port {url!r}: flushing its input failed: {exc}") from exc
 
     def __enter__(self) -> SerialPort:
         return self

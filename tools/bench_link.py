@@ -89,8 +89,9 @@ def throughput(seconds: float, baud: int, profile: str) -> None:
 def _frame_bytes() -> int:
     """Bytes of one SET_ACTUATOR_CONTROL_TARGET and one SERVO_OUTPUT_RAW frame as the link sends them."""
     mav = mavlink2.MAVLink(None, 1, 1)
-    command = mav.set_actuator_control_target_encode(2**40, 0, 1, 1, command_to_controls(ActuatorCommand(9, 0.1, 0.1),
-                                                                                         MICRO_AUV_ACTUATORS))
+    command = mav.set_actuator_control_target_encode(
+        2**40, 0, 1, 1, command_to_controls(ActuatorCommand(9, 0.1, 0.1), MICRO_AUV_ACTUATORS)
+    )
     servo = encode_servo_output(mav, 2**31, ActuatorCommand(9, 0.1, 0.1), MICRO_AUV_ACTUATORS)
     return len(command.pack(mav)) + len(servo.pack(mav))
 
@@ -110,6 +111,8 @@ def latency(samples: int, baud: int) -> None:
                         delays_ms.append(1e3 * (time.perf_counter() - t0))
                         break
                 link.poll(0.05 - (time.perf_counter() - t0) % 0.05)  # commands at about 20 Hz
+    if not delays_ms:
+        raise BenchError("no command showed up in SERVO_OUTPUT_RAW within 1 s")
     missed = samples - len(delays_ms)
     delays_ms.sort()
     p99 = delays_ms[min(len(delays_ms) - 1, math.ceil(0.99 * len(delays_ms)) - 1)]

@@ -203,14 +203,13 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
     plant = SimulatorPlant(Simulator(dt_plant_s=1.0 / args.plant_rate), args.initial_speed, args.initial_thrust)
     config.telemetry_every(plant.dt_s)
     key = load_signing_key(args.signing_key) if args.signing_key else None
-    port, path = _open_port(args)
     flags = {"stop": False, "replug": False}
     signal.signal(signal.SIGTERM, lambda *_: flags.update(stop=True))
     signal.signal(signal.SIGINT, lambda *_: flags.update(stop=True))
     signal.signal(signal.SIGUSR1, lambda *_: flags.update(replug=True))
     deadline = math.inf if args.exit_after is None else time.monotonic() + args.exit_after
     log_file = open(args.command_log, "a", encoding="ascii") if args.command_log else None  # noqa: SIM115
-    current = [port]
+    current: list[Port] = []  # the port in use; opened inside the try below so that it is always closed
 
     def new_port() -> Port | None:
         if not flags["replug"] or not isinstance(current[0], PtyPort):
@@ -226,17 +225,21 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
         log_file.write(f"{t_s:.6f},{c.thrust_n!r},{c.elevator_rad!r},{c.rudder_rad!r}\n")
 
     try:
+        port, path = _open_port(args)
+        current.append(port)
         print(path, file=out, flush=True)
         board = Board(config, plant, MavEndpoint(port, config.system_id, config.component_id, key),
                       log_command if log_file else None)  # fmt: skip
         board.run(lambda: flags["stop"] or time.monotonic() >= deadline, new_port)
         print(json.dumps(board.stats().as_dict()), file=out, flush=True)
     finally:
-        current[0].close()
+        pty_port = current[0] if current and isinstance(current[0], PtyPort) else None
+        if pty_port and args.link and os.path.islink(args.link) and os.readlink(args.link) == pty_port.path:
+            Path(args.link).unlink()  # ours, not one a newer board put there
+        if current:
+            current[0].close()
         if log_file is not None:
             log_file.close()
-        if args.link and not args.port and os.path.islink(args.link):
-            Path(args.link).unlink()
     return 0
 
 
