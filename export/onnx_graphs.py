@@ -1,15 +1,15 @@
 """The torch modules traced into ONNX: the dynamics graph F_PINN and the fused MPPI rollout-cost graph.
 
 Layouts of the network inside the rollout graph (chosen at export, recorded in the metadata as `layout`):
-    batch     the Pinn as trained: (B, C) activations, MatMul/Gemm nodes. Runs as is on every execution provider.
-    channels  the same weights as 1x1 convolutions over activations laid out (1, C, 1, B), the input and output
-              scaling folded into the first and last layer, and the output rows the rollout needs (ν̇, or τ when
-              ν̇ follows from τ) padded with zero rows to a multiple of 16 channels. onnxruntime's CPU provider then
-              runs its blocked (NCHWc) convolution kernels with the activation fused; Conv 1x1 is a standard op
-              that the CUDA and TensorRT providers run too. Same fp32 arithmetic up to rounding.
-
-The rollout graph reuses `Pinn.features`, `Pinn.rate` and `Pinn.step` (eq 1, 3, 23) and `runtime.cost` (eq 24), so the
-graph holds the training code's own rollout and the runtime's own objective.
+    batch     `RolloutGraph`: the Pinn as trained, (B, C) activations, MatMul/Gemm nodes; it unrolls `Pinn.step`
+              (`Pinn.features`, `Pinn.rate`, eq 1, 3, 23) itself, so the graph holds the training code's own rollout.
+    channels  `ChannelRollout`: the same weights as 1x1 convolutions over activations laid out (1, C, 1, K), the
+              scaling factors folded into the first and last layer, the ν̇ output rows padded with zero rows to a
+              multiple of 16 channels, and ψ and the position integrated after the loop (see the class). onnxruntime's
+              CPU provider then runs its blocked (NCHWc) convolution kernels with tanh fused; Conv 1x1 is a standard
+              op that the CUDA and TensorRT providers run too. Same fp32 arithmetic up to rounding. Needs a network
+              that predicts ν̇ (not `nu_dot_from_tau`).
+Both score with `runtime.cost.rollout_cost` (eq 24), the runtime's own objective.
 
 References:
     [paper] eq (11), (23), (24).
