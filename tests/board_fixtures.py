@@ -76,7 +76,6 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float, step: Callable[[], 
     raise TimeoutError(f"condition not met within {timeout_s} s")
 
 
-
 class RawClient:
     """A plain pymavlink MAVLink 2 (`common`) endpoint on a pyserial port: no project code on the wire path.
 

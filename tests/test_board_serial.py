@@ -58,6 +58,8 @@ def test_help_and_bad_arguments() -> None:
     assert subprocess.run([*cmd, "--help"], capture_output=True, timeout=30).returncode == 0
     bad = subprocess.run([*cmd, "--failsafe-timeout", "-1"], capture_output=True, text=True, timeout=30)
     assert bad.returncode != 0 and bad.stderr.count("\n") == 1 and "command_timeout_s=-1.0" in bad.stderr
+    slew = subprocess.run([*cmd, "--fin-slew", "0"], capture_output=True, text=True, timeout=30)
+    assert slew.returncode == 1 and slew.stderr.count("\n") == 1 and "fin_slew_rad_s=0.0" in slew.stderr
 
 
 def test_stock_pymavlink_client_sees_a_submarine_and_its_attitude(tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -75,7 +77,7 @@ def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
             first = wait_for(lambda: link.read_state(0.05), 10.0)
             assert link.profile is SensorProfile.SIMULATION and first.has_velocity and first.u_m_s > 0.5
             t0_wall, t0_board = time.monotonic(), first.board_time_s
-            cmd = ActuatorCommand(15.0, math.radians(20.0), math.radians(-5.0))
+            cmd = ActuatorCommand(15.0, math.radians(35.0), math.radians(-5.0))  # 3.5 board s of slewing to 35°
             link.send_actuators(cmd)
             wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1700, 5.0, lambda: _pump(link))
             start = link.servo_output
@@ -87,20 +89,23 @@ def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
             while time.monotonic() < end_wall:
                 link.send_actuators(cmd)
                 link.poll(0.01)
-            record = wait_for(lambda: link.read_state(0.05), 5.0)
+            wait_for(lambda: link.read_state(0.05), 5.0)
             out = link.servo_output
             assert out is not None and start is not None
             dt_board = (out.time_usec - start.time_usec) / 1e6
             rate_deg_s = math.degrees(out.command.elevator_rad - start.command.elevator_rad) / dt_board
             assert 8.0 < rate_deg_s <= 10.0 + 0.1 / dt_board  # PWM quantisation: 0.1° per µs
-            wall = time.monotonic() - t0_wall
-            assert record.board_time_s - t0_board == pytest.approx(SPEED * wall, rel=0.5)
             # Out of range: 60 N is twice the thrust range; the board clamps to 30 N (1900 µs) and says so.
             link.send_actuators(ActuatorCommand(60.0, 0.0, 0.0))
             wait_for(lambda: link.servo_output.pwm_us[0] == 1900, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
             wait_for(lambda: any("clamped" in t for _, t in link.statustexts), 5.0, lambda: _pump(link))
             link.send_actuators(cmd)
             wait_for(lambda: link.board_report and link.board_report.clamped_commands == 1, 5.0, lambda: _pump(link))
+            # Board time ran at SPEED times wall time (measured over the whole test, so that scheduling delays of
+            # either process weigh little).
+            record = wait_for(lambda: link.read_state(0.05), 5.0)
+            wall = time.monotonic() - t0_wall
+            assert record.board_time_s - t0_board == pytest.approx(SPEED * wall, rel=0.5)
         stats = board.stop()
     assert stats["commands_clamped"] == 1 and stats["commands_applied"] >= 3
     assert stats["link"]["crc_errors"] == 0 and stats["overruns"] == 0
@@ -124,6 +129,7 @@ def test_failsafe_neutral_after_the_command_timeout_and_resume(tmp_path) -> None
             wait_for(lambda: link.board_state is BoardState.FAILSAFE, 3 * timeout_s / speed + 3, lambda: _pump(link))
             seen_wall = time.monotonic()
             neutral = link.servo_output
+            outputs = list(link.servo_outputs)
             assert neutral is not None and neutral.pwm_us == (1500, 1500, 1500)
             wait_for(lambda: any("failsafe: no valid command" in t for _, t in link.statustexts), 3.0,
                      lambda: _pump(link))  # fmt: skip
@@ -136,11 +142,33 @@ def test_failsafe_neutral_after_the_command_timeout_and_resume(tmp_path) -> None
         stats = board.stop()
     applied = _command_log(log)
     last_before = max(t for t, *_ in applied if t * 1e6 < neutral.time_usec)
-    to_neutral_s = neutral.time_usec / 1e6 - last_before
+    # The first neutral output after that command: a busy test process may read several outputs in one poll.
+    first_neutral_us = min(
+        o.time_usec for o in outputs if o.pwm_us == (1500, 1500, 1500) and o.time_usec > last_before * 1e6
+    )
+    to_neutral_s = first_neutral_us / 1e6 - last_before
     print(f"failsafe: last command to neutral {to_neutral_s:.3f} board s (timeout {timeout_s} s)")
     assert timeout_s <= to_neutral_s <= timeout_s + 0.3
-    assert (seen_wall - last_sent_wall) * speed == pytest.approx(timeout_s, rel=0.4)
+    # In wall time the failsafe comes timeout_s / speed after the last command, never sooner; later only by as much
+    # as the two processes were kept waiting on a loaded machine.
+    assert 0.6 * timeout_s / speed <= seen_wall - last_sent_wall <= timeout_s / speed + 1.0
     assert stats["failsafe_entries"] == 1 and stats["state"] == "ACTIVE"
+
+
+def test_heartbeats_at_1_hz_both_ways() -> None:
+    window_s = 4.5  # 4 or 5 heartbeats at 1 Hz; the bounds tell 1 Hz from 0.5 Hz and 2 Hz
+    with running_board("--speed", str(SPEED)) as board:
+        with _link(board.path) as link:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < window_s:
+                link.poll(0.05)
+            open_s = time.monotonic() - t0
+            sent = link.stats().link.frames_sent  # no commands: the runtime sent heartbeats only
+        with RawClient(board.path) as listener:
+            heartbeats = listener.receive(window_s, {"HEARTBEAT"})
+        stats = board.stop()
+    assert stats["link"]["frames_received"] == sent and open_s - 1 <= sent <= open_s + 2
+    assert 3 <= len(heartbeats) <= 6 and {m.type for m in heartbeats} == {mavlink2.MAV_TYPE_SUBMARINE}
 
 
 def test_failsafe_on_lost_controller_heartbeat() -> None:
@@ -268,9 +296,12 @@ def test_runtime_reconnects_when_the_port_goes_away_and_when_the_board_restarts(
             wait_for(lambda: link.stats().disconnects == 1 and link.stats().connects == 2, 10.0, lambda: _pump(link))
             after = wait_for(lambda: link.read_state(0.05), 10.0)
             assert after.time_boot_ms > before.time_boot_ms and link.stats().board_restarts == 0
+            # A restart shows as the board clock going back: run this board's clock well past where the restarted
+            # one (at speed 1, its clock starting when its pty appears) can be when the runtime first reads it.
+            wait_for(lambda: (r := link.read_state(0.05)) is not None and r.time_boot_ms >= 10_000, 10.0)
             board.stop()
             wait_for(lambda: not link.board_alive, 5.0, lambda: _pump(link))  # link loss detected
-            with running_board("--speed", str(SPEED), "--link", stable):  # the emulator restarted
+            with running_board("--speed", "1", "--link", stable):  # the emulator restarted
                 wait_for(lambda: link.stats().connects == 3, 10.0, lambda: _pump(link))
                 wait_for(lambda: link.stats().board_restarts == 1, 10.0, lambda: _pump(link))
                 assert link.read_state(2.0) is not None

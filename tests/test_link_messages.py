@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.board import ActuatorDrive, BoardConfig, BoardConfigError
 from firmware_bridge.endpoint import MavEndpoint, SigningKeyError, load_signing_key
-from firmware_bridge.link import LinkConfig, LinkConfigError
+from firmware_bridge.link import CommandError, LinkConfig, LinkConfigError, RuntimeLink
 from firmware_bridge.messages import (
     GRAVITY_M_S2,
     RHO_SEAWATER_KG_M3,
@@ -77,6 +78,30 @@ def test_telemetry_survives_the_wire() -> None:
     assert got.time_boot_ms == RECORD.time_boot_ms and 0.0 <= got.yaw_rad < 2 * math.pi
 
 
+def test_odometry_frames_and_quaternion() -> None:
+    """ODOMETRY: LOCAL_NED position, BODY_FRD velocities, q (w, x, y, z) rotating body into NED (ZYX Euler)."""
+    tx, rx = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 191)
+    (odo,) = [
+        m for msg in encode_telemetry(tx, RECORD, SensorProfile.SIMULATION)
+        for m in rx.parse_buffer(msg.pack(tx)) or [] if m.get_type() == "ODOMETRY"
+    ]  # fmt: skip
+    assert (odo.frame_id, odo.child_frame_id) == (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD)
+    assert (odo.x, odo.y, odo.z, odo.vx, odo.vz) == pytest.approx((12.0, -3.0, 4.2, 1.3, -0.02), abs=1e-6)
+    w, x, y, z = odo.q
+    r_q = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+    phi, theta, psi = RECORD.roll_rad, RECORD.pitch_rad, RECORD.yaw_rad
+    rz = np.array([[math.cos(psi), -math.sin(psi), 0], [math.sin(psi), math.cos(psi), 0], [0, 0, 1]])
+    ry = np.array([[math.cos(theta), 0, math.sin(theta)], [0, 1, 0], [-math.sin(theta), 0, math.cos(theta)]])
+    rx_ = np.array([[1, 0, 0], [0, math.cos(phi), -math.sin(phi)], [0, math.sin(phi), math.cos(phi)]])
+    assert math.sqrt(w * w + x * x + y * y + z * z) == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(r_q, rz @ ry @ rx_, atol=1e-6)  # zyx convention: R = Rz(ψ) Ry(θ) Rx(φ)
+    assert math.isnan(odo.pose_covariance[0]) and math.isnan(odo.velocity_covariance[0])  # unknown, per MAVLink
+
+
 def test_field_profile_has_no_velocity_and_adds_noise() -> None:
     measured = SensorModel(SensorProfile.FIELD, NoiseConfig(seed=3)).measure(RECORD)
     assert measured.u_m_s is None and measured.north_m is None
@@ -136,6 +161,17 @@ def test_link_config_validation() -> None:
     assert "signing_key" not in repr(LinkConfig(port="loop://", signing_key=bytes(32)))
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_runtime_never_sends_a_non_finite_command(bad: float) -> None:
+    with RuntimeLink(LinkConfig(port="loop://")) as link:
+        before = link.stats()
+        with pytest.raises(CommandError, match="must be finite"):
+            link.send_actuators(ActuatorCommand(1.0, bad, 0.0))
+        after = link.stats()
+    assert before.connected and after.link.frames_sent == before.link.frames_sent  # the heartbeat at connect only
+    assert after.commands_sent == 0
+
+
 def test_signing_key_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
     good = tmp_path / "k"
     good.write_text("ab" * 32 + "\n")
@@ -185,6 +221,21 @@ def test_bad_signature_from_the_future_does_not_lock_out_good_frames() -> None:
         assert len(rx.receive(0.1)) == 1
 
 
+def test_replay_is_rejected_after_a_reconnect() -> None:
+    """A re-plugged port gets a fresh parser; the peers' stream timestamps must survive it."""
+    key = bytes(range(32))
+    with SerialPort("loop://") as port:
+        rx, tx = MavEndpoint(port, 1, 1, key), MavEndpoint(port, 1, 191, key)
+        frame = bytes(_heartbeat(tx).pack(tx.mav))
+        port.write(frame)
+        assert len(rx.receive(0.1)) == 1
+        rx.reattach(port)
+        port.write(frame)  # recorded before the reconnect, seconds old: within pymavlink's new-stream minute
+        assert rx.receive(0.1) == [] and rx.counters.replayed == 1
+        tx.send(_heartbeat(tx))
+        assert len(rx.receive(0.1)) == 1
+
+
 def test_simulator_plant_reads_gravity_at_rest() -> None:
     plant = SimulatorPlant(Simulator())
     plant.advance(ActuatorCommand(0.0, 0.0, 0.0), 0.5)
@@ -225,9 +276,12 @@ def test_fault_wrapper_injects_at_the_set_rates() -> None:
 
 
 def test_firmware_bridge_imports_only_its_own_layer() -> None:
+    """Beyond the standard library: pymavlink (and its fastcrc), pyserial, numpy; never tools, runtime, export."""
     code = (
-        "import sys, firmware_bridge.board, firmware_bridge.link, firmware_bridge.sensors; "
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'tools', 'runtime', 'export', 'torch'}))"
+        "import json, sys, firmware_bridge.board, firmware_bridge.link, firmware_bridge.sensors; "
+        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules} - set(sys.stdlib_module_names))))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    assert out.stdout.strip() == "[]"
+    imported = {m for m in json.loads(out.stdout) if not m.startswith("_")}  # _-names: site and editable-install hooks
+    assert "firmware_bridge" in imported
+    assert imported <= {"firmware_bridge", "pymavlink", "fastcrc", "serial", "numpy"}, imported

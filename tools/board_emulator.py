@@ -23,11 +23,13 @@ import signal
 import sys
 import time
 import tty
+from dataclasses import replace
 from pathlib import Path
 from typing import NoReturn, TextIO
 
 import numpy as np
 
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.board import Board, BoardConfig, BoardConfigError, PlantError
 from firmware_bridge.endpoint import MavEndpoint, SigningKeyError, load_signing_key
 from firmware_bridge.messages import ActuatorCommand, SensorProfile, TelemetryRecord, wrap_two_pi
@@ -150,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant-rate", type=float, default=20.0, help="plant steps per board second (20)")
     p.add_argument("--failsafe-timeout", type=float, default=3.0, help="board s without a valid command (3)")
     p.add_argument("--heartbeat-timeout", type=float, default=3.0, help="wall s without controller heartbeat (3)")
+    p.add_argument("--fin-slew", type=float, default=10.0, help="protective fin command slew limit, °/s (Table 4: 10)")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (64 hex digits); unsigned link without")
     p.add_argument("--initial-speed", type=float, default=0.0, help="initial surge speed u, m/s (0)")
     p.add_argument("--initial-thrust", type=float, default=0.0, help="initial propeller thrust, N (0)")
@@ -183,6 +186,7 @@ def _config(args: argparse.Namespace) -> BoardConfig:
         command_timeout_s=args.failsafe_timeout,
         heartbeat_timeout_s=args.heartbeat_timeout,
         speed=args.speed,
+        limits=replace(MICRO_AUV_ACTUATORS, fin_slew_rad_s=math.radians(args.fin_slew)),
         noise=noise,
     )
 
