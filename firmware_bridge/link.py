@@ -112,7 +112,9 @@ class LinkStats:
     Attributes:
         connected, connects, disconnects: the port now, and how often it was opened and lost.
         board_alive: a board HEARTBEAT arrived within board_timeout_s. board_state: its last reported state.
-        board_restarts: times the board's clock went backwards (the board restarted).
+        board_restarts: times the board's clock went backwards (the board restarted). As with any MAVLink ground
+            station watching time_boot_ms, a restart is missed when the new board's clock has already passed the
+            old one's last value by the first record after it.
         telemetry_records, incomplete_sets: complete telemetry sets delivered, and sets missing a message.
         commands_sent, commands_unsent: commands written, and commands that could not be (no port, port busy).
         statustexts: STATUSTEXT received.

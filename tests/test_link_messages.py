@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.board import ActuatorDrive, BoardConfig, BoardConfigError
-from firmware_bridge.endpoint import MavEndpoint, SigningKeyError, load_signing_key
+from firmware_bridge.endpoint import MavEndpoint, SigningKeyError, load_signing_key, signing_timestamp_now
 from firmware_bridge.link import CommandError, LinkConfig, LinkConfigError, RuntimeLink
 from firmware_bridge.messages import (
     GRAVITY_M_S2,
@@ -234,6 +234,16 @@ def test_replay_is_rejected_after_a_reconnect() -> None:
         assert rx.receive(0.1) == [] and rx.counters.replayed == 1
         tx.send(_heartbeat(tx))
         assert len(rx.receive(0.1)) == 1
+
+
+def test_signing_rejects_a_stale_timestamp_from_a_new_stream() -> None:
+    """A stream first heard with a timestamp more than a minute behind ours is a replay (pymavlink's rule)."""
+    key = bytes(range(32))
+    with SerialPort("loop://") as port:
+        rx, old = MavEndpoint(port, 1, 1, key), MavEndpoint(port, 1, 191, key)
+        old.mav.signing.timestamp = signing_timestamp_now() - 120 * 100_000  # signed two minutes ago
+        port.write(bytes(_heartbeat(old).pack(old.mav)))
+        assert rx.receive(0.1) == [] and (rx.counters.replayed, rx.counters.bad_signature) == (1, 0)
 
 
 def test_simulator_plant_reads_gravity_at_rest() -> None:
