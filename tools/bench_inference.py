@@ -12,8 +12,12 @@ and each variant's largest relative difference in the costs from torch eager's (
 
 from __future__ import annotations
 
-import logging
 import os
+
+# torch's OpenMP workers otherwise spin after each parallel region and take the core from the row timed next
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import logging  # noqa: E402
 import tempfile
 import time
 from collections.abc import Callable
@@ -229,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     c = pinn.config
     print(f"model: {c.variant}, {c.hidden_layers} x {c.width} {c.activation}, {c.n_in} inputs, substeps {c.substeps}; "
           f"K = {args.samples}, H = {args.horizon}, batch {args.batch}; {args.repeats} interleaved rounds; "
-          f"{os.cpu_count()} CPUs, load average {load0:.2f} before, {load1:.2f} after")  # fmt: skip
+          f"{os.cpu_count()} CPUs, load average {load0:.2f} before, {load1:.2f} after; "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")  # fmt: skip
     print(f"{'':<86} {'median ms':>9} {'p10-p90 ms':>13} {'vs torch':>8} {'rel err':>8}")
     base = {}
     for row, ts, err in results:
