@@ -33,13 +33,13 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from export.checkpoint import CheckpointError, load_checkpoint
+from export.checkpoint import load_checkpoint
 from export.model import Pinn
 from export.onnx_graphs import LAYOUTS, DynamicsGraph, LayoutError, RolloutGraph, rollout_graph
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.cli import OneLineParser, fail
 from runtime.cost import angle_mask
-from runtime.dataset import DatasetError, load_dataset
+from runtime.dataset import load_dataset
 from runtime.kinematics import pitch_out_of_bounds
 from runtime.state import ACTION_NAMES, ACTION_UNITS, ETA_NAMES, ETA_UNITS, NU_DOT_UNITS, NU_NAMES, NU_UNITS, TAU_UNITS
 
@@ -479,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
         provenance = Provenance(dataset=ckpt.dataset, train_config=ckpt.train_config, checkpoint=str(args.checkpoint))
         result = export_model(ckpt.model, args.out_dir, args.name or Path(args.checkpoint).stem, cfg, provenance,
                               _dataset_path(args.dataset, ckpt.dataset))  # fmt: skip
-    except (ExportError, CheckpointError, DatasetError, OSError) as exc:
+    except (ExportError, ValueError, OSError) as exc:  # ValueError: checkpoint, dataset and layout errors
         return fail(parser.prog, exc)
     for kind, path in (("dynamics", result.dynamics), ("rollout", result.rollout)):
         worst = max(result.errors[kind].values()) if result.errors else float("nan")
