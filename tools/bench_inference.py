@@ -39,6 +39,9 @@ from runtime.rollout import RolloutSpec, score
 
 log = logging.getLogger(__name__)
 TARGET_MS = 12.0
+# pause after each timed call: onnxruntime's multi-threaded sessions spin their workers for a while after a run, which
+# would otherwise take the core from the row timed next
+SETTLE_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -197,6 +200,7 @@ def run(pinn: Pinn, recorded: dict[str, np.ndarray], k: int, horizon: int, batch
                     t0 = time.perf_counter()
                     r.call()
                     times[j, i] = time.perf_counter() - t0
+                    time.sleep(SETTLE_S)
         finally:
             for m in models:
                 m.close()
