@@ -3,6 +3,8 @@ selection established by a real run, configuration validation, sharded scoring e
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -136,3 +138,10 @@ def test_shards_score_like_one_session(files: dict[str, Path]) -> None:
         np.testing.assert_allclose(c1, c2, rtol=1e-6)  # a row at another position in a kernel block: 1 ulp
         with pytest.raises(ModelInputError, match="actions have shape"):
             one.score(c["x0"], c["actions"][:, :1], c["reference"], c["a_prev"], w)
+
+
+def test_runtime_side_imports_no_torch() -> None:
+    code = ("import sys, runtime.onnx_model, runtime.rollout, runtime.cost; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'export', 'onnx')]; "
+            "assert not bad, bad")  # fmt: skip
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
