@@ -56,12 +56,12 @@ class TrainConfigError(ValueError):
 class TrainConfig:
     """Training settings, settled at construction.
 
-    Defaults are this project's fast schedule (cosine decay from lr 3e-3, 600 epochs, batch 128); `paper()` gives
+    Defaults are this project's fast schedule (cosine decay from lr 3e-3, 300 epochs, batch 128); `paper()` gives
     §3.3's settings (constant lr 1e-4, batch 128, 10,000 epochs).
     """
 
     steps: int = 7
-    epochs: int = 600
+    epochs: int = 300
     batch_size: int = 128
     lr: float = 3e-3
     lr_min: float = 1e-5

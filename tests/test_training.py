@@ -99,10 +99,16 @@ def test_cli_one_line_errors(sim_ds, field_ds, tmp_path, capsys):
     assert train_cli.main([str(field_path), "--out", str(tmp_path / "x.pt"), "--variant", "6dof"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("auv-train: error:") and "\n" not in err and "simulation" in err
-    nan_path = tmp_path / "nan.npz"
-    nan_path.write_bytes(b"\x00" * 64)
-    assert train_cli.main([str(nan_path), "--out", str(tmp_path / "x.pt")]) == 2
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(b"\x00" * 64)
+    assert train_cli.main([str(corrupt), "--out", str(tmp_path / "x.pt")]) == 2
     assert "\n" not in capsys.readouterr().err.strip()
+    arrays = {k: v.copy() for k, v in sim_ds.arrays.items()}
+    arrays["nu_dot"][1, 3, 0] = np.inf
+    nan_path = save_dataset(Dataset(header=sim_ds.header, arrays=arrays), tmp_path / "nan.npz")
+    assert train_cli.main([str(nan_path), "--out", str(tmp_path / "x.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "non-finite" in err and "nu_dot" in err
     with pytest.raises(SystemExit) as exc:
         train_cli.main([str(field_path), "--out", "x.pt", "--width", "abc"])
     assert exc.value.code == 2

@@ -11,6 +11,7 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -108,7 +109,7 @@ def report(scores: ForecastScores) -> str:
     return "\n".join(lines)
 
 
-def evaluate_model(model: Pinn, test: Trajectories, header: dict) -> tuple[ForecastScores, np.ndarray]:  # type: ignore[type-arg]
+def evaluate_model(model: Pinn, test: Trajectories, header: dict[str, Any]) -> tuple[ForecastScores, np.ndarray]:
     return evaluate(model, test, noise_levels(header))
 
 

@@ -71,7 +71,7 @@ def model_config(args: argparse.Namespace, dt_s: float) -> PinnConfig:
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
-    base = TrainConfig.paper() if args.paper else TrainConfig(epochs=300)
+    base = TrainConfig.paper() if args.paper else TrainConfig()
     if args.short:
         base = dataclasses.replace(base, epochs=SHORT_EPOCHS[args.variant])
     over: dict[str, Any] = {}
