@@ -38,6 +38,8 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/auv-bench-datagen
+	$(VENV)/bin/auv-bench-link
+	$(VENV)/bin/auv-bench-inference
 
 clean:
 	rm -rf $(OUT) .pytest_cache .ruff_cache .mypy_cache
