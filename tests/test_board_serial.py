@@ -323,7 +323,7 @@ class _MasterPort:
         return os.write(self.fd, data) == len(data)
 
     def close(self) -> None:
-        pass
+        """The test owns the pty fd and closes it."""
 
 
 def test_field_profile_on_a_given_port_has_no_velocity_and_noisy_sensors() -> None:

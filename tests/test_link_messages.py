@@ -269,7 +269,7 @@ class _Sink:
         return True
 
     def close(self) -> None:
-        pass
+        """Nothing to release: the sink only records what was written."""
 
 
 def test_fault_wrapper_injects_at_the_set_rates() -> None:
