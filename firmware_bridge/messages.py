@@ -221,7 +221,9 @@ def encode_telemetry(
     pressure_hpa = pressure_hpa_from_depth(record.depth_m)
     imu_fields = 0b111111 | mavlink2.HIGHRES_IMU_UPDATED_ABS_PRESSURE | mavlink2.HIGHRES_IMU_UPDATED_TEMPERATURE
     messages = [
-        mav.attitude_encode(t_ms % _UINT32, wrap_pi(record.roll_rad), record.pitch_rad, wrap_pi(record.yaw_rad), *rates),
+        mav.attitude_encode(
+            t_ms % _UINT32, wrap_pi(record.roll_rad), record.pitch_rad, wrap_pi(record.yaw_rad), *rates
+        ),
         mav.highres_imu_encode(
             t_us,
             record.accel_x_m_s2,
