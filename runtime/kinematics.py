@@ -87,10 +87,15 @@ def eta_rate(eta: Any, nu: Any) -> Any:
     return xp.concatenate([position_rate(att, nu[..., 0:3]), attitude_rate(att, nu[..., 3:6])], -1)
 
 
+def wrap_pi(angle: Any) -> Any:
+    """Angle wrapped to [-π, π) (numpy arrays or floats)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
 def wrap_angles(eta: np.ndarray) -> np.ndarray:
     """Return η with φ wrapped to [-π, π) and ψ to [0, 2π) as §2.1 bounds them; θ is left as is (see below)."""
     out = np.array(eta, dtype=float, copy=True)
-    out[..., 3] = (out[..., 3] + math.pi) % (2 * math.pi) - math.pi
+    out[..., 3] = wrap_pi(out[..., 3])
     out[..., 5] = out[..., 5] % (2 * math.pi)
     return out
 

@@ -50,7 +50,7 @@ def test_simulation_dataset_content(sim_ds) -> None:  # type: ignore[no-untyped-
     assert np.abs(np.diff(action[..., 1:], axis=1)).max() <= 10 * DEG + 1e-9
     assert np.all((sim_ds["action_pwm"] >= 1100) & (sim_ds["action_pwm"] <= 1900))
     # The PID really tracks heading: the error is small once past the start.
-    from tools.sim.pid import wrap_pi
+    from runtime.kinematics import wrap_pi
 
     err = wrap_pi(sim_ds["reference"][:, 20:, 0] - sim_ds["eta"][:, 20:, 5])
     assert np.sqrt(np.mean(err**2)) < 20 * DEG

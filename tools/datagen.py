@@ -23,7 +23,7 @@ import numpy as np
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
 from runtime.cli import OneLineParser, fail
 from runtime.dataset import Dataset, DatasetError, make_dataset, save_dataset
-from runtime.kinematics import pitch_out_of_bounds, wrap_angles
+from runtime.kinematics import pitch_out_of_bounds, wrap_angles, wrap_pi
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust
 from tools.sim.params import MICRO_AUV_HYDRO
 from tools.sim.pid import AttitudePid, PidMode
@@ -205,7 +205,7 @@ def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.n
         rates_dot[:, k] = np.tensordot(tau, window, axes=(0, 0)) / float(tau @ tau)
     att_sigma = np.array([cfg.attitude_noise_rad, cfg.attitude_noise_rad, cfg.heading_noise_rad])
     att = eta[..., 3:6] + rng.normal(0.0, 1.0, size=(b, n, 3)) * att_sigma
-    att[..., 0] = (att[..., 0] + math.pi) % (2 * math.pi) - math.pi
+    att[..., 0] = wrap_pi(att[..., 0])
     att[..., 2] = att[..., 2] % (2 * math.pi)
     depth = eta[..., 2] + rng.normal(0.0, cfg.depth_noise_m, size=(b, n))
     return {"att": att, "rates": rates, "rates_dot": rates_dot, "depth": depth}

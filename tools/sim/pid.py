@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_bridge.actuators import ActuatorLimits
+from runtime.kinematics import wrap_pi
 
 
 class PidMode(enum.Enum):
@@ -52,11 +53,6 @@ class PidState:
 
     integral: np.ndarray
     last_cmd: np.ndarray
-
-
-def wrap_pi(angle: np.ndarray) -> np.ndarray:
-    """Angle wrapped to [-π, π)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 class AttitudePid:
