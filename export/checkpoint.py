@@ -3,7 +3,8 @@
 A checkpoint is one `torch.save` file of plain types and tensors (loaded with `weights_only=True`):
     format "auv-pinn-checkpoint", version 1, model_config (PinnConfig.as_dict), state_dict (weights and scaling
     buffers), vehicle (constants), dataset {sha256, profile, generator, path}, train_config, epoch,
-    optimizer_state, rng_state, history (loss per epoch), wall_s.
+    optimizer_state, rng_state, history (loss per epoch), wall_s, selection (which epoch's weights these are, when
+    chosen on the validation split; empty: the last epoch's).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ class Checkpoint:
     rng_state: torch.Tensor | None
     history: list[dict[str, float]] = field(default_factory=list)
     wall_s: float = 0.0
+    selection: dict[str, Any] = field(default_factory=dict)
 
 
 def save_checkpoint(
@@ -54,6 +56,7 @@ def save_checkpoint(
     optimizer_state: dict[str, Any] | None = None,
     history: list[dict[str, float]] | None = None,
     wall_s: float = 0.0,
+    selection: dict[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint atomically (temporary file, then rename); returns the path."""
     path = Path(path)
@@ -71,6 +74,7 @@ def save_checkpoint(
         "rng_state": torch.get_rng_state(),
         "history": history or [],
         "wall_s": float(wall_s),
+        "selection": selection or {},
     }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(blob, tmp)
@@ -113,4 +117,5 @@ def load_checkpoint(path: str | Path, variant: str | None = None) -> Checkpoint:
         rng_state=blob.get("rng_state"),
         history=list(blob.get("history") or []),
         wall_s=float(blob.get("wall_s", 0.0)),
+        selection=dict(blob.get("selection") or {}),
     )

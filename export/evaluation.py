@@ -46,6 +46,13 @@ def noise_levels(header: dict[str, Any]) -> dict[str, float]:
         if key in g:
             for n in names:
                 noise[n] = float(g[key])
+    if "gyro_noise_rad_s" in g and header.get("version", 1) >= 2:
+        # Version 2 rate samples average the 20 Hz gyro over the derivative window (white noise / √n); the
+        # per-run bias stays whole.
+        n_avg = 2 * int(round(g["derivative_window_s"] / (2 * g["dt_plant_s"]))) + 1
+        sigma = math.hypot(g["gyro_noise_rad_s"] / math.sqrt(n_avg), g.get("gyro_bias_rad_s", 0.0))
+        for n in ("p", "q", "r"):
+            noise[n] = sigma
     return noise
 
 
@@ -145,6 +152,13 @@ class ForecastScores:
             "mse_rates": float(np.mean(self.mse[rates])),
             "diverged": float(self.diverged.sum()),
         }
+
+    def selection_score(self) -> float:
+        """One number to select a model on (higher is better): the pooled mean R² of ν (6dof) or of the rates
+        (attitude); −inf if any forecast diverged."""
+        s = self.summary()
+        value = s["pooled_mean_nu" if self.variant == "6dof" else "pooled_mean_rates"]
+        return value if math.isfinite(value) and not self.diverged.any() else -math.inf
 
     def targets_met(self) -> dict[str, bool]:
         s = self.summary()

@@ -26,7 +26,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -125,6 +125,8 @@ class Trajectories:
         a_prev: (n, T, 3) the action held over the previous step (a_prev[:, 0] = a[:, 0]).
         nu_dot: (n, T, n_nu) derivative labels (true ν̇, or the rates' derivative from the measured gyro).
         angle_index: indices of x that are angles (wrapped differences).
+        x_true: x with the measured rates replaced by the true ones where the dataset carries them as
+            diagnostics (field profile), else None: for scoring against the truth, never for training.
     """
 
     x: np.ndarray
@@ -132,6 +134,7 @@ class Trajectories:
     a_prev: np.ndarray
     nu_dot: np.ndarray
     angle_index: tuple[int, ...]
+    x_true: np.ndarray | None = None
 
 
 def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
@@ -149,6 +152,7 @@ def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
                 0, 1, 2)  # fmt: skip
     else:
         x, nu_dot, angles = np.concatenate([d["att"], d["rates"]], -1), d["rates_dot"], (0, 1, 2)
+    x_true = np.concatenate([d["att"], d["rates_true"]], -1) if "rates_true" in d else None
     a = d["action"]
     for name, arr in (("state", x), ("action", a), ("derivative label", nu_dot)):
         if not np.isfinite(arr).all():
@@ -157,7 +161,7 @@ def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
     if x.shape[1] < 2:
         raise TrainingDataError(f"{split} split: {x.shape[1]} samples per trajectory, need at least 2")
     a_prev = np.concatenate([a[:, :1], a[:, :-1]], 1)
-    return Trajectories(x=x, a=a, a_prev=a_prev, nu_dot=nu_dot, angle_index=angles)
+    return Trajectories(x=x, a=a, a_prev=a_prev, nu_dot=nu_dot, angle_index=angles, x_true=x_true)
 
 
 def wrap(d: Tensor) -> Tensor:
@@ -212,9 +216,13 @@ class TrainResult:
     epochs_done: int
     time_to_target_s: float | None
     epoch_to_target: int | None
+    selection: dict[str, Any] = field(default_factory=dict)
 
 
-Monitor = Callable[[Pinn, int], tuple[dict[str, float], bool]]
+# A monitor forecasts held-out trajectories: (metrics for the history, targets reached, selection score or None).
+# The score (higher is better) must come from the validation split only; the weights of the best-scoring
+# monitored epoch are the ones kept.
+Monitor = Callable[[Pinn, int], tuple[dict[str, float], bool, float | None]]
 
 
 class Trainer:
@@ -257,6 +265,8 @@ class Trainer:
         self.epoch = 0
         self.history: list[dict[str, float]] = []
         self.wall_s = 0.0
+        self.selection: dict[str, Any] = {}
+        self.best_state: dict[str, Tensor] | None = None
         if resume is not None:
             if resume.optimizer_state:
                 self.opt.load_state_dict(resume.optimizer_state)
@@ -340,9 +350,12 @@ class Trainer:
                 raise TrainingDataError(f"epoch {self.epoch}: the loss became {rec['loss']} (diverged)")
             if monitor is not None and (self.epoch % monitor_every == 0 or self.epoch == tc.epochs):
                 self.model.eval()
-                metrics, reached = monitor(self.model, self.epoch)
+                metrics, reached, score = monitor(self.model, self.epoch)
                 self.model.train()
                 rec.update(metrics)
+                if score is not None and (not self.selection or score > self.selection["score"]):
+                    self.selection = {"split": "val", "epoch": self.epoch, "score": score, "wall_s": self.wall_s}
+                    self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
                 if reached and time_to_target is None:
                     time_to_target, epoch_to_target = self.wall_s, self.epoch
                     log.info("target reached at epoch %d after %.1f s", self.epoch, self.wall_s)
@@ -356,12 +369,18 @@ class Trainer:
                 log.info("time budget of %.0f s spent after %d epochs", tc.time_budget_s, self.epoch)
                 break
         bar.close()
+        if self.best_state is not None:
+            self.model.load_state_dict(self.best_state)
+            log.info("kept the weights of epoch %d (best validation score %.4f)", self.selection["epoch"],
+                     self.selection["score"])  # fmt: skip
         if checkpoint_path is not None:
-            self.save(checkpoint_path)
+            self.save(checkpoint_path, final=True)
         self.model.eval()
-        return TrainResult(self.model, self.history, self.wall_s, self.epoch, time_to_target, epoch_to_target)
+        return TrainResult(self.model, self.history, self.wall_s, self.epoch, time_to_target, epoch_to_target,
+                           dict(self.selection))  # fmt: skip
 
-    def save(self, path: str | Path) -> Path:
+    def save(self, path: str | Path, final: bool = False) -> Path:
+        """Checkpoint the current weights; the final save holds the selected ones and says which epoch."""
         return save_checkpoint(path, self.model, dataset=self.dataset_record(), train_config=self.tc.as_dict(),
                                epoch=self.epoch, optimizer_state=self.opt.state_dict(), history=self.history,
-                               wall_s=self.wall_s)  # fmt: skip
+                               wall_s=self.wall_s, selection=self.selection if final else {})  # fmt: skip

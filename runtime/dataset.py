@@ -1,10 +1,11 @@
-"""The dataset file format, version 1: one `.npz` holding the arrays and a JSON header. No torch needed.
+"""The dataset file format, version 2: one `.npz` holding the arrays and a JSON header. No torch needed.
 
 A file holds `n_trajectories` trajectories of `n_samples` samples each, sampled every `dt_s` seconds; every
 array has shape (n_trajectories, n_samples, *tail). The header (array `__header__`, a JSON string) carries:
 
-    format "auv-pinn-dataset", version 1, profile ("simulation" or "field"), dt_s, dt_plant_s,
-    fields {name: {tail, units, names, description}}, split {train: [...], test: [...]},
+    format "auv-pinn-dataset", version 2, profile ("simulation" or "field"), dt_s, dt_plant_s,
+    fields {name: {tail, units, names, description}}, split {train: [...], test: [...], val: [...]} (val:
+    validation trajectories for model selection, optional, may be empty),
     families [per trajectory], seed, generator {configuration}, vehicle {constants}, hydro {coefficients},
     content_sha256 (SHA-256 over the arrays in name order: name, dtype, shape, bytes).
 
@@ -37,7 +38,7 @@ from runtime.state import (
 )
 
 FORMAT = "auv-pinn-dataset"
-VERSION = 1
+VERSION = 2  # 2: the val split; the field profile's anti-aliased rates and true rates (rates_true)
 HEADER_KEY = "__header__"
 
 
@@ -75,13 +76,18 @@ PROFILES: dict[str, dict[str, FieldSpec]] = {
     "field": {
         **_COMMON,
         "att": FieldSpec((3,), ("rad",) * 3, ("phi", "theta", "psi"), "INS attitude, measured"),
-        "rates": FieldSpec((3,), ("rad/s",) * 3, ("p", "q", "r"), "gyro rates, measured (noise and bias)"),
+        "rates": FieldSpec((3,), ("rad/s",) * 3, ("p", "q", "r"),
+                           "gyro rates, measured (noise and bias), mean of the 20 Hz gyro over the centred window"),
+        "rates_true": FieldSpec((3,), ("rad/s",) * 3, ("p", "q", "r"),
+                                "true body rates at t (diagnostics: what the gyro measures, without its errors)"),
         "rates_dot": FieldSpec((3,), ("rad/s^2",) * 3, ("p", "q", "r"), "angular acceleration from measured rates"),
         "depth": FieldSpec((), ("m",), ("depth",), "depth from the pressure gauge, measured"),
         "reference": FieldSpec((3,), ("rad", "rad", "N"), ("psi_ref", "theta_ref", "thrust_ref"), "PID references"),
     },
 }
 
+
+SPLITS = ("train", "val", "test")  # val: validation trajectories for model selection (optional)
 
 class DatasetError(ValueError):
     """A dataset file is missing, truncated, of another format or version, or holds malformed values."""
@@ -111,10 +117,10 @@ class Dataset:
         return int(self.arrays["t"].shape[0])
 
     def split(self, name: str) -> dict[str, np.ndarray]:
-        """The arrays of the `train` or `test` trajectories."""
-        if name not in ("train", "test"):
-            raise DatasetError(f"split {name!r}: expected 'train' or 'test'")
-        idx = np.asarray(self.header["split"][name], dtype=int)
+        """The arrays of the `train`, `val` or `test` trajectories (`val` may be empty)."""
+        if name not in SPLITS:
+            raise DatasetError(f"split {name!r}: expected one of {', '.join(SPLITS)}")
+        idx = np.asarray(self.header["split"].get(name, []), dtype=int)
         return {k: v[idx] for k, v in self.arrays.items()}
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -233,14 +239,19 @@ def validate(ds: Dataset, where: str) -> None:
         raise DatasetError(f"{where}: 't' is not evenly spaced at dt_s={dt}")
     split = h["split"]
     try:
+        if not isinstance(split, dict) or set(split) - set(SPLITS):
+            raise ValueError(f"expected keys {', '.join(SPLITS)} (val optional)")
         train, test = [int(i) for i in split["train"]], [int(i) for i in split["test"]]
+        val = [int(i) for i in split.get("val", [])]
     except (KeyError, TypeError, ValueError) as exc:
         raise DatasetError(f"{where}: split {split!r} is malformed: {exc}") from exc
-    for i in train + test:
+    for i in train + val + test:
         if not 0 <= i < n_traj:
             raise DatasetError(f"{where}: split index {i} outside 0..{n_traj - 1}")
-    if set(train) & set(test):
-        raise DatasetError(f"{where}: trajectories {sorted(set(train) & set(test))} are in both train and test")
+    parts = {"train": set(train), "val": set(val), "test": set(test)}
+    for one, other in (("train", "test"), ("train", "val"), ("val", "test")):
+        if both := parts[one] & parts[other]:
+            raise DatasetError(f"{where}: trajectories {sorted(both)} are in both {one} and {other}")
     if not train:
         raise DatasetError(f"{where}: the train split is empty")
     digest = content_hash(ds.arrays)

@@ -74,21 +74,53 @@ def test_simulation_dataset_content(sim_ds) -> None:  # type: ignore[no-untyped-
 def test_field_dataset_measures_what_the_micro_auv_measures(field_ds) -> None:  # type: ignore[no-untyped-def]
     assert "nu" not in field_ds.arrays and "eta" not in field_ds.arrays, "no linear velocity without a DVL"
     assert field_ds.header["families"] == ["sine", "sine", "ladder", "polyline", "fast_sine"]
-    assert field_ds.header["split"] == {"train": [0, 1], "test": [2, 3, 4]}
+    assert field_ds.header["split"] == {"train": [0, 1], "val": [], "test": [2, 3, 4]}
+    # The training runs' constant thrusts are stratified over 10-18 N: one per half here.
+    thrust = field_ds["reference"][:, 0, 2]
+    assert 10.0 <= thrust[0] < 14.0 <= thrust[1] < 18.0 and np.all((thrust >= 10.0) & (thrust <= 18.0))
     rates, rates_dot = field_ds["rates"], field_ds["rates_dot"]
     # Angular acceleration is derived from the measured rates: it agrees with their finite difference.
     fd = (rates[:, 2:] - rates[:, :-2]) / 2.0
     assert np.corrcoef(fd[..., 2].ravel(), rates_dot[:, 1:-1, 2].ravel())[0, 1] > 0.8
-    # And carries gyro noise: it is not the simulator's smooth truth.
-    clean = generate(
-        dataclasses.replace(
-            GeneratorConfig(profile="field", n_trajectories=5, duration_s=40.0, n_train=2, seed=3),
-            gyro_noise_rad_s=0.0,
-            gyro_bias_rad_s=0.0,
-        )
-    )
+    # And carries gyro noise: it is not the simulator's smooth truth. The 20 Hz gyro's white noise is averaged
+    # over the 21 readings of the ±0.5 s window (anti-alias decimation), so σ/√21 of it reaches the samples.
+    base = GeneratorConfig(profile="field", n_trajectories=5, duration_s=40.0, n_train=2, seed=3)
+    clean = generate(dataclasses.replace(base, gyro_noise_rad_s=0.0, gyro_bias_rad_s=0.0))
+    white = generate(dataclasses.replace(base, gyro_noise_rad_s=0.005, gyro_bias_rad_s=0.0))
+    np.testing.assert_allclose(clean["rates_true"], field_ds["rates_true"])  # the truth is the same plant
+    # The window's line fit smooths the truth a little (rms, rad/s) — far less than the noise it removes.
+    assert np.sqrt(np.mean((clean["rates"] - clean["rates_true"]) ** 2)) < 1.5e-3
+    sigma = (white["rates"] - clean["rates"])[:, 1:].std()  # sample 0's one-sided window averages fewer
+    assert 0.8 * 0.005 / math.sqrt(21) < sigma < 1.2 * 0.005 / math.sqrt(21)
     noise = rates - clean["rates"]
-    assert 0.002 < noise.std() < 0.02
+    assert 0.001 < noise.std() < 0.02
+
+
+def test_validation_split_is_separate_and_seeded() -> None:
+    cfg = GeneratorConfig(n_trajectories=7, duration_s=20.0, n_train=3, n_val=2, seed=3)
+    ds = generate(cfg)
+    split = ds.header["split"]
+    assert [len(split[k]) for k in ("train", "val", "test")] == [3, 2, 2]
+    assert sorted(split["train"] + split["val"] + split["test"]) == list(range(7))
+    assert ds.split("val")["nu"].shape[0] == 2
+    assert generate(cfg).header["split"] == split
+    default = GeneratorConfig.default("simulation")
+    assert (default.n_trajectories, default.n_train, default.n_val) == (24, 10, 4)  # §3.1.2's 10/10 + 4 val
+    with pytest.raises(ValueError, match="n_val=4: must be in 0..3"):
+        GeneratorConfig(n_trajectories=7, n_train=3, n_val=4)
+
+
+def test_heading_reference_rate_is_capped() -> None:
+    from tools.sim.references import Family, simulation_reference
+
+    t = np.arange(200.0)
+    for seed in range(8):
+        ref = simulation_reference(Family.SINE, np.random.default_rng(seed), t, 6.0, max_turn_rate=0.2)
+        assert np.abs(np.gradient(ref[:, 0], t)).max() <= 0.2 + 1e-12
+    free = simulation_reference(Family.SINE, np.random.default_rng(0), t, 6.0)
+    capped = simulation_reference(Family.SINE, np.random.default_rng(0), t, 6.0, max_turn_rate=0.05)
+    np.testing.assert_allclose(capped[:, 1:], free[:, 1:])  # depth and thrust untouched
+    assert np.abs(np.gradient(free[:, 0], t)).max() > 0.05
 
 
 def test_round_trip(sim_ds, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -104,7 +136,7 @@ def test_round_trip(sim_ds, tmp_path: Path) -> None:  # type: ignore[no-untyped-
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
-        (lambda a, h: h.update(version=2), "version 2 is not supported"),
+        (lambda a, h: h.update(version=1), "version 1 is not supported"),
         (lambda a, h: h.update(format="other"), "format 'other'"),
         (lambda a, h: a.update(nu=a["nu"][:, :, :5]), "'nu' has shape"),
         (lambda a, h: a.pop("nu_dot"), "missing arrays \\['nu_dot'\\]"),
@@ -112,6 +144,8 @@ def test_round_trip(sim_ds, tmp_path: Path) -> None:  # type: ignore[no-untyped-
         (lambda a, h: a["eta"].__setitem__((0, 0, 0), 1.0), "content hash"),
         (lambda a, h: h["fields"]["nu"].update(units=["km/h"] * 6), "'nu' has units"),
         (lambda a, h: h["split"].update(test=h["split"]["train"]), "in both train and test"),
+        (lambda a, h: h["split"].update(val=h["split"]["test"][:1]), "in both val and test"),
+        (lambda a, h: h["split"].update(holdout=[0]), "split .* is malformed"),
         (lambda a, h: a.pop(HEADER_KEY), "no __header__"),
     ],
 )

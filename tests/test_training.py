@@ -114,3 +114,38 @@ def test_cli_one_line_errors(sim_ds, field_ds, tmp_path, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "abc" in err
+
+
+def test_the_best_validation_epoch_is_kept(sim_ds, tmp_path):
+    """The monitor's selection score picks the weights saved: here epoch 2 of 4 scores best."""
+    tc = TrainConfig(steps=2, epochs=4, batch_size=64, seed=2)
+    seen = {}
+
+    def monitor(model, epoch):
+        seen[epoch] = {k: v.clone() for k, v in model.state_dict().items()}
+        return {"probe": float(epoch)}, False, -abs(epoch - 2.0)
+
+    res = Trainer(SMALL, tc, sim_ds).run(tmp_path / "m.pt", monitor=monitor, monitor_every=1, progress=False)
+    assert sorted(seen) == [1, 2, 3, 4] and res.epochs_done == 4
+    assert res.selection["epoch"] == 2 and res.selection["split"] == "val"
+    assert any((seen[2][k] != seen[4][k]).any() for k in seen[2]), "training moved the weights after epoch 2"
+    ck = load_checkpoint(tmp_path / "m.pt")
+    for k, v in ck.model.state_dict().items():
+        torch.testing.assert_close(v, seen[2][k], rtol=0, atol=0)
+    assert ck.selection["epoch"] == 2 and ck.epoch == 4
+
+
+def test_train_cli_selects_on_the_validation_split(tmp_path, capsys):
+    ds = generate(GeneratorConfig(n_trajectories=4, duration_s=30.0, n_train=2, n_val=1, seed=5))
+    path = save_dataset(ds, tmp_path / "d.npz")
+    argv = [str(path), "--out", str(tmp_path / "m.pt"), "--hidden-layers", "2", "--width", "16", "--epochs", "4",
+            "--steps", "2", "--monitor-every", "2", "--no-progress"]  # fmt: skip
+    assert train_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "kept the weights of epoch" in out and "best validation score" in out
+    ck = load_checkpoint(tmp_path / "m.pt")
+    assert ck.selection["epoch"] in (2, 4)
+    assert all("val_pooled_mean_nu" in h for h in ck.history if h["epoch"] in (2.0, 4.0))
+    assert train_cli.main([*argv, "--select", "last"]) == 0
+    assert "kept the weights of the last epoch (4)" in capsys.readouterr().out
+    assert load_checkpoint(tmp_path / "m.pt").selection == {}

@@ -1,11 +1,13 @@
 """Generate the paper's training data: PID-tracked trajectories of the 6-DOF simulator (§3.1.2, §4.2).
 
 Profiles:
-    simulation  20 trajectories x 200 s (sine, ramp and spiral references), seeded 10/10 train/test split;
-                full state, true ν̇, actions and the true τ of eq (8)-(9).
+    simulation  24 trajectories x 200 s (sine, ramp and spiral references), seeded split: 10 train and 10 test
+                as §3.1.2, plus 4 validation trajectories for model selection; full state, true ν̇, actions and
+                the true τ of eq (8)-(9).
     field       10 runs x 120 s as the micro-AUV measures them (§4.2): attitude, gyro rates with noise and
                 bias, depth; no linear velocity; angular acceleration from the measured rates. Training runs
-                track sinusoids, test runs a ladder, a polyline and a high-frequency sine.
+                track sinusoids at thrusts stratified over 10-18 N, test runs a ladder, a polyline and a
+                high-frequency sine.
 
 Control at 1 Hz held between updates (zero-order hold), plant at 20 Hz, samples at 1 Hz.
 """
@@ -27,7 +29,7 @@ from runtime.kinematics import pitch_out_of_bounds, wrap_angles, wrap_pi
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust
 from tools.sim.params import MICRO_AUV_HYDRO
 from tools.sim.pid import AttitudePid, PidMode
-from tools.sim.references import Family, field_reference, simulation_reference
+from tools.sim.references import FIELD_THRUST_N, Family, field_reference, simulation_reference
 from tools.sim.simulator import Simulator
 
 log = logging.getLogger(__name__)
@@ -46,6 +48,7 @@ class GeneratorConfig:
     n_trajectories: int = 20
     duration_s: float = 200.0
     n_train: int = 10
+    n_val: int = 0
     seed: int = 0
     dt_s: float = 1.0
     dt_plant_s: float = 0.05
@@ -56,6 +59,7 @@ class GeneratorConfig:
     heading_noise_rad: float = math.radians(0.5)
     depth_noise_m: float = 0.02
     derivative_window_s: float = 1.0
+    max_turn_rate_rad_s: float = math.radians(12.0)
 
     def __post_init__(self) -> None:
         if self.profile not in ("simulation", "field"):
@@ -64,13 +68,16 @@ class GeneratorConfig:
             raise ValueError(f"n_trajectories={self.n_trajectories}: need at least 2 (train and test)")
         if not 1 <= self.n_train < self.n_trajectories:
             raise ValueError(f"n_train={self.n_train}: must be in 1..{self.n_trajectories - 1}")
+        if not 0 <= self.n_val < self.n_trajectories - self.n_train:
+            raise ValueError(f"n_val={self.n_val}: must be in 0..{self.n_trajectories - self.n_train - 1} "
+                             f"(at least one test trajectory)")  # fmt: skip
         if not (math.isfinite(self.duration_s) and self.duration_s >= 2 * self.dt_s):
             raise ValueError(f"duration_s={self.duration_s!r}: must be at least two samples ({2 * self.dt_s} s)")
         ratio = self.dt_s / self.dt_plant_s
         if self.dt_plant_s <= 0 or abs(ratio - round(ratio)) > 1e-9:
             raise ValueError(f"dt_s={self.dt_s} must be a whole multiple of dt_plant_s={self.dt_plant_s}")
         for name in ("gyro_noise_rad_s", "gyro_bias_rad_s", "attitude_noise_rad", "heading_noise_rad",
-                     "depth_noise_m", "derivative_window_s"):  # fmt: skip
+                     "depth_noise_m", "derivative_window_s", "max_turn_rate_rad_s"):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}={value!r}: must be finite and >= 0")
@@ -78,24 +85,27 @@ class GeneratorConfig:
     @classmethod
     def default(cls, profile: str) -> GeneratorConfig:
         if profile == "field":
-            return cls(profile="field", n_trajectories=10, duration_s=120.0, n_train=7)
-        return cls(profile=profile)
+            return cls(profile="field", n_trajectories=10, duration_s=120.0, n_train=7, n_val=0)
+        return cls(profile=profile, n_trajectories=24, n_train=10, n_val=4)
 
 
 def _families(cfg: GeneratorConfig) -> list[Family]:
     if cfg.profile == "simulation":
         cycle = (Family.SINE, Family.RAMP, Family.SPIRAL)
         return [cycle[i % 3] for i in range(cfg.n_trajectories)]
-    n_test = cfg.n_trajectories - cfg.n_train
-    return [Family.SINE] * cfg.n_train + [FIELD_TEST_FAMILIES[i % 3] for i in range(n_test)]
+    n_fit = cfg.n_train + cfg.n_val
+    return [Family.SINE] * n_fit + [FIELD_TEST_FAMILIES[i % 3] for i in range(cfg.n_trajectories - n_fit)]
 
 
-def _split(cfg: GeneratorConfig, rng: np.random.Generator) -> tuple[list[int], list[int]]:
+def _split(cfg: GeneratorConfig, rng: np.random.Generator) -> dict[str, list[int]]:
+    n_fit = cfg.n_train + cfg.n_val
     if cfg.profile == "simulation":
         perm = rng.permutation(cfg.n_trajectories)
-        return sorted(int(i) for i in perm[: cfg.n_train]), sorted(int(i) for i in perm[cfg.n_train :])
-    # §4.2: training runs track sinusoids; the test runs deliberately differ.
-    return list(range(cfg.n_train)), list(range(cfg.n_train, cfg.n_trajectories))
+        parts = perm[: cfg.n_train], perm[cfg.n_train : n_fit], perm[n_fit:]
+        return {name: sorted(int(i) for i in part) for name, part in zip(("train", "val", "test"), parts, strict=True)}
+    # §4.2: training (and validation) runs track sinusoids; the test runs deliberately differ.
+    return {"train": list(range(cfg.n_train)), "val": list(range(cfg.n_train, n_fit)),
+            "test": list(range(n_fit, cfg.n_trajectories))}  # fmt: skip
 
 
 def generate(cfg: GeneratorConfig, limits: ActuatorLimits = MICRO_AUV_ACTUATORS) -> Dataset:
@@ -103,18 +113,32 @@ def generate(cfg: GeneratorConfig, limits: ActuatorLimits = MICRO_AUV_ACTUATORS)
     seq = np.random.SeedSequence(cfg.seed)
     split_rng, ref_seed, noise_seed = (np.random.default_rng(s) for s in seq.spawn(3))
     families = _families(cfg)
-    train, test = _split(cfg, split_rng)
+    split = _split(cfg, split_rng)
     n_samples = int(round(cfg.duration_s / cfg.dt_s))
     t = np.arange(n_samples) * cfg.dt_s
     b = cfg.n_trajectories
     ref_rngs = [np.random.default_rng(s) for s in ref_seed.bit_generator.seed_seq.spawn(b)]  # type: ignore[attr-defined]
     if cfg.profile == "simulation":
         refs = np.stack(
-            [simulation_reference(f, r, t, cfg.depth0_m) for f, r in zip(families, ref_rngs, strict=True)], 1
+            [
+                simulation_reference(f, r, t, cfg.depth0_m, cfg.max_turn_rate_rad_s)
+                for f, r in zip(families, ref_rngs, strict=True)
+            ],
+            1,
         )
         pid = AttitudePid(limits, PidMode.DEPTH)
     else:
-        refs = np.stack([field_reference(f, r, t) for f, r in zip(families, ref_rngs, strict=True)], 1)
+        # Like a towing-tank campaign planned over the speed envelope: the i-th of the n training runs draws its
+        # thrust from the i-th n-th of the range (stratified), validation and test runs from all of it. Drawn at
+        # random, 7 runs left the lowest test speed outside the training speeds (a 10.1 N ladder run against
+        # 10.9 N and up in training).
+        lo, hi = FIELD_THRUST_N
+        n = cfg.n_train
+        ranges = [(lo + (hi - lo) * i / n, lo + (hi - lo) * (i + 1) / n) for i in range(n)]
+        ranges += [FIELD_THRUST_N] * (b - cfg.n_train)
+        refs = np.stack(
+            [field_reference(f, r, t, rg) for f, r, rg in zip(families, ref_rngs, ranges, strict=True)], 1
+        )
         pid = AttitudePid(limits, PidMode.PITCH)
 
     sim = Simulator(MICRO_AUV_HYDRO, limits, cfg.dt_plant_s)
@@ -169,7 +193,7 @@ def generate(cfg: GeneratorConfig, limits: ActuatorLimits = MICRO_AUV_ACTUATORS)
     meta = {
         "dt_s": cfg.dt_s,
         "dt_plant_s": cfg.dt_plant_s,
-        "split": {"train": train, "test": test},
+        "split": split,
         "families": [f.value for f in families],
         "seed": cfg.seed,
         "generator": dataclasses.asdict(cfg),
@@ -189,26 +213,33 @@ def _steady_surge(thrust_n: np.ndarray) -> np.ndarray:
 
 def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.ndarray, sub: int,
                         half_window: int, rng: np.random.Generator) -> dict[str, np.ndarray]:  # fmt: skip
-    """Sensors of the micro-AUV: INS attitude, gyro (white noise + per-run bias), depth gauge."""
+    """Sensors of the micro-AUV: INS attitude, gyro (white noise + per-run bias), depth gauge.
+
+    The 20 Hz gyro is decimated to the 1 Hz samples as a logger should, through an anti-alias filter: each rate
+    sample is the value at t_k of a line fitted over the centred derivative window (±0.5 s by default, 21
+    readings: the window's mean), which divides the white noise's σ by √21; picking single readings would alias it
+    in whole. The angular acceleration is that line's slope. Near t = 0 the window is one-sided.
+    """
     b, n = eta.shape[0], eta.shape[1]
     bias = rng.normal(0.0, cfg.gyro_bias_rad_s, size=(1, b, 3))
     gyro = plant_rates + bias + rng.normal(0.0, cfg.gyro_noise_rad_s, size=plant_rates.shape)
     idx = np.arange(n) * sub
-    rates = np.swapaxes(gyro[idx], 0, 1)
+    rates = np.zeros((b, n, 3))
     rates_dot = np.zeros((b, n, 3))
     for k, i in enumerate(idx):
         lo, hi = max(0, i - half_window), i + half_window + 1
-        # A centred window where the run allows; near t = 0 a one-sided one (a line fit's slope either way).
         window = gyro[lo:hi]
-        tau = (np.arange(lo, hi) - i) * cfg.dt_plant_s
-        tau = tau - tau.mean()
+        offset = (np.arange(lo, hi) - i) * cfg.dt_plant_s
+        tau = offset - offset.mean()
         rates_dot[:, k] = np.tensordot(tau, window, axes=(0, 0)) / float(tau @ tau)
+        rates[:, k] = window.mean(0) - rates_dot[:, k] * offset.mean()  # the fitted line at t_k
     att_sigma = np.array([cfg.attitude_noise_rad, cfg.attitude_noise_rad, cfg.heading_noise_rad])
     att = eta[..., 3:6] + rng.normal(0.0, 1.0, size=(b, n, 3)) * att_sigma
     att[..., 0] = wrap_pi(att[..., 0])
     att[..., 2] = att[..., 2] % (2 * math.pi)
     depth = eta[..., 2] + rng.normal(0.0, cfg.depth_noise_m, size=(b, n))
-    return {"att": att, "rates": rates, "rates_dot": rates_dot, "depth": depth}
+    rates_true = np.swapaxes(plant_rates[idx], 0, 1)
+    return {"att": att, "rates": rates, "rates_true": rates_true, "rates_dot": rates_dot, "depth": depth}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -218,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--trajectories", type=int, help="number of trajectories (default: the profile's)")
     parser.add_argument("--duration", type=float, help="seconds per trajectory (default: the profile's)")
     parser.add_argument("--train", type=int, help="trajectories in the train split (default: the profile's)")
+    parser.add_argument("--val", type=int, help="validation trajectories (default: the profile's; 0 = none)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -228,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             n_trajectories=args.trajectories or base.n_trajectories,
             duration_s=args.duration or base.duration_s,
             n_train=args.train or base.n_train,
+            n_val=base.n_val if args.val is None else args.val,
             seed=args.seed,
         )
         ds = generate(cfg)

@@ -147,13 +147,24 @@ def main(argv: list[str] | None = None) -> int:
           f"trained {ckpt.epoch} epochs in {ckpt.wall_s:.0f} s")
     print(f"test split of {args.data}: {test.x.shape[0]} trajectories x {test.x.shape[1]} samples, forecast open loop")
     print(report(scores))
+    truth_scores = None
+    if test.x_true is not None:
+        from export.evaluation import score
+
+        truth_scores = score(c.variant, test.x_true, pred, test.angle_index, {**noise_levels(ds.header),
+                             **{n: 0.0 for n in ("p", "q", "r")}})  # fmt: skip
+        print("\nthe same forecast against the true rates (the dataset's rates_true diagnostics; on a vehicle only "
+              "the measured gyro exists, so the figures above are what a field team can check):")
+        print(report(truth_scores))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"summary": scores.summary(), "names": scores.names,
                                                "r2_pooled": scores.r2_pooled.tolist(),
                                                "r2_mean": scores.r2_mean.tolist(),
                                                "r2_median": scores.r2_median.tolist(),
-                                               "r2_per_traj": scores.r2_per_traj.tolist()}, indent=1))  # fmt: skip
+                                               "r2_per_traj": scores.r2_per_traj.tolist(),
+                                               "summary_vs_true_rates": truth_scores.summary() if truth_scores
+                                               else None}, indent=1))  # fmt: skip
     if args.plots:
         out = Path(args.plots)
         out.mkdir(parents=True, exist_ok=True)

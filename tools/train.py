@@ -2,8 +2,10 @@
 
 Default: this project's fast schedule (Adam, cosine decay from lr 3e-3 to 1e-5, batch 128, 300 epochs, N = 7);
 `--paper` gives §3.3's settings (constant lr 1e-4, batch 128, 10,000 epochs). While training, every
-`--monitor-every` epochs the model forecasts the test split (monitoring only: nothing is selected on it), so the
-wall time to reach the R² target is printed along with the total.
+`--monitor-every` epochs the model forecasts the validation split, if the dataset has one, and the test split.
+The weights of the monitored epoch with the best validation forecast are the ones saved (`--select last` keeps the
+last epoch's); the test forecast is monitoring only, nothing is selected on it: it gives the wall time at which
+the R² targets were first met, printed along with the total.
 """
 
 from __future__ import annotations
@@ -93,14 +95,23 @@ def load_pair(data: str, test_data: str | None, variant: str) -> tuple[Dataset, 
 
 
 def fit(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, *, out: Path | None,
-        resume: str | None = None, monitor_every: int = 25, progress: bool = True) -> TrainResult:  # fmt: skip
-    """Train with a test-set monitor that records the time to reach the variant's targets."""
+        resume: str | None = None, monitor_every: int = 25, progress: bool = True,
+        select: str = "val") -> TrainResult:  # fmt: skip
+    """Train with a monitor: the validation forecast selects the weights kept (select="val", when ds has a val
+    split), the test forecast records the time to reach the variant's targets."""
     test = trajectories(test_ds, "test", mc.variant)
     noise = noise_levels(test_ds.header)
+    val = trajectories(ds, "val", mc.variant) if select == "val" and ds.header["split"].get("val") else None
 
-    def monitor(model: Pinn, epoch: int) -> tuple[dict[str, float], bool]:
+    def monitor(model: Pinn, epoch: int) -> tuple[dict[str, float], bool, float | None]:
         s, _ = evaluate(model, test, noise)
-        return {f"test_{k}": v for k, v in s.summary().items()}, all(s.targets_met().values())
+        metrics = {f"test_{k}": v for k, v in s.summary().items()}
+        score = None
+        if val is not None:
+            v, _ = evaluate(model, val, noise_levels(ds.header))
+            metrics.update({f"val_{k}": x for k, x in v.summary().items()})
+            score = v.selection_score()
+        return metrics, all(s.targets_met().values()), score
 
     ckpt = load_checkpoint(resume, variant=mc.variant) if resume else None
     trainer = Trainer(mc, tc, ds, resume=ckpt)
@@ -114,7 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-data", help="dataset whose test split monitors training (default: the same file)")
     parser.add_argument("--out", required=True, help="checkpoint to write")
     parser.add_argument("--resume", help="checkpoint to continue from (same dataset and variant)")
-    parser.add_argument("--monitor-every", type=int, default=25, help="epochs between test forecasts (default 25)")
+    parser.add_argument("--monitor-every", type=int, default=25,
+                        help="epochs between validation and test forecasts (default 25)")  # fmt: skip
+    parser.add_argument("--select", choices=("val", "last"), default="val",
+                        help="weights to keep: the best validation forecast (default, when the dataset has a "
+                             "val split) or the last epoch's")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(parser)
     add_train_args(parser)
@@ -132,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"auv-train: SHORT budget ({tc.epochs} epochs) for the demo; the model is not converged")
         t0 = time.perf_counter()
         res = fit(mc, tc, ds, test_ds, out=Path(args.out), resume=args.resume, monitor_every=args.monitor_every,
-                  progress=not args.no_progress)  # fmt: skip
+                  progress=not args.no_progress, select=args.select)  # fmt: skip
         wall = time.perf_counter() - t0
     except (DatasetError, TrainingDataError, TrainConfigError, ConfigError, CheckpointError, OSError) as exc:
         print(f"auv-train: error: {exc}", file=sys.stderr)
@@ -146,9 +161,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"time to reach the {mc.variant} R² targets: {res.time_to_target_s:.1f} s (epoch {res.epoch_to_target})")
     else:
         print(f"{mc.variant} R² targets not reached at any monitored epoch")
-    shown = {k[5:]: round(v, 4) for k, v in last.items() if k.startswith("test_")}
+    if res.selection:
+        sel = res.selection
+        kept = next((h for h in res.history if h.get("epoch") == sel["epoch"]), {})
+        print(f"kept the weights of epoch {sel['epoch']} (of {res.epochs_done}): best validation score "
+              f"{sel['score']:.4f} at {sel['wall_s']:.1f} s")  # fmt: skip
+    else:
+        kept = last
+        print(f"kept the weights of the last epoch ({res.epochs_done})")
+    shown = {k[5:]: round(v, 4) for k, v in kept.items() if k.startswith("test_")}
     if shown:
-        print(f"last test forecast: {shown}")
+        print(f"test forecast of the kept weights: {shown}")
     return 0
 
 

@@ -60,12 +60,28 @@ def _ladder(
     return out
 
 
-def simulation_reference(family: Family, rng: np.random.Generator, t: np.ndarray, depth0_m: float) -> np.ndarray:
-    """(T, 3) heading, depth and thrust references of a simulation-profile trajectory."""
+def limit_rate(signal: np.ndarray, t: np.ndarray, max_rate: float) -> np.ndarray:
+    """Scale a zero-based signal down so that its steepest slope is at most max_rate (inf: unchanged)."""
+    if not math.isfinite(max_rate) or len(t) < 2:
+        return signal
+    peak = float(np.max(np.abs(np.gradient(signal, t))))
+    return signal * (max_rate / peak) if peak > max_rate else signal
+
+
+def simulation_reference(family: Family, rng: np.random.Generator, t: np.ndarray, depth0_m: float,
+                         max_turn_rate: float = math.inf) -> np.ndarray:  # fmt: skip
+    """(T, 3) heading, depth and thrust references of a simulation-profile trajectory.
+
+    max_turn_rate (rad/s) caps the heading reference's rate: a composite sine is scaled down until its steepest
+    turn is one the vehicle can fly with rudder to spare (a reference beyond that saturates the rudder and the
+    PID runs bang-bang, a regime outside what the other trajectories show).
+    """
     psi0 = rng.uniform(0, 2 * math.pi)
     thrust0 = rng.uniform(8.0, 22.0)
     if family is Family.SINE:
-        psi = psi0 + _composite_sine(rng, t, (math.radians(10), math.radians(50)), 3, (1 / 150, 1 / 25))
+        psi = psi0 + limit_rate(
+            _composite_sine(rng, t, (math.radians(10), math.radians(50)), 3, (1 / 150, 1 / 25)), t, max_turn_rate
+        )
         depth = depth0_m + _composite_sine(rng, t, (0.5, 3.0), 2, (1 / 150, 1 / 30))
         thrust = thrust0 + _composite_sine(rng, t, (1.0, 5.0), 2, (1 / 150, 1 / 20))
     elif family is Family.RAMP:
@@ -82,10 +98,18 @@ def simulation_reference(family: Family, rng: np.random.Generator, t: np.ndarray
     return np.stack([psi, np.clip(depth, 1.0, 30.0), np.clip(thrust, 3.0, 28.0)], -1)
 
 
-def field_reference(family: Family, rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
-    """(T, 3) heading, pitch and thrust references of a field-profile (towing-tank) run."""
+FIELD_THRUST_N = (10.0, 18.0)  # the field runs' constant thrust set-points are drawn from this range
+
+
+def field_reference(family: Family, rng: np.random.Generator, t: np.ndarray,
+                    thrust_range: tuple[float, float] = FIELD_THRUST_N) -> np.ndarray:  # fmt: skip
+    """(T, 3) heading, pitch and thrust references of a field-profile (towing-tank) run.
+
+    The run's constant thrust is drawn from thrust_range (the data generator gives each training run its own
+    slice of FIELD_THRUST_N, so that the training runs span the speeds the test runs fly).
+    """
     psi0 = rng.uniform(0, 2 * math.pi)
-    thrust0 = rng.uniform(10.0, 18.0)
+    thrust0 = rng.uniform(*thrust_range)
     deg = math.radians
     if family is Family.SINE:
         psi = psi0 + _composite_sine(rng, t, (deg(8), deg(25)), 2, (1 / 60, 1 / 20))
