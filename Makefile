@@ -35,6 +35,9 @@ demo: $(STAMP)
 	$(VENV)/bin/auv-eval $(OUT)/models/pinn_6dof_short.pt $(OUT)/data/simulation.npz --plots $(OUT)/plots/pinn_6dof_short
 	$(VENV)/bin/auv-train $(OUT)/data/field.npz --variant attitude --short --no-progress --out $(OUT)/models/pinn_attitude_short.pt
 	$(VENV)/bin/auv-eval $(OUT)/models/pinn_attitude_short.pt $(OUT)/data/field.npz --plots $(OUT)/plots/pinn_attitude_short
+	@echo "demo: exporting both models to ONNX (dynamics + fused MPPI rollout-cost graph), verified against torch"
+	$(VENV)/bin/auv-export $(OUT)/models/pinn_6dof_short.pt --dataset $(OUT)/data/simulation.npz --out-dir $(OUT)/models
+	$(VENV)/bin/auv-export $(OUT)/models/pinn_attitude_short.pt --dataset $(OUT)/data/field.npz --out-dir $(OUT)/models
 
 bench: $(STAMP)
 	$(VENV)/bin/auv-bench-datagen

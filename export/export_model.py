@@ -12,7 +12,9 @@ writes DIR/<name>.dynamics.onnx (F_PINN, eq 11) and DIR/<name>.rollout.onnx (the
 The metadata (ONNX metadata_props, strings; JSON where structured) describes the file, see `build_metadata`.
 Verification (on by default) runs each file on onnxruntime against the torch model on random inputs and, when a
 dataset is found, on recorded states and actions, and fails beyond a relative error of 1e-5 (the largest absolute
-difference of each output component over the largest magnitude of that component).
+difference of each output component over the largest magnitude of that component). A rollout beyond it still
+passes if onnxruntime is everywhere at least as close to the float64 rollout of the same model as torch's own fp32
+rollout is: over H steps the network amplifies fp32 rounding, and two fp32 evaluation orders then part by more.
 
 References:
     [paper] eq (11), (23), (24).
@@ -20,6 +22,7 @@ References:
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -385,14 +388,19 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
         cases = rollout_cases(pinn, cfg.horizon, cfg.verify_samples, cfg.seed, recorded)
         reference = RolloutGraph(pinn, cfg.horizon, with_states=True)
         names = ["costs", "states"] if cfg.with_states else ["costs"]
-    results = []
+    exact = RolloutGraph(copy.deepcopy(pinn).double(), cfg.horizon, with_states=True).double() if kind == "rollout" \
+        else None  # fmt: skip
+    results, exact_results = [], []
     for case in cases:
         got = sess.run(["costs", "states"] if kind == "rollout" else names, case.feeds)
+        feeds = [torch.as_tensor(case.feeds[i.name]) for i in sess.get_inputs()]
         with torch.no_grad():
-            want = reference(*(torch.as_tensor(case.feeds[i.name]) for i in sess.get_inputs()))
+            want = reference(*feeds)
+            want64 = [w.numpy() for w in exact(*(f.double() for f in feeds))] if exact else None
         want = [w.numpy() for w in ((want,) if isinstance(want, torch.Tensor) else want)]
-        if kind == "rollout":
-            got, want = _regular_samples(case.label, path, pinn, got, want)
+        if want64 is not None:
+            got, want, want64 = _regular_samples(case.label, path, pinn, got, want, want64)
+            exact_results.append(want64[: len(names)])
         results.append((case.label, got[: len(names)], want[: len(names)]))
     # each component's scale over all cases, so that a batch of one is not judged against its own tiny values
     scales = [np.max([component_scale(r[2][j]) for r in results], 0) for j in range(len(names))]
@@ -400,14 +408,31 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
               for j, (name, g_, w_) in enumerate(zip(names, got, want, strict=False))}  # fmt: skip
     worst = max(errors, key=lambda k: errors[k])
     log.info("verified %s: worst relative error %.2e (%s)", path.name, errors[worst], worst)
-    if not errors[worst] <= cfg.rtol:
-        raise VerificationError(f"{path}: onnxruntime differs from torch by {errors[worst]:.3e} relative on {worst} "
-                                f"(tolerance {cfg.rtol:g})")  # fmt: skip
-    return errors
+    if errors[worst] <= cfg.rtol:
+        return errors
+    if exact_results:
+        # A rollout of H steps through the network amplifies fp32 rounding: torch's own fp32 rollout can be
+        # further than rtol from the exact (float64) one, and then two fp32 evaluation orders differ by more than
+        # rtol too. The graph passes if it is, everywhere, at least as close to the float64 rollout as torch's
+        # fp32 rollout is: as exact as fp32 allows here.
+        ort64, torch64 = {}, {}
+        for (label, got, want), w64 in zip(results, exact_results, strict=True):
+            for j, name in enumerate(names):
+                ort64[f"{label}/{name}"] = relative_error(got[j], w64[j], scales[j])
+                torch64[f"{label}/{name}"] = relative_error(want[j], w64[j], scales[j])
+        if all(ort64[k] <= max(cfg.rtol, torch64[k]) for k in ort64):
+            k64 = max(ort64, key=lambda k: ort64[k])
+            log.info("verified %s against float64: onnxruntime %.2e, torch fp32 %.2e relative (%s); the %.2e "
+                     "between them is fp32 rounding amplified by the rollout", path.name, ort64[k64], torch64[k64],
+                     k64, errors[worst])  # fmt: skip
+            errors.update({f"{k} vs float64": v for k, v in ort64.items()})
+            return errors
+    raise VerificationError(f"{path}: onnxruntime differs from torch by {errors[worst]:.3e} relative on {worst} "
+                            f"(tolerance {cfg.rtol:g})")  # fmt: skip
 
 
-def _regular_samples(label: str, path: Path, pinn: Pinn, got: list[np.ndarray],
-                     want: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:  # fmt: skip
+def _regular_samples(label: str, path: Path, pinn: Pinn, got: list[np.ndarray], want: list[np.ndarray],
+                     exact: list[np.ndarray]) -> tuple[list[np.ndarray], ...]:  # fmt: skip
     """Keep the rollouts whose torch states stay finite and clear of θ = ±π/2, the singularity of eq (3) and (6).
 
     Near it the Euler-angle rates diverge and any two fp32 evaluation orders part ways, so such samples say nothing
@@ -423,7 +448,7 @@ def _regular_samples(label: str, path: Path, pinn: Pinn, got: list[np.ndarray],
     if not ok.all():
         log.info("%s: %s: %d of %d rollouts reach theta = +-pi/2 and are left out", path.name, label,
                  int((~ok).sum()), len(ok))  # fmt: skip
-    return [g[ok] for g in got], [w[ok] for w in want]
+    return [g[ok] for g in got], [w[ok] for w in want], [e[ok] for e in exact]
 
 
 @dataclass(frozen=True)

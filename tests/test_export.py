@@ -3,6 +3,7 @@ verification that can fail, and the CLI. Small random models; no trained files n
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from pathlib import Path
@@ -171,6 +172,17 @@ def test_verification_fails_for_another_model(exported: dict) -> None:
     _, path = exported[("attitude", "dynamics")]
     with pytest.raises(VerificationError, match="differs from torch"):
         verify_graph(random_pinn("attitude", seed=9, fin_inputs="held"), "dynamics", path, ExportConfig(horizon=H))
+
+
+def test_rollout_verification_fails_for_a_slightly_different_model(exported: dict) -> None:
+    """The float64 arbiter of the rollout check accepts fp32 rounding only: a model 1 % off in one weight (states
+    2.3e-5 apart, just past rtol) is as far from the exact rollout, far more than torch's fp32 is, and is refused."""
+    pinn, path = exported[("attitude", "rollout-channels")]
+    other = copy.deepcopy(pinn)
+    with torch.no_grad():
+        next(m for m in other.net if isinstance(m, torch.nn.Linear)).weight[0, 0] *= 1.01
+    with pytest.raises(VerificationError, match="differs from torch"):
+        verify_graph(other, "rollout", path, ExportConfig(horizon=H))
 
 
 def test_channel_layout_refuses_nu_dot_from_tau() -> None:
