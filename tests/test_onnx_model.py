@@ -145,3 +145,16 @@ def test_runtime_side_imports_no_torch() -> None:
             "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'export', 'onnx')]; "
             "assert not bad, bad")  # fmt: skip
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
+
+
+def test_inference_benchmark_runs_and_prints_its_floor() -> None:
+    """auv-bench-inference end to end on a tiny problem: every row, the costs' parity with torch, the floor row."""
+    out = subprocess.run([sys.executable, "-m", "tools.bench_inference", "--repeats", "1", "--samples", "40",
+                          "--horizon", "2", "--torch-threads", "1"], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).parents[1])  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rows = [line for line in out.stdout.splitlines() if line.startswith(("model evaluation", "rollout", "arithmetic"))]
+    assert len(rows) == 13, out.stdout
+    errors = [float(line.split()[-1]) for line in rows]
+    assert max(errors) < 1e-5, out.stdout  # every variant computes what torch eager computes
+    assert "network arithmetic alone:" in out.stdout and "best onnxruntime rollout scoring:" in out.stdout

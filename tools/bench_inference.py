@@ -8,6 +8,11 @@ small simulated dataset (the time of a rollout does not depend on the weights); 
 and perturb recorded actions. The variants run interleaved, one call each per round, so that load from other
 processes falls on all of them alike; the table gives the median and the 10th-90th percentiles over the rounds,
 and each variant's largest relative difference in the costs from torch eager's (fp32 exactness).
+
+The last row is a floor, not a variant: the channels layout's folded network alone, the 4·H·substeps RK4-stage
+evaluations of one scoring (40 of K samples each, one after the other, as in the rollout) in a single onnxruntime
+call on one thread, with no RK4, kinematics or cost around them. No rollout through that network can be faster on
+one core; the figure over the core count bounds what perfect parallelism could give.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import logging  # noqa: E402
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +36,7 @@ import torch
 from export.checkpoint import load_checkpoint
 from export.export_model import ExportConfig, Provenance, export_graph, relative_error, rollout_cases
 from export.model import Pinn, PinnConfig
-from export.onnx_graphs import RolloutGraph
+from export.onnx_graphs import FoldedNet, RolloutGraph
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.cli import OneLineParser, fail
 from runtime.cost import CostWeights, angle_mask, wrap_errors
@@ -181,7 +187,46 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
         Row("rollout", "fused channels layout, 2 shards x 1 thread", fused(model(paths["channels"], exp_r, shards=2))),
     ]
     ref = {"eval": threads(1, torch_eval)(), "rollout": threads(1, torch_score)(), "mppi": threads(1, mppi_scoring)()}
+    if not c.nu_dot_from_tau:
+        floor_call, ref["floor"] = _network_floor(pinn, folder, 4 * horizon * c.substeps, k)
+        rows.append(Row("floor", "channels network alone: 4 H evaluations of K samples, one call, 1 thread",
+                        floor_call))  # fmt: skip
     return rows, ref, models
+
+
+class _Evaluations(torch.nn.Module):
+    """The folded network applied to `count` consecutive K-sample slices in turn, as the RK4 stages apply it."""
+
+    def __init__(self, net: FoldedNet, count: int, k: int) -> None:
+        super().__init__()
+        self.net, self.count, self.k = net, count, k
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.net(z[..., i * self.k : (i + 1) * self.k]) for i in range(self.count)], -1)
+
+
+def _network_floor(pinn: Pinn, folder: Path, count: int, k: int) -> tuple[Callable[[], np.ndarray], np.ndarray]:
+    """`count` evaluations of the folded channel network on K samples each, in one ONNX call; the call and torch's
+    output."""
+    import onnxruntime as ort
+
+    c = pinn.config
+    net = _Evaluations(FoldedNet(pinn, list(range(c.n_in))), count, k).eval()
+    n = count * k
+    g = np.random.default_rng(2)
+    z = (pinn.in_mean.numpy()[:, None] + pinn.in_std.numpy()[:, None] * g.standard_normal((c.n_in, n)))
+    z = z.astype(np.float32)[None, :, None, :]
+    path = folder / "floor.onnx"
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(net, (torch.as_tensor(z),), str(path), dynamo=False, opset_version=17,
+                          input_names=["z"], output_names=["nu_dot"])  # fmt: skip
+        want = net(torch.as_tensor(z)).numpy().reshape(-1, n).T
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = 1, 1
+    so.log_severity_level = 3
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return (lambda: sess.run(None, {"z": z})[0].reshape(-1, n).T), want
 
 
 def run(pinn: Pinn, recorded: dict[str, np.ndarray], k: int, horizon: int, batch: int, repeats: int,
@@ -245,11 +290,16 @@ def main(argv: list[str] | None = None) -> int:
         med = 1e3 * float(np.median(ts))
         base.setdefault(row.group, med)
         p10, p90 = 1e3 * np.percentile(ts, [10, 90])
-        title = "model evaluation" if row.group == "eval" else "rollout scoring"
+        title = {"eval": "model evaluation", "rollout": "rollout scoring", "floor": "arithmetic floor"}[row.group]
         print(f"{title + ': ' + row.label:<86} {med:9.2f} {f'{p10:.1f}-{p90:.1f}':>13} {base[row.group] / med:7.2f}x "
               f"{err:8.1e}")  # fmt: skip
     best = min(1e3 * float(np.median(ts)) for row, ts, _ in results if row.group == "rollout" and "fused" in row.label)
     print(f"best onnxruntime rollout scoring: {best:.2f} ms median (target <= {TARGET_MS:g} ms)")
+    floor = [1e3 * float(np.median(ts)) for row, ts, _ in results if row.group == "floor"]
+    if floor:
+        cpus = os.cpu_count() or 1
+        print(f"network arithmetic alone: {floor[0]:.2f} ms on one core; {floor[0] / cpus:.2f} ms if split perfectly "
+              f"over all {cpus} cores, before any RK4, kinematics or cost")  # fmt: skip
     return 0
 
 
