@@ -1,0 +1,271 @@
+"""auv-runtime: the on-vehicle daemon — telemetry in, MPPI on the exported PINN rollout, actuator commands out.
+
+    auv-runtime MODEL.rollout.onnx --variant attitude --port /dev/ttyUSB0 --mission zigzag --duration 120
+
+A thin loop (DESIGN.md): `link.read_state()` → `controller.command(state, t)` → `link.send_actuators()`. Control
+runs on board time, once per model step dt (1 s): at each tick the newest telemetry record becomes the state, the
+mission gives the reference over the horizon, MPPI (`runtime.mppi`) scores K sampled action sequences in one
+onnxruntime call, and the first action goes to the board. The thrust is held at `--thrust` (the missions track
+heading and pitch or depth, as the paper's field tests do). Telemetry that is not finite is never fed to the
+controller: that tick is skipped and the board's command failsafe takes over if it persists. On exit (end of the
+mission, SIGINT or SIGTERM) the daemon sends the neutral command and prints one JSON line of statistics.
+Needs numpy, onnxruntime, pymavlink and pyserial only.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from firmware_bridge.link import LinkConfig, RuntimeLink
+from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, TelemetryRecord
+from runtime.cli import OneLineParser
+from runtime.cost import CostWeights
+from runtime.mppi import Mppi, MppiConfig, MppiError
+from runtime.onnx_model import Expectation, SessionConfig, open_model
+
+DEG = math.pi / 180
+
+
+class MissionError(ValueError):
+    """An unknown mission, or telemetry the chosen variant cannot be built from."""
+
+
+@dataclass(frozen=True)
+class Mission:
+    """Reference signals over mission time t (s from the first control tick), from the start attitude and depth.
+
+    heading(t), pitch(t) in rad; depth(t) in m (6dof only). `zigzag`: heading steps of ±20° about the start heading
+    every 30 s, pitch ±5° every 40 s (attitude variant; the 6dof variant holds the start depth + 2 m instead of
+    pitch). `helix`: a 3°/s turn with a 0.03 m/s descent (6dof; the attitude variant turns at level pitch).
+    """
+
+    name: str
+    psi0: float
+    depth0: float
+
+    def heading(self, t: np.ndarray) -> np.ndarray:
+        if self.name == "zigzag":
+            return self.psi0 + 20 * DEG * np.where((t // 30) % 2 == 0, 1.0, -1.0)
+        return self.psi0 + 3 * DEG * t
+
+    def heading_rate(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros_like(t) if self.name == "zigzag" else np.full_like(t, 3 * DEG)
+
+    def pitch(self, t: np.ndarray) -> np.ndarray:
+        if self.name == "zigzag":
+            return 5 * DEG * np.where((t // 40) % 2 == 0, 1.0, -1.0)
+        return np.zeros_like(t)
+
+    def depth(self, t: np.ndarray) -> np.ndarray:
+        if self.name == "zigzag":
+            return np.full_like(t, self.depth0 + 2.0)
+        return self.depth0 + 0.03 * t
+
+
+MISSIONS = ("zigzag", "helix")
+
+
+def state_of(record: TelemetryRecord, variant: str) -> np.ndarray:
+    """The rollout state of `variant` from one telemetry record ([η, ν] or [φ, θ, ψ, p, q, r])."""
+    att = [record.roll_rad, record.pitch_rad, record.yaw_rad]
+    rates = [record.roll_rate_rad_s, record.pitch_rate_rad_s, record.yaw_rate_rad_s]
+    if variant == "attitude":
+        return np.array(att + rates, dtype=float)
+    if not record.has_velocity:
+        raise MissionError("a 6dof model needs position and u, v, w (the board's simulation profile); "
+                           "this board sends the field profile: use an attitude model")  # fmt: skip
+    pos = [record.north_m, record.east_m, record.down_m]
+    vel = [record.u_m_s, record.v_m_s, record.w_m_s]
+    return np.array(pos + att + vel + rates, dtype=float)
+
+
+def reference_of(mission: Mission, variant: str, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(H, n) desired states at mission times t (H,); components the weights ignore are set to the current ones."""
+    ref = np.repeat(x[None], len(t), 0)
+    if variant == "attitude":
+        ref[:, 0] = 0.0
+        ref[:, 1], ref[:, 2] = mission.pitch(t), mission.heading(t)
+        ref[:, 3:5] = 0.0
+        ref[:, 5] = mission.heading_rate(t)
+    else:
+        ref[:, 2], ref[:, 3] = mission.depth(t), 0.0
+        ref[:, 4], ref[:, 5] = 0.0, mission.heading(t)
+        ref[:, 9:11] = 0.0
+        ref[:, 11] = mission.heading_rate(t)
+    return ref
+
+
+def default_weights(variant: str) -> CostWeights:
+    """Q_s on heading and pitch or depth and their rates, small Q_A, Q_V on the fins (thrust held)."""
+    q_s: tuple[float, ...]
+    if variant == "attitude":
+        q_s = (2.0, 20.0, 20.0, 0.0, 5.0, 5.0)  # φ, θ, ψ (1/rad²), p, q, r (s²/rad²)
+    else:
+        q_s = (0.0, 0.0, 2.0, 2.0, 5.0, 20.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0)  # depth 1/m², then φ θ ψ, rates
+    return CostWeights(q_s=q_s, q_a=(0.0, 0.5, 0.5), q_v=(0.0, 2.0, 2.0))
+
+
+@dataclass
+class LoopStats:
+    steps: int = 0
+    failed_steps: int = 0
+    skipped_ticks: int = 0
+    bad_telemetry: int = 0
+    compute_ms: list[float] | None = None
+    heading_err: list[float] | None = None
+    second_err: list[float] | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        ms = np.array(self.compute_ms or [np.nan])
+        he, se = np.array(self.heading_err or [np.nan]), np.array(self.second_err or [np.nan])
+        return {"steps": self.steps, "failed_steps": self.failed_steps, "skipped_ticks": self.skipped_ticks,
+                "bad_telemetry": self.bad_telemetry, "compute_ms_median": float(np.median(ms)),
+                "compute_ms_p99": float(np.percentile(ms, 99)), "compute_ms_max": float(ms.max()),
+                "rms_heading_err_deg": float(np.sqrt(np.mean(he**2)) / DEG),
+                "rms_second_err": float(np.sqrt(np.mean(se**2)))}  # fmt: skip
+
+
+def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: str, dt_s: float, duration_s: float,
+             thrust_n: float, stop: Callable[[], bool], log_rows: list[dict[str, float]] | None = None,
+             start_timeout_s: float = 10.0) -> LoopStats:  # fmt: skip
+    """Control until `duration_s` of board time has passed since the first tick (or stop() is true)."""
+    stats = LoopStats(compute_ms=[], heading_err=[], second_err=[])
+    first = link.read_state(start_timeout_s)
+    if first is None:
+        raise MissionError(f"no telemetry from the board within {start_timeout_s} s (wall)")
+    t0 = first.board_time_s
+    mission = Mission(mission_name, first.yaw_rad, first.depth_m)
+    controller.reset(np.array([thrust_n, 0.0, 0.0]))
+    horizon = controller.horizon
+    next_tick, latest = t0, first
+    while not stop():
+        records = link.poll(max_wait_s=0.005)
+        if records:
+            latest = records[-1]
+        now = latest.board_time_s
+        if now < next_tick:
+            continue
+        if now - t0 >= duration_s:
+            break
+        missed = int((now - next_tick) // dt_s)
+        stats.skipped_ticks += missed
+        next_tick += (missed + 1) * dt_s
+        x = state_of(latest, variant)
+        if not np.isfinite(x).all():
+            stats.bad_telemetry += 1
+            continue
+        t = now - t0
+        ref = reference_of(mission, variant, t + dt_s * np.arange(1, horizon + 1), x)
+        c0 = time.perf_counter()
+        step = controller.command(x, ref)
+        ms = 1e3 * (time.perf_counter() - c0)
+        command = ActuatorCommand(*(float(v) for v in step.action))
+        if command.is_finite():  # the controller never returns NaN; belt and braces before the vehicle
+            link.send_actuators(command)
+        stats.steps += 1
+        stats.failed_steps += int(not step.ok)
+        stats.compute_ms.append(ms)  # type: ignore[union-attr]
+        tt = np.array([t])
+        i_psi, i_2nd = (2, 1) if variant == "attitude" else (5, 2)
+        psi_ref = float(mission.heading(tt)[0])
+        ref_2nd = float(mission.pitch(tt)[0] if variant == "attitude" else mission.depth(tt)[0])
+        stats.heading_err.append(math.remainder(psi_ref - x[i_psi], 2 * math.pi))  # type: ignore[union-attr]
+        stats.second_err.append(ref_2nd - x[i_2nd])  # type: ignore[union-attr]
+        if log_rows is not None:
+            name_2nd = "pitch_rad" if variant == "attitude" else "depth_m"
+            log_rows.append({"t_s": t, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
+                             f"{name_2nd}_ref": ref_2nd, name_2nd: float(x[i_2nd]), "thrust_n": command.thrust_n,
+                             "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,
+                             "cost_min": step.cost_min, "effective_samples": step.effective_samples,
+                             "compute_ms": ms, "ok": float(step.ok)})  # fmt: skip
+    return stats
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = OneLineParser(prog="auv-runtime", description=__doc__.split("\n")[0],
+                           epilog="Example: auv-runtime out/models/pinn_attitude_short.rollout.onnx --variant attitude "
+                                  "--port /tmp/auv-board --mission zigzag --duration 120")  # fmt: skip
+    parser.add_argument("model", help="the fused rollout-cost graph (auv-export's <name>.rollout.onnx)")
+    parser.add_argument("--variant", choices=("6dof", "attitude"), required=True,
+                        help="the model variant this vehicle runs (a file of another variant is refused)")  # fmt: skip
+    parser.add_argument("--port", required=True, help="serial device or pyserial URL of the actuator board")
+    parser.add_argument("--baud", type=int, default=115200)
+    parser.add_argument("--mission", choices=MISSIONS, default="zigzag")
+    parser.add_argument("--duration", type=float, default=120.0, help="board seconds of control (default 120)")
+    parser.add_argument("--dt", type=float, default=1.0, help="control period, s: the model's dt must match (1)")
+    parser.add_argument("--thrust", type=float, default=14.0, help="thrust held during the mission, N (default 14)")
+    parser.add_argument("--samples", type=int, default=1000, help="MPPI samples K (default 1000)")
+    parser.add_argument("--temperature", type=float, default=1.0, help="MPPI λ in cost units (default 1)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--providers", default="CPUExecutionProvider",
+                        help="onnxruntime providers in order, comma-separated (e.g. "
+                             "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider)")  # fmt: skip
+    parser.add_argument("--threads", type=int, default=1, help="intra-op threads per session (default 1)")
+    parser.add_argument("--shards", type=int, default=1, help="sessions scoring K/shards samples each (default 1)")
+    parser.add_argument("--log", help="CSV of every control step")
+    args = parser.parse_args(argv)
+    stopping = {"now": False}
+
+    def on_signal(signum: int, frame: object) -> None:
+        stopping["now"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        if not (math.isfinite(args.duration) and args.duration > 0):
+            raise MissionError(f"--duration {args.duration!r}: expected a finite number of seconds > 0")
+        if not abs(args.thrust) <= MICRO_AUV_ACTUATORS.thrust_max_n:
+            limit = MICRO_AUV_ACTUATORS.thrust_max_n
+            raise MissionError(f"--thrust {args.thrust!r}: expected a value within ±{limit} N")
+        providers = tuple(p.strip() for p in args.providers.split(",") if p.strip())
+        cfg = SessionConfig(providers=providers, intra_op_threads=args.threads, shards=args.shards)
+        model = open_model(args.model, Expectation("rollout", args.variant, args.dt), cfg)
+        horizon = model.metadata.horizon
+        assert horizon is not None
+        mppi_cfg = MppiConfig(samples=args.samples, temperature=args.temperature, seed=args.seed,
+                              noise_std=(0.0, 6 * DEG, 6 * DEG))  # fmt: skip
+        controller = Mppi(model.score, horizon, default_weights(args.variant), model.metadata.dt_s,
+                          config=mppi_cfg)  # fmt: skip
+        link_cfg = LinkConfig(port=args.port, baud=args.baud)
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"auv-runtime: error: {exc}", file=sys.stderr)
+        return 2
+    rows: list[dict[str, float]] = []
+    with model, RuntimeLink(link_cfg) as link:
+        try:
+            stats = run_loop(link, controller, args.variant, args.mission, model.metadata.dt_s, args.duration,
+                             args.thrust, lambda: stopping["now"], rows)  # fmt: skip
+        except (MissionError, MppiError) as exc:
+            print(f"auv-runtime: error: {exc}", file=sys.stderr)
+            link.send_actuators(NEUTRAL_COMMAND)
+            return 1
+        finally:
+            link.send_actuators(NEUTRAL_COMMAND)
+        ls = link.stats()
+    if args.log and rows:
+        Path(args.log).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.log, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+    out = {"mission": args.mission, "variant": args.variant, "provider": model.provider, "samples": args.samples,
+           "horizon": horizon, **stats.as_dict(), "commands_sent": ls.commands_sent,
+           "commands_unsent": ls.commands_unsent, "telemetry_records": ls.telemetry_records}  # fmt: skip
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

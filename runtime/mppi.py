@@ -1,0 +1,156 @@
+"""MPPI (§2.3): model predictive path integral control of eq (24) with the PINN rollout of eq (23).
+
+Each control step samples K action sequences around the nominal one (the last solution shifted by a step),
+makes each feasible (actuator ranges and the fins' slew rate: the constraint g(S, A) ≤ 0 of eq 24), scores all K
+in one call of the rollout model (`runtime.onnx_model.OnnxModel.score`, or any function of the same signature such
+as the numpy reference `runtime.rollout.score`), and returns the cost-weighted mean of the sequences' first action:
+
+    w_k = exp(−(J_k − min J) / λ),   U ← Σ w_k A_k / Σ w_k,   command = U_0.
+
+A convex combination of feasible sequences is feasible, so the command keeps the limits and the slew without a
+second clip. A sample whose cost is not finite gets weight 0; if no sample is finite the step fails and the
+controller holds its last command (never NaN).
+
+References:
+    [paper] §2.3, eq (23)-(24); Williams et al., "Information theoretic MPC for model-based reinforcement
+    learning", ICRA 2017 (the update rule).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
+from runtime.cost import CostWeights
+
+# (x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), weights) -> costs (K,)
+ScoreFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, CostWeights], np.ndarray]
+
+
+class MppiError(ValueError):
+    """An MPPI setting out of range, or an input of the wrong shape or not finite."""
+
+
+@dataclass(frozen=True)
+class MppiConfig:
+    """MPPI settings (the paper's: K = 1000 samples, horizon 10 fixed by the rollout model).
+
+    Attributes:
+        samples: K, sequences scored per step (one of them is the nominal sequence itself).
+        temperature: λ of the update, in cost units; smaller follows the best sample more closely.
+        noise_std: σ of the Gaussian perturbation per step of (thrust N, elevator rad, rudder rad).
+        seed: seed of the sampling noise.
+    """
+
+    samples: int = 1000
+    temperature: float = 1.0
+    noise_std: tuple[float, float, float] = (4.0, math.radians(6.0), math.radians(6.0))
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.samples, int) and 2 <= self.samples <= 1_000_000):
+            raise MppiError(f"samples={self.samples!r}: expected an integer in 2..1000000")
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise MppiError(f"temperature={self.temperature!r}: expected a finite value > 0")
+        if len(self.noise_std) != 3 or not all(math.isfinite(s) and s >= 0 for s in self.noise_std):
+            raise MppiError(f"noise_std={self.noise_std!r}: expected three finite values >= 0")
+
+
+@dataclass(frozen=True)
+class MppiStep:
+    """What one control step decided: the command and what the optimisation saw."""
+
+    action: np.ndarray  # (3,) the command to send (N, rad, rad)
+    ok: bool  # False: no sample had a finite cost; action is the last command held
+    cost_min: float
+    cost_nominal: float  # cost of the nominal (warm-start) sequence
+    finite_samples: int
+    effective_samples: float  # 1 / Σ w², w normalised: how many samples the update really averaged
+    nominal: np.ndarray  # (H, 3) the updated sequence (its first row is `action`)
+
+
+class Mppi:
+    """The controller: `command(x0, reference)` once per control period of the model's dt.
+
+    Args:
+        score: the rollout model's scoring function (see ScoreFn).
+        horizon: H of the rollout model (fixed at export).
+        weights: Q_s, Q_A, Q_V of eq (24).
+        dt_s: the control period (the model's dt), for the slew limit per step.
+        limits: actuator ranges and the fin slew rate.
+        config: MppiConfig.
+    """
+
+    def __init__(self, score: ScoreFn, horizon: int, weights: CostWeights, dt_s: float,
+                 limits: ActuatorLimits = MICRO_AUV_ACTUATORS, config: MppiConfig | None = None) -> None:  # fmt: skip
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise MppiError(f"horizon={horizon!r}: expected an integer >= 1")
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise MppiError(f"dt_s={dt_s!r}: expected a finite value > 0")
+        self.score, self.horizon, self.weights, self.limits = score, horizon, weights, limits
+        self.config = config or MppiConfig()
+        self.n_state = len(weights.q_s)
+        self.max = limits.scale
+        # per step: thrust is not slew-limited by Table 4 (bounded by its range); fins by 10°/s × dt
+        fin_step = limits.fin_slew_rad_s * dt_s
+        self.max_step = np.array([2.0 * limits.thrust_max_n, fin_step, fin_step])
+        self.sigma = np.asarray(self.config.noise_std, dtype=float)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.reset()
+
+    def reset(self, a_prev: np.ndarray | None = None) -> None:
+        """Forget the warm start; the nominal sequence holds a_prev (default: neutral)."""
+        a = np.zeros(3) if a_prev is None else self._checked(a_prev, (3,), "a_prev")
+        self.a_prev = np.clip(a, -self.max, self.max)
+        self.nominal = np.repeat(self.a_prev[None], self.horizon, 0)
+
+    def _checked(self, value: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != shape:
+            raise MppiError(f"{name} has shape {arr.shape}, expected {shape}")
+        if not np.isfinite(arr).all():
+            bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+            raise MppiError(f"{name} holds a non-finite value at index {bad}")
+        return arr
+
+    def feasible(self, actions: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+        """(K, H, 3) sequences clipped to the actuator ranges and, step by step from a_prev, to the slew limit."""
+        out = np.empty_like(actions)
+        prev = np.broadcast_to(a_prev, actions[:, 0].shape)
+        for i in range(actions.shape[1]):
+            step = np.clip(actions[:, i], prev - self.max_step, prev + self.max_step)
+            out[:, i] = prev = np.clip(step, -self.max, self.max)
+        return out
+
+    def command(self, x0: np.ndarray, reference: np.ndarray) -> MppiStep:
+        """One MPPI step from state x0 (n,) towards reference (H, n) (the desired S_1 … S_H)."""
+        x0 = self._checked(x0, (self.n_state,), "state")
+        reference = self._checked(reference, (self.horizon, self.n_state), "reference")
+        k, h = self.config.samples, self.horizon
+        # warm start: last solution shifted by one step, its last action repeated
+        base = np.concatenate([self.nominal[1:], self.nominal[-1:]], 0)
+        noise = self.rng.standard_normal((k, h, 3)) * self.sigma
+        noise[0] = 0.0  # the nominal sequence itself is one of the samples
+        actions = self.feasible(base[None] + noise, self.a_prev)
+        costs = np.asarray(
+            self.score(x0.astype(np.float32), actions.astype(np.float32), reference.astype(np.float32),
+                       self.a_prev.astype(np.float32), self.weights),
+            dtype=float,
+        ).reshape(-1)  # fmt: skip
+        if costs.shape != (k,):
+            raise MppiError(f"the score function returned {costs.shape[0]} costs for {k} samples")
+        finite = np.isfinite(costs)
+        if not finite.any():
+            self.nominal = np.repeat(self.a_prev[None], h, 0)
+            return MppiStep(self.a_prev.copy(), False, math.inf, math.inf, 0, 0.0, self.nominal.copy())
+        j = np.where(finite, costs, np.inf)
+        w = np.exp(-(j - j.min()) / self.config.temperature)
+        w /= w.sum()
+        self.nominal = np.tensordot(w, actions, axes=(0, 0))
+        self.a_prev = self.nominal[0].copy()
+        return MppiStep(self.a_prev.copy(), True, float(j.min()), float(costs[0]), int(finite.sum()),
+                        float(1.0 / np.sum(w * w)), self.nominal.copy())  # fmt: skip

@@ -1,0 +1,101 @@
+"""MPPI (§2.3): the optimiser drives a known plant to its reference, keeps the actuator limits and the fin slew,
+ignores non-finite samples and never returns NaN. A small linear attitude plant stands in for the PINN here (the
+controller sees only a scoring function); the closed loop with the exported PINN is in test_runtime_loop.py."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from runtime.cost import CostWeights, angle_mask, rollout_cost
+from runtime.mppi import Mppi, MppiConfig, MppiError
+
+H, DT = 10, 1.0
+MASK = angle_mask(6)
+
+
+def plant(x: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(…, 6) attitude state [φ, θ, ψ, p, q, r], (…, 3) action -> state one dt later (Euler, 10 sub-steps)."""
+    x = x.copy()
+    for _ in range(10):
+        h = DT / 10
+        phi, theta, psi, p, q, r = np.moveaxis(x, -1, 0)
+        thrust, elev, rud = np.moveaxis(a, -1, 0)
+        gain = 0.05 * thrust
+        x = np.stack([phi + h * p, theta + h * q, psi + h * r, p + h * (-0.5 * p - phi),
+                      q + h * (gain * elev - 0.8 * q - 0.6 * theta), r + h * (gain * rud - 0.8 * r)], -1)  # fmt: skip
+    return x
+
+
+def score(x0, actions, reference, a_prev, w: CostWeights):  # type: ignore[no-untyped-def]
+    x = np.broadcast_to(x0.astype(float), (actions.shape[0], 6))
+    states = []
+    for i in range(actions.shape[1]):
+        x = plant(x, actions[:, i].astype(float))
+        states.append(x)
+    return rollout_cost(np.stack(states, 1), actions, reference, a_prev, np.array(w.q_s), np.array(w.q_a),
+                        np.array(w.q_v), MASK)  # fmt: skip
+
+
+WEIGHTS = CostWeights(q_s=(0, 20.0, 20.0, 0, 0, 0), q_a=(0, 0.1, 0.1), q_v=(0, 1.0, 1.0))
+
+
+def test_mppi_tracks_heading_and_pitch_within_the_limits() -> None:
+    ctl = Mppi(score, H, WEIGHTS, DT, config=MppiConfig(samples=400, temperature=0.5, seed=1))
+    ctl.reset(np.array([15.0, 0.0, 0.0]))
+    x = np.zeros(6)
+    target = np.array([0.0, 0.1, 0.6, 0, 0, 0])
+    commands = []
+    for _ in range(40):
+        step = ctl.command(x, np.repeat(target[None], H, 0))
+        assert step.ok and np.isfinite(step.action).all()
+        commands.append(step.action)
+        x = plant(x, step.action)
+    commands = np.array(commands)
+    assert abs(x[2] - 0.6) < 0.03 and abs(x[1] - 0.1) < 0.02, x
+    lim = MICRO_AUV_ACTUATORS
+    assert np.abs(commands[:, 1:]).max() <= lim.fin_max_rad + 1e-12
+    fin_steps = np.abs(np.diff(np.vstack([[15.0, 0, 0], commands])[:, 1:], axis=0))
+    assert fin_steps.max() <= lim.fin_slew_rad_s * DT + 1e-9  # 10° per 1 s step, as Table 4
+    assert np.abs(commands[:, 0]).max() <= lim.thrust_max_n
+
+
+def test_feasible_clips_ranges_and_slew() -> None:
+    ctl = Mppi(score, 3, WEIGHTS, DT)
+    wild = np.array([[[100.0, 1.0, -1.0], [-100.0, -1.0, 1.0], [0.0, 0.0, 0.0]]])
+    out = ctl.feasible(wild, np.zeros(3))
+    step = math.radians(10.0)
+    np.testing.assert_allclose(out[0, :, 1], [step, 0.0, 0.0])
+    np.testing.assert_allclose(out[0, :, 2], [-step, 0.0, 0.0])
+    np.testing.assert_allclose(out[0, :, 0], [30.0, -30.0, 0.0])
+
+
+def test_non_finite_costs_are_ignored_and_all_non_finite_holds_the_last_command() -> None:
+    def half_nan(x0, actions, reference, a_prev, w):  # type: ignore[no-untyped-def]
+        c = score(x0, actions, reference, a_prev, w)
+        c[1::2] = np.nan
+        return c
+
+    ctl = Mppi(half_nan, H, WEIGHTS, DT, config=MppiConfig(samples=50))
+    step = ctl.command(np.zeros(6), np.zeros((H, 6)))
+    assert step.ok and step.finite_samples == 25 and np.isfinite(step.action).all()
+    held = step.action
+    ctl.score = lambda *a: np.full(50, np.nan)  # type: ignore[assignment]
+    step = ctl.command(np.zeros(6), np.zeros((H, 6)))
+    assert not step.ok and step.finite_samples == 0
+    np.testing.assert_array_equal(step.action, held)
+
+
+def test_bad_settings_and_inputs_are_refused_in_one_line() -> None:
+    with pytest.raises(MppiError, match="samples=1"):
+        MppiConfig(samples=1)
+    with pytest.raises(MppiError, match="temperature=0"):
+        MppiConfig(temperature=0.0)
+    ctl = Mppi(score, H, WEIGHTS, DT, config=MppiConfig(samples=8))
+    with pytest.raises(MppiError, match=r"state holds a non-finite value at index \(3,\)"):
+        ctl.command(np.array([0, 0, 0, np.nan, 0, 0]), np.zeros((H, 6)))
+    with pytest.raises(MppiError, match=r"reference has shape \(9, 6\)"):
+        ctl.command(np.zeros(6), np.zeros((H - 1, 6)))

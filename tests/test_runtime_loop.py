@@ -1,0 +1,108 @@
+"""The closed loop (mission item 3): `auv-runtime` runs MPPI on an exported rollout graph and drives the emulated
+board over a pty, both real processes; plus the loop's handling of bad telemetry, in-process."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from export.export_model import ExportConfig, Provenance, export_graph
+from export.model import Pinn, PinnConfig
+from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
+from runtime.daemon import MissionError, default_weights, run_loop, state_of
+from runtime.mppi import Mppi, MppiConfig
+from tests.board_fixtures import ROOT, running_board
+
+DEG = math.pi / 180
+
+
+def attitude_model(tmp_path: Path) -> Path:
+    """A small attitude rollout graph with stable, damped dynamics (random weights, small outputs)."""
+    torch.manual_seed(0)
+    c = PinnConfig(variant="attitude", hidden_layers=2, width=16)
+    pinn = Pinn(c, in_mean=torch.zeros(c.n_in), in_std=torch.ones(c.n_in), out_mean=torch.zeros(c.n_out),
+                out_std=torch.full((c.n_out,), 1e-3)).eval()  # fmt: skip
+    return export_graph(pinn, "rollout", tmp_path / "att.rollout.onnx", ExportConfig(horizon=10), Provenance())
+
+
+def test_runtime_drives_the_board_over_a_pty(tmp_path: Path) -> None:
+    model = attitude_model(tmp_path)
+    log, cmd_log = tmp_path / "loop.csv", tmp_path / "applied.csv"
+    with running_board("--profile", "field", "--speed", "10", "--initial-thrust", "14", "--command-log",
+                       str(cmd_log)) as board:  # fmt: skip
+        run = subprocess.run([sys.executable, "-m", "runtime.daemon", str(model), "--variant", "attitude", "--port",
+                              board.path, "--duration", "20", "--samples", "200", "--log", str(log)],
+                             capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip
+        board_stats = board.stop()
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["steps"] >= 19 and summary["failed_steps"] == 0 and summary["bad_telemetry"] == 0, summary
+    assert summary["commands_sent"] == summary["steps"] + 1  # every step, then neutral at exit
+    assert summary["compute_ms_median"] > 0
+    sent = np.array([[float(r[k]) for k in ("thrust_n", "elevator_rad", "rudder_rad")]
+                     for r in csv.DictReader(open(log))])  # fmt: skip
+    applied = np.loadtxt(cmd_log, delimiter=",", ndmin=2)[:, 1:]
+    assert board_stats["commands_applied"] == summary["commands_sent"] and board_stats["failsafe_entries"] == 0
+    # what the controller decided is what the board applied (float32 on the wire), the neutral command last
+    np.testing.assert_allclose(applied[:-1], sent, atol=1e-6)
+    np.testing.assert_allclose(applied[-1], 0.0, atol=1e-9)
+    lim = MICRO_AUV_ACTUATORS
+    assert np.isfinite(sent).all() and np.abs(sent[:, 1:]).max() <= lim.fin_max_rad
+    np.testing.assert_allclose(sent[:, 0], 14.0, atol=1e-6)  # thrust held at --thrust
+    assert np.abs(np.diff(sent[:, 1:], axis=0)).max() <= lim.fin_slew_rad_s * 1.0 + 1e-6
+
+
+def test_runtime_refuses_a_6dof_model_on_a_field_board_and_bad_files(tmp_path: Path) -> None:
+    bad = tmp_path / "x.onnx"
+    bad.write_bytes(b"not a model")
+    run = subprocess.run([sys.executable, "-m", "runtime.daemon", str(bad), "--variant", "attitude", "--port",
+                          "/dev/null"], capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 2 and run.stderr.count("\n") == 1 and "x.onnx" in run.stderr
+    model = attitude_model(tmp_path)
+    run = subprocess.run([sys.executable, "-m", "runtime.daemon", str(model), "--variant", "6dof", "--port",
+                          "/dev/null"], capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 2 and "variant" in run.stderr and run.stderr.count("\n") == 1
+    record = TelemetryRecord(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0, -9.81)
+    with pytest.raises(MissionError, match="6dof model needs position and u, v, w"):
+        state_of(record, "6dof")
+
+
+class StubLink:
+    """Records handed out one per poll, board time 1 s apart; commands kept. One record carries a NaN rate."""
+
+    def __init__(self, n: int) -> None:
+        self.records = [TelemetryRecord(1000 * i, 0.0, 0.0, 1.0, math.nan if i == 3 else 0.0, 0.0, 0.0, 5.0,
+                                        0.0, 0.0, -9.81) for i in range(n)]  # fmt: skip
+        self.sent: list[ActuatorCommand] = []
+
+    def read_state(self, timeout_s: float) -> TelemetryRecord:
+        return self.records.pop(0)
+
+    def poll(self, max_wait_s: float = 0.0) -> list[TelemetryRecord]:
+        return [self.records.pop(0)] if self.records else []
+
+    def send_actuators(self, command: ActuatorCommand) -> bool:
+        self.sent.append(command)
+        return True
+
+
+def test_loop_skips_non_finite_telemetry_and_never_sends_nan() -> None:
+    def score(x0, actions, reference, a_prev, w):  # type: ignore[no-untyped-def]
+        return (actions[..., 2] ** 2).sum(-1) + (reference[None, :, 2] - x0[2]).sum()
+
+    link = StubLink(8)
+    ctl = Mppi(score, 10, default_weights("attitude"), 1.0, config=MppiConfig(samples=16))
+    n = len(link.records)
+    stats = run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0,  # type: ignore[arg-type]
+                     stop=lambda: not link.records)  # fmt: skip
+    assert stats.bad_telemetry == 1 and stats.steps == n - 2  # the first record starts; the NaN one is skipped
+    assert len(link.sent) == stats.steps and all(c.is_finite() for c in link.sent)

@@ -1,0 +1,113 @@
+"""auv-closed-loop: the whole loop on one machine — `auv-board` (the simulator as plant) on a pty and `auv-runtime`
+(MPPI on an exported PINN) at the other end, both real processes; writes the step log, a tracking plot, and
+prints the daemon's and the board's statistics.
+
+    auv-closed-loop out/models/pinn_attitude_short.rollout.onnx --variant attitude --mission zigzag --duration 120
+
+The board runs `--speed` times faster than wall time (board time schedules the control, so 120 s of mission take
+120 / speed wall seconds); the field profile (INS attitude and rates, depth, noise) for the attitude variant, the
+simulation profile (full state) for 6dof.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import select
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from runtime.cli import OneLineParser, fail
+from runtime.daemon import MISSIONS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def plot(log: Path, out: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(log)))
+    d = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    second = "pitch_rad" if "pitch_rad" in d else "depth_m"
+    scale, unit = (180 / np.pi, "°") if second == "pitch_rad" else (1.0, "m")
+    t = d["t_s"]
+    psi = np.unwrap(d["heading_rad"])
+    ref = d["heading_ref_rad"] + 2 * np.pi * np.round((psi - d["heading_ref_rad"]) / (2 * np.pi))
+    fig, ax = plt.subplots(4, 1, figsize=(11, 8), sharex=True)
+    ax[0].plot(t, np.degrees(ref), "--", color="tab:orange", label="reference")
+    ax[0].plot(t, np.degrees(psi), color="tab:blue", label="measured")
+    ax[0].set_ylabel("heading (°)")
+    ax[0].legend(loc="upper right", fontsize=8)
+    ax[1].plot(t, d[f"{second}_ref"] * scale, "--", color="tab:orange")
+    ax[1].plot(t, d[second] * scale, color="tab:blue")
+    ax[1].set_ylabel(f"{second.split('_')[0]} ({unit})")
+    ax[2].plot(t, np.degrees(d["rudder_rad"]), label="rudder")
+    ax[2].plot(t, np.degrees(d["elevator_rad"]), label="elevator")
+    ax[2].set_ylabel("command (°)")
+    ax[2].legend(loc="upper right", fontsize=8)
+    ax[3].plot(t, d["compute_ms"], color="0.3")
+    ax[3].set_ylabel("MPPI step (ms)")
+    ax[3].set_xlabel("mission time (board s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = OneLineParser(prog="auv-closed-loop", description=__doc__.split("\n")[0])
+    parser.add_argument("model", help="rollout graph (<name>.rollout.onnx from auv-export)")
+    parser.add_argument("--variant", choices=("6dof", "attitude"), required=True)
+    parser.add_argument("--mission", choices=MISSIONS, default="zigzag")
+    parser.add_argument("--duration", type=float, default=120.0, help="board seconds (default 120)")
+    parser.add_argument("--speed", type=float, default=10.0, help="board time per wall time (default 10)")
+    parser.add_argument("--thrust", type=float, default=14.0)
+    parser.add_argument("--samples", type=int, default=1000)
+    parser.add_argument("--out", default="out/closed_loop", help="folder for the step log and plot")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    profile = "field" if args.variant == "attitude" else "simulation"
+    board_cmd = [sys.executable, "-m", "tools.board_emulator", "--profile", profile, "--speed", str(args.speed),
+                 "--initial-thrust", str(args.thrust), "--command-log", str(out / "applied.csv"),
+                 "--exit-after", str(args.duration / args.speed + 60)]  # fmt: skip
+    board = subprocess.Popen(board_cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert board.stdout is not None
+        if not select.select([board.stdout], [], [], 20.0)[0]:
+            return fail(parser.prog, TimeoutError("auv-board did not open its pty within 20 s"))
+        pty = board.stdout.readline().strip()
+        if not pty:
+            return fail(parser.prog, RuntimeError(f"auv-board exited: {board.communicate(timeout=5)[1].strip()}"))
+        log = out / "steps.csv"
+        daemon = subprocess.run([sys.executable, "-m", "runtime.daemon", args.model, "--variant", args.variant,
+                                 "--port", pty, "--mission", args.mission, "--duration", str(args.duration),
+                                 "--thrust", str(args.thrust), "--samples", str(args.samples), "--log", str(log)],
+                                cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    finally:
+        if board.poll() is None:
+            board.send_signal(signal.SIGTERM)
+        board_out, _ = board.communicate(timeout=20)
+    if daemon.returncode != 0:
+        print(daemon.stderr.strip(), file=sys.stderr)
+        return daemon.returncode
+    summary = json.loads(daemon.stdout.strip().splitlines()[-1])
+    board_stats = json.loads([line for line in board_out.splitlines() if line.startswith("{")][-1])
+    png = plot(log, out / "tracking.png", f"auv-runtime ({args.variant}, {args.mission}) on auv-board ({profile})")
+    print("runtime: " + json.dumps(summary))
+    print("board: " + json.dumps({k: board_stats[k] for k in ("state", "board_time_s", "commands_applied",
+                                                               "commands_clamped", "failsafe_entries")}))  # fmt: skip
+    print(f"wrote {log}, {out / 'applied.csv'} and {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
