@@ -5,10 +5,12 @@
 A thin loop (DESIGN.md): `link.read_state()` → `controller.command(state, t)` → `link.send_actuators()`. Control
 runs on board time, once per model step dt (1 s): at each tick the newest telemetry record becomes the state, the
 mission gives the reference over the horizon, MPPI (`runtime.mppi`) scores K sampled action sequences in one
-onnxruntime call, and the first action goes to the board. The thrust is held at `--thrust` (the missions track
-heading and pitch or depth, as the paper's field tests do). Telemetry that is not finite is never fed to the
-controller: that tick is skipped and the board's command failsafe takes over if it persists. On exit (end of the
-mission, SIGINT or SIGTERM) the daemon sends the neutral command and prints one JSON line of statistics.
+onnxruntime call, and the first action goes to the board. Each step's compute time is measured in wall time
+against the control period in wall time (dt over the board's speed, measured from the telemetry's board time).
+The thrust is held at `--thrust` (the missions track heading and pitch or depth, as the paper's field tests do).
+Telemetry that is not finite is never fed to the controller: that tick is skipped and the board's command
+failsafe takes over if it persists. On exit (end of the mission, SIGINT or SIGTERM) the daemon sends the neutral
+command and prints one JSON line of statistics.
 Needs numpy, onnxruntime, pymavlink and pyserial only.
 """
 
@@ -122,6 +124,8 @@ class LoopStats:
     steps: int = 0
     failed_steps: int = 0
     skipped_ticks: int = 0
+    overruns: int = 0  # MPPI steps that took longer than the control period in wall time
+    board_speed: float = math.nan  # board time per wall time, as measured over the mission
     bad_telemetry: int = 0
     compute_ms: list[float] | None = None
     heading_err: list[float] | None = None
@@ -131,7 +135,8 @@ class LoopStats:
         ms = np.array(self.compute_ms or [np.nan])
         he, se = np.array(self.heading_err or [np.nan]), np.array(self.second_err or [np.nan])
         return {"steps": self.steps, "failed_steps": self.failed_steps, "skipped_ticks": self.skipped_ticks,
-                "bad_telemetry": self.bad_telemetry, "compute_ms_median": float(np.median(ms)),
+                "overruns": self.overruns, "board_speed": self.board_speed, "bad_telemetry": self.bad_telemetry,
+                "compute_ms_median": float(np.median(ms)),
                 "compute_ms_p99": float(np.percentile(ms, 99)), "compute_ms_max": float(ms.max()),
                 "rms_heading_err_deg": float(np.sqrt(np.mean(he**2)) / DEG),
                 "rms_second_err": float(np.sqrt(np.mean(se**2)))}  # fmt: skip
@@ -145,7 +150,7 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
     first = link.read_state(start_timeout_s)
     if first is None:
         raise MissionError(f"no telemetry from the board within {start_timeout_s} s (wall)")
-    t0 = first.board_time_s
+    t0, wall0 = first.board_time_s, time.monotonic()
     mission = Mission(mission_name, first.yaw_rad, first.depth_m)
     controller.reset(np.array([thrust_n, 0.0, 0.0]))
     horizon = controller.horizon
@@ -171,6 +176,11 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
         c0 = time.perf_counter()
         step = controller.command(x, ref)
         ms = 1e3 * (time.perf_counter() - c0)
+        wall = time.monotonic() - wall0
+        if t > 0 and wall > 0:
+            # the control period in wall time is dt over the board's speed (1 on a vehicle, >1 when emulated)
+            stats.board_speed = t / wall
+            stats.overruns += int(ms / 1e3 > dt_s / stats.board_speed)
         command = ActuatorCommand(*(float(v) for v in step.action))
         if command.is_finite():  # the controller never returns NaN; belt and braces before the vehicle
             link.send_actuators(command)
