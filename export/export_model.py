@@ -13,8 +13,9 @@ The metadata (ONNX metadata_props, strings; JSON where structured) describes the
 Verification (on by default) runs each file on onnxruntime against the torch model on random inputs and, when a
 dataset is found, on recorded states and actions, and fails beyond a relative error of 1e-5 (the largest absolute
 difference of each output component over the largest magnitude of that component). A rollout beyond it still
-passes if onnxruntime is everywhere at least as close to the float64 rollout of the same model as torch's own fp32
-rollout is: over H steps the network amplifies fp32 rounding, and two fp32 evaluation orders then part by more.
+passes if onnxruntime is, element by element, as close to the float64 rollout of the same model as torch's own fp32
+rollout is (`within_fp32_rounding`): over H steps the network amplifies fp32 rounding, and two fp32 evaluation
+orders then part by more.
 
 References:
     [paper] eq (11), (23), (24).
@@ -301,7 +302,26 @@ def relative_error(got: np.ndarray, want: np.ndarray, scale: np.ndarray | None =
     if np.shape(got) != np.shape(want):
         return math.inf
     s = component_scale(want) if scale is None else scale
-    return float((np.abs(_components(got) - _components(want)).max(0) / np.maximum(s, 1e-12)).max())
+    err = float((np.abs(_components(got) - _components(want)).max(0) / np.maximum(s, 1e-12)).max())
+    return err if math.isfinite(err) else math.inf  # a NaN anywhere is the worst error, never a pass
+
+
+ARBITER_CEILING = 1e-3  # the float64 arbiter refuses a model whose own fp32 rollout is this far from float64
+
+
+def within_fp32_rounding(got: np.ndarray, want: np.ndarray, exact: np.ndarray, scale: np.ndarray,
+                         rtol: float) -> bool:  # fmt: skip
+    """Element by element, is onnxruntime's `got` as close to the float64 `exact` as torch fp32's `want` is?
+
+    |got − exact| ≤ 2 |want − exact| + rtol · scale for every element (scale: the component's largest magnitude):
+    twice torch's own rounding there, or rtol where torch happens to be exact. Refused outright when torch's fp32
+    rollout itself is more than ARBITER_CEILING from float64 (then fp32 says little about this model at all).
+    """
+    g, w, e = _components(got), _components(want), _components(exact)
+    s = np.maximum(np.asarray(scale, dtype=float), 1e-12)
+    if not (np.isfinite(g).all() and relative_error(want, exact, scale) <= ARBITER_CEILING):
+        return False
+    return bool(np.all(np.abs(g - e) <= 2.0 * np.abs(w - e) + rtol * s))
 
 
 @dataclass(frozen=True)
@@ -413,14 +433,15 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
     if exact_results:
         # A rollout of H steps through the network amplifies fp32 rounding: torch's own fp32 rollout can be
         # further than rtol from the exact (float64) one, and then two fp32 evaluation orders differ by more than
-        # rtol too. The graph passes if it is, everywhere, at least as close to the float64 rollout as torch's
-        # fp32 rollout is: as exact as fp32 allows here.
-        ort64, torch64 = {}, {}
+        # rtol too. The graph passes if, element by element, it is as close to the float64 rollout as torch's
+        # fp32 rollout is (within_fp32_rounding): as exact as fp32 allows here.
+        ort64, torch64, ok = {}, {}, True
         for (label, got, want), w64 in zip(results, exact_results, strict=True):
             for j, name in enumerate(names):
                 ort64[f"{label}/{name}"] = relative_error(got[j], w64[j], scales[j])
                 torch64[f"{label}/{name}"] = relative_error(want[j], w64[j], scales[j])
-        if all(ort64[k] <= max(cfg.rtol, torch64[k]) for k in ort64):
+                ok &= within_fp32_rounding(got[j], want[j], w64[j], scales[j], cfg.rtol)
+        if ok:
             k64 = max(ort64, key=lambda k: ort64[k])
             log.info("verified %s against float64: onnxruntime %.2e, torch fp32 %.2e relative (%s); the %.2e "
                      "between them is fp32 rounding amplified by the rollout", path.name, ort64[k64], torch64[k64],

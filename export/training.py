@@ -225,6 +225,12 @@ class TrainResult:
 Monitor = Callable[[Pinn, int], tuple[dict[str, float], bool, float | None]]
 
 
+def last_checkpoint_path(path: str | Path) -> Path:
+    """Where a run whose kept weights are an earlier epoch's leaves its last epoch (to resume from): M.last.pt."""
+    p = Path(path)
+    return p.with_name(p.stem + ".last" + p.suffix)
+
+
 class Trainer:
     """Algorithm 1 for one model on one dataset's train split.
 
@@ -353,7 +359,9 @@ class Trainer:
                 metrics, reached, score = monitor(self.model, self.epoch)
                 self.model.train()
                 rec.update(metrics)
-                if score is not None and (not self.selection or score > self.selection["score"]):
+                # only finite scores select: a validation forecast that diverged (−inf) never wins
+                if score is not None and math.isfinite(score) and (not self.selection
+                                                                   or score > self.selection["score"]):  # fmt: skip
                     self.selection = {"split": "val", "epoch": self.epoch, "score": score, "wall_s": self.wall_s}
                     self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
                 if reached and time_to_target is None:
@@ -369,6 +377,9 @@ class Trainer:
                 log.info("time budget of %.0f s spent after %d epochs", tc.time_budget_s, self.epoch)
                 break
         bar.close()
+        if self.best_state is not None and self.selection["epoch"] != self.epoch and checkpoint_path is not None:
+            # the last epoch's weights with their optimizer state, to resume from (the selected ones do not match it)
+            self.save(last_checkpoint_path(checkpoint_path))
         if self.best_state is not None:
             self.model.load_state_dict(self.best_state)
             log.info("kept the weights of epoch %d (best validation score %.4f)", self.selection["epoch"],

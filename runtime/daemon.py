@@ -34,10 +34,11 @@ from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, TelemetryRecord
 from runtime.cli import OneLineParser
 from runtime.cost import CostWeights
-from runtime.mppi import Mppi, MppiConfig, MppiError
+from runtime.mppi import Mppi, MppiConfig
 from runtime.onnx_model import Expectation, SessionConfig, open_model
 
 DEG = math.pi / 180
+TIME_EPS_S = 1e-6  # board times are sums of float steps: compare them with this slack
 
 
 class MissionError(ValueError):
@@ -144,8 +145,13 @@ class LoopStats:
 
 def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: str, dt_s: float, duration_s: float,
              thrust_n: float, stop: Callable[[], bool], log_rows: list[dict[str, float]] | None = None,
-             start_timeout_s: float = 10.0) -> LoopStats:  # fmt: skip
-    """Control until `duration_s` of board time has passed since the first tick (or stop() is true)."""
+             start_timeout_s: float = 10.0, telemetry_timeout_s: float = 3.0) -> LoopStats:  # fmt: skip
+    """Control until `duration_s` of board time has passed since the first tick (or stop() is true).
+
+    MissionError when no new telemetry record arrives for telemetry_timeout_s of wall time (board or line lost:
+    the board's own failsafe neutralises the actuators), or when board time goes backwards (the board restarted:
+    the mission's clock and its start attitude no longer hold).
+    """
     stats = LoopStats(compute_ms=[], heading_err=[], second_err=[])
     first = link.read_state(start_timeout_s)
     if first is None:
@@ -155,16 +161,24 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
     controller.reset(np.array([thrust_n, 0.0, 0.0]))
     horizon = controller.horizon
     next_tick, latest = t0, first
+    last_new = time.monotonic()
     while not stop():
         records = link.poll(max_wait_s=0.005)
         if records:
-            latest = records[-1]
+            back = records[-1].board_time_s
+            if back < latest.board_time_s:
+                raise MissionError(f"board time went back from {latest.board_time_s:.2f} s to {back:.2f} s: "
+                                   "the board restarted; mission stopped")  # fmt: skip
+            latest, last_new = records[-1], time.monotonic()
+        elif time.monotonic() - last_new > telemetry_timeout_s:
+            raise MissionError(f"no telemetry for {telemetry_timeout_s:g} s (wall) at board time "
+                               f"{latest.board_time_s:.2f} s: board or line lost; mission stopped")  # fmt: skip
         now = latest.board_time_s
-        if now < next_tick:
+        if now < next_tick - TIME_EPS_S:
             continue
-        if now - t0 >= duration_s:
+        if now - t0 >= duration_s - TIME_EPS_S:
             break
-        missed = int((now - next_tick) // dt_s)
+        missed = int((now - next_tick + TIME_EPS_S) // dt_s)
         stats.skipped_ticks += missed
         next_tick += (missed + 1) * dt_s
         x = state_of(latest, variant)
@@ -257,9 +271,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             stats = run_loop(link, controller, args.variant, args.mission, model.metadata.dt_s, args.duration,
                              args.thrust, lambda: stopping["now"], rows)  # fmt: skip
-        except (MissionError, MppiError) as exc:
-            print(f"auv-runtime: error: {exc}", file=sys.stderr)
-            link.send_actuators(NEUTRAL_COMMAND)
+        except Exception as exc:  # noqa: BLE001 - any failure in the loop: one line, neutral command, exit 1
+            first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            print(f"auv-runtime: error: {first_line}", file=sys.stderr)
             return 1
         finally:
             link.send_actuators(NEUTRAL_COMMAND)
@@ -273,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"mission": args.mission, "variant": args.variant, "provider": model.provider, "samples": args.samples,
            "horizon": horizon, **stats.as_dict(), "commands_sent": ls.commands_sent,
            "commands_unsent": ls.commands_unsent, "telemetry_records": ls.telemetry_records}  # fmt: skip
-    print(json.dumps(out))
+    print(json.dumps({k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}))
     return 0
 
 

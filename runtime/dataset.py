@@ -241,8 +241,13 @@ def validate(ds: Dataset, where: str) -> None:
     try:
         if not isinstance(split, dict) or set(split) - set(SPLITS):
             raise ValueError(f"expected keys {', '.join(SPLITS)} (val optional)")
-        train, test = [int(i) for i in split["train"]], [int(i) for i in split["test"]]
-        val = [int(i) for i in split.get("val", [])]
+        lists = {name: split.get(name, []) if name == "val" else split[name] for name in SPLITS}
+        for name, idx in lists.items():
+            if not isinstance(idx, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in idx):
+                raise ValueError(f"{name} must be a list of integer trajectory indices")
+            if len(set(idx)) != len(idx):
+                raise ValueError(f"{name} lists a trajectory twice")
+        train, val, test = lists["train"], lists["val"], lists["test"]
     except (KeyError, TypeError, ValueError) as exc:
         raise DatasetError(f"{where}: split {split!r} is malformed: {exc}") from exc
     for i in train + val + test:

@@ -146,6 +146,8 @@ def test_round_trip(sim_ds, tmp_path: Path) -> None:  # type: ignore[no-untyped-
         (lambda a, h: h["split"].update(test=h["split"]["train"]), "in both train and test"),
         (lambda a, h: h["split"].update(val=h["split"]["test"][:1]), "in both val and test"),
         (lambda a, h: h["split"].update(holdout=[0]), "split .* is malformed"),
+        (lambda a, h: h["split"].update(test=h["split"]["test"] * 2), "test lists a trajectory twice"),
+        (lambda a, h: h["split"].update(train=[0.5]), "train must be a list of integer"),
         (lambda a, h: a.pop(HEADER_KEY), "no __header__"),
     ],
 )

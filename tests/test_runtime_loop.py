@@ -105,5 +105,23 @@ def test_loop_skips_non_finite_telemetry_and_never_sends_nan() -> None:
     n = len(link.records)
     stats = run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0,  # type: ignore[arg-type]
                      stop=lambda: not link.records)  # fmt: skip
-    assert stats.bad_telemetry == 1 and stats.steps == n - 2  # the first record starts; the NaN one is skipped
+    # record 0 starts the mission clock (its tick is taken by record 1, one board second later, counted as skipped);
+    # record 3's NaN rate is never fed to the controller, and nothing is sent for it
+    assert stats.bad_telemetry == 1 and stats.skipped_ticks == 1 and stats.steps == n - 2
     assert len(link.sent) == stats.steps and all(c.is_finite() for c in link.sent)
+
+
+def score_fins(x0, actions, reference, a_prev, w):  # type: ignore[no-untyped-def]
+    return (actions[..., 2] ** 2).sum(-1)
+
+
+def test_loop_stops_when_telemetry_stops_or_the_board_restarts() -> None:
+    ctl = Mppi(score_fins, 10, default_weights("attitude"), 1.0, config=MppiConfig(samples=8))
+    link = StubLink(3)  # then silence: the line is lost
+    with pytest.raises(MissionError, match="no telemetry for 0.2 s"):
+        run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0, stop=lambda: False,  # type: ignore[arg-type]
+                 telemetry_timeout_s=0.2)  # fmt: skip
+    link = StubLink(5)
+    link.records[3] = TelemetryRecord(500, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0, -9.81)  # clock went back
+    with pytest.raises(MissionError, match="board time went back from 2.00 s to 0.50 s"):
+        run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0, stop=lambda: False)  # type: ignore[arg-type]

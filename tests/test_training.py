@@ -133,6 +133,18 @@ def test_the_best_validation_epoch_is_kept(sim_ds, tmp_path):
     for k, v in ck.model.state_dict().items():
         torch.testing.assert_close(v, seen[2][k], rtol=0, atol=0)
     assert ck.selection["epoch"] == 2 and ck.epoch == 4
+    last = load_checkpoint(tmp_path / "m.last.pt")  # the last epoch, to resume from
+    assert last.epoch == 4 and last.selection == {}
+    for k, v in last.model.state_dict().items():
+        torch.testing.assert_close(v, seen[4][k], rtol=0, atol=0)
+
+
+def test_a_diverged_validation_forecast_never_selects(sim_ds):
+    tc = TrainConfig(steps=2, epochs=3, batch_size=64, seed=2)
+    scores = {1: float("-inf"), 2: 0.5, 3: float("nan")}
+    res = Trainer(SMALL, tc, sim_ds).run(monitor=lambda m, e: ({}, False, scores[e]), monitor_every=1,
+                                         progress=False)  # fmt: skip
+    assert res.selection["epoch"] == 2
 
 
 def test_train_cli_selects_on_the_validation_split(tmp_path, capsys):

@@ -33,7 +33,8 @@ def plot(log: Path, out: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(csv.DictReader(open(log)))
+    with open(log) as fh:
+        rows = list(csv.DictReader(fh))
     d = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
     second = "pitch_rad" if "pitch_rad" in d else "depth_m"
     scale, unit = (180 / np.pi, "°") if second == "pitch_rad" else (1.0, "m")
@@ -75,37 +76,57 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if not (args.speed > 0 and args.duration > 0):
+        parser.error(f"--speed {args.speed} and --duration {args.duration}: expected values > 0")
     profile = "field" if args.variant == "attitude" else "simulation"
+    applied, log, board_log = out / "applied.csv", out / "steps.csv", out / "board.log"
+    for stale in (applied, log):  # the board appends to its command log: start both logs afresh
+        stale.unlink(missing_ok=True)
+    wall_limit = args.duration / args.speed + 60.0
     board_cmd = [sys.executable, "-m", "tools.board_emulator", "--profile", profile, "--speed", str(args.speed),
-                 "--initial-thrust", str(args.thrust), "--command-log", str(out / "applied.csv"),
-                 "--exit-after", str(args.duration / args.speed + 60)]  # fmt: skip
-    board = subprocess.Popen(board_cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert board.stdout is not None
-        if not select.select([board.stdout], [], [], 20.0)[0]:
-            return fail(parser.prog, TimeoutError("auv-board did not open its pty within 20 s"))
-        pty = board.stdout.readline().strip()
-        if not pty:
-            return fail(parser.prog, RuntimeError(f"auv-board exited: {board.communicate(timeout=5)[1].strip()}"))
-        log = out / "steps.csv"
-        daemon = subprocess.run([sys.executable, "-m", "runtime.daemon", args.model, "--variant", args.variant,
-                                 "--port", pty, "--mission", args.mission, "--duration", str(args.duration),
-                                 "--thrust", str(args.thrust), "--samples", str(args.samples), "--log", str(log)],
-                                cwd=ROOT, capture_output=True, text=True)  # fmt: skip
-    finally:
-        if board.poll() is None:
-            board.send_signal(signal.SIGTERM)
-        board_out, _ = board.communicate(timeout=20)
+                 "--initial-thrust", str(args.thrust), "--command-log", str(applied),
+                 "--exit-after", str(wall_limit + 30.0)]  # fmt: skip
+    with open(board_log, "w") as board_err:
+        board = subprocess.Popen(board_cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=board_err, text=True)
+        daemon: subprocess.CompletedProcess[str] | None = None
+        try:
+            assert board.stdout is not None
+            if not select.select([board.stdout], [], [], 20.0)[0]:
+                return fail(parser.prog, TimeoutError(f"auv-board did not open its pty within 20 s (see {board_log})"))
+            pty = board.stdout.readline().strip()
+            if not pty:
+                return fail(parser.prog, RuntimeError(f"auv-board exited at start (see {board_log})"))
+            try:
+                daemon = subprocess.run([sys.executable, "-m", "runtime.daemon", args.model, "--variant",
+                                         args.variant, "--port", pty, "--mission", args.mission, "--duration",
+                                         str(args.duration), "--thrust", str(args.thrust), "--samples",
+                                         str(args.samples), "--log", str(log)],
+                                        cwd=ROOT, capture_output=True, text=True, timeout=wall_limit)  # fmt: skip
+            except subprocess.TimeoutExpired:
+                return fail(parser.prog, TimeoutError(f"auv-runtime did not finish within {wall_limit:.0f} s (wall)"))
+        finally:
+            if board.poll() is None:
+                board.send_signal(signal.SIGTERM)
+            try:
+                board_out, _ = board.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                board.kill()
+                board_out, _ = board.communicate()
+    assert daemon is not None
     if daemon.returncode != 0:
-        print(daemon.stderr.strip(), file=sys.stderr)
-        return daemon.returncode
+        lines = daemon.stderr.strip().splitlines() or [f"exit status {daemon.returncode}"]
+        print(f"{parser.prog}: auv-runtime failed: {lines[-1]}", file=sys.stderr)
+        return 1
+    stats_lines = [line for line in board_out.splitlines() if line.startswith("{")]
+    if not stats_lines or not log.is_file():
+        return fail(parser.prog, RuntimeError(f"no statistics or step log came back (see {board_log})"))
     summary = json.loads(daemon.stdout.strip().splitlines()[-1])
-    board_stats = json.loads([line for line in board_out.splitlines() if line.startswith("{")][-1])
+    board_stats = json.loads(stats_lines[-1])
     png = plot(log, out / "tracking.png", f"auv-runtime ({args.variant}, {args.mission}) on auv-board ({profile})")
     print("runtime: " + json.dumps(summary))
     print("board: " + json.dumps({k: board_stats[k] for k in ("state", "board_time_s", "commands_applied",
                                                                "commands_clamped", "failsafe_entries")}))  # fmt: skip
-    print(f"wrote {log}, {out / 'applied.csv'} and {png}")
+    print(f"wrote {log}, {applied} and {png}")
     return 0
 
 

@@ -23,7 +23,15 @@ import torch
 from export.checkpoint import CheckpointError, load_checkpoint
 from export.evaluation import evaluate, noise_levels
 from export.model import ConfigError, Pinn, PinnConfig
-from export.training import TrainConfig, TrainConfigError, Trainer, TrainingDataError, TrainResult, trajectories
+from export.training import (
+    TrainConfig,
+    TrainConfigError,
+    Trainer,
+    TrainingDataError,
+    TrainResult,
+    last_checkpoint_path,
+    trajectories,
+)
 from runtime.cli import OneLineParser
 from runtime.dataset import Dataset, DatasetError, load_dataset
 
@@ -166,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         kept = next((h for h in res.history if h.get("epoch") == sel["epoch"]), {})
         print(f"kept the weights of epoch {sel['epoch']} (of {res.epochs_done}): best validation score "
               f"{sel['score']:.4f} at {sel['wall_s']:.1f} s")  # fmt: skip
+        if sel["epoch"] != res.epochs_done:
+            print(f"the last epoch's weights and optimizer state, to --resume from: "
+                  f"{last_checkpoint_path(args.out)}")  # fmt: skip
     else:
         kept = last
         print(f"kept the weights of the last epoch ({res.epochs_done})")
