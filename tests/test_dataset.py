@@ -104,6 +104,9 @@ def test_validation_split_is_separate_and_seeded() -> None:
     assert sorted(split["train"] + split["val"] + split["test"]) == list(range(7))
     assert ds.split("val")["nu"].shape[0] == 2
     assert generate(cfg).header["split"] == split
+    field = generate(GeneratorConfig(profile="field", n_trajectories=6, duration_s=20.0, n_train=2, n_val=1, seed=3))
+    assert field.header["split"] == {"train": [0, 1], "val": [5], "test": [2, 3, 4]}  # val after test: the
+    assert field.header["families"] == ["sine", "sine", "ladder", "polyline", "fast_sine", "sine"]  # others as without
     default = GeneratorConfig.default("simulation")
     assert (default.n_trajectories, default.n_train, default.n_val) == (24, 10, 4)  # §3.1.2's 10/10 + 4 val
     with pytest.raises(ValueError, match="n_val=4: must be in 0..3"):

@@ -93,8 +93,10 @@ def _families(cfg: GeneratorConfig) -> list[Family]:
     if cfg.profile == "simulation":
         cycle = (Family.SINE, Family.RAMP, Family.SPIRAL)
         return [cycle[i % 3] for i in range(cfg.n_trajectories)]
-    n_fit = cfg.n_train + cfg.n_val
-    return [Family.SINE] * n_fit + [FIELD_TEST_FAMILIES[i % 3] for i in range(cfg.n_trajectories - n_fit)]
+    # field: training runs, then the test runs, then validation runs (sines too), so that adding validation
+    # runs leaves the others' reference draws as they were
+    n_test = cfg.n_trajectories - cfg.n_train - cfg.n_val
+    return [Family.SINE] * cfg.n_train + [FIELD_TEST_FAMILIES[i % 3] for i in range(n_test)] + [Family.SINE] * cfg.n_val
 
 
 def _split(cfg: GeneratorConfig, rng: np.random.Generator) -> dict[str, list[int]]:
@@ -104,8 +106,9 @@ def _split(cfg: GeneratorConfig, rng: np.random.Generator) -> dict[str, list[int
         parts = perm[: cfg.n_train], perm[cfg.n_train : n_fit], perm[n_fit:]
         return {name: sorted(int(i) for i in part) for name, part in zip(("train", "val", "test"), parts, strict=True)}
     # §4.2: training (and validation) runs track sinusoids; the test runs deliberately differ.
-    return {"train": list(range(cfg.n_train)), "val": list(range(cfg.n_train, n_fit)),
-            "test": list(range(n_fit, cfg.n_trajectories))}  # fmt: skip
+    n_test_end = cfg.n_trajectories - cfg.n_val
+    return {"train": list(range(cfg.n_train)), "val": list(range(n_test_end, cfg.n_trajectories)),
+            "test": list(range(cfg.n_train, n_test_end))}  # fmt: skip
 
 
 def generate(cfg: GeneratorConfig, limits: ActuatorLimits = MICRO_AUV_ACTUATORS) -> Dataset:
