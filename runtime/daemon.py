@@ -158,7 +158,10 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
         raise MissionError(f"no telemetry from the board within {start_timeout_s} s (wall)")
     t0, wall0 = first.board_time_s, time.monotonic()
     mission = Mission(mission_name, first.yaw_rad, first.depth_m)
-    controller.reset(np.array([thrust_n, 0.0, 0.0]))
+    # the fins' slew counts from where the board says they are (SERVO_OUTPUT_RAW), neutral if it has not said yet
+    servo = getattr(link, "servo_output", None)
+    fins = (servo.command.elevator_rad, servo.command.rudder_rad) if servo is not None else (0.0, 0.0)
+    controller.reset(np.array([thrust_n, *fins]))
     horizon = controller.horizon
     next_tick, latest = t0, first
     last_new = time.monotonic()
