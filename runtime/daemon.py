@@ -212,7 +212,7 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
         stats.second_err.append(ref_2nd - x[i_2nd])  # type: ignore[union-attr]
         if log_rows is not None:
             name_2nd = "pitch_rad" if variant == "attitude" else "depth_m"
-            log_rows.append({"t_s": t, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
+            log_rows.append({"t_s": t, "board_time_s": now, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
                              f"{name_2nd}_ref": ref_2nd, name_2nd: float(x[i_2nd]), "thrust_n": command.thrust_n,
                              "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,
                              "cost_min": step.cost_min, "effective_samples": step.effective_samples,

@@ -122,6 +122,13 @@ def main(argv: list[str] | None = None) -> int:
         return fail(parser.prog, RuntimeError(f"no statistics or step log came back (see {board_log})"))
     summary = json.loads(daemon.stdout.strip().splitlines()[-1])
     board_stats = json.loads(stats_lines[-1])
+    # latency: board time at which each command was applied minus the board time of the state it was computed from
+    # (telemetry age + MPPI compute + the line, all scaled by the board's speed)
+    with open(log) as fh:
+        state_t = np.array([float(r["board_time_s"]) for r in csv.DictReader(fh)])
+    applied_t = np.loadtxt(applied, delimiter=",", ndmin=2)[: len(state_t), 0]
+    lat = applied_t - state_t[: len(applied_t)]
+    summary["latency_board_s_median"], summary["latency_board_s_max"] = float(np.median(lat)), float(lat.max())
     png = plot(log, out / "tracking.png", f"auv-runtime ({args.variant}, {args.mission}) on auv-board ({profile})")
     print("runtime: " + json.dumps(summary))
     print("board: " + json.dumps({k: board_stats[k] for k in ("state", "board_time_s", "commands_applied",
