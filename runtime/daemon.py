@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from firmware_bridge.endpoint import load_signing_key
 from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, TelemetryRecord
 from runtime.cli import OneLineParser
@@ -242,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="intra-op threads per session (default 1)")
     parser.add_argument("--shards", type=int, default=1, help="sessions scoring K/shards samples each (default 1)")
     parser.add_argument("--log", help="CSV of every control step")
+    parser.add_argument("--signing-key", help="MAVLink 2 signing key file (64 hex digits), as the board's")
     args = parser.parse_args(argv)
     stopping = {"now": False}
 
@@ -265,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
                               noise_std=(0.0, 6 * DEG, 6 * DEG))  # fmt: skip
         controller = Mppi(model.score, horizon, default_weights(args.variant), model.metadata.dt_s,
                           config=mppi_cfg)  # fmt: skip
-        link_cfg = LinkConfig(port=args.port, baud=args.baud)
+        key = load_signing_key(args.signing_key) if args.signing_key else None
+        link_cfg = LinkConfig(port=args.port, baud=args.baud, signing_key=key)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"auv-runtime: error: {exc}", file=sys.stderr)
         return 2

@@ -125,3 +125,24 @@ def test_loop_stops_when_telemetry_stops_or_the_board_restarts() -> None:
     link.records[3] = TelemetryRecord(500, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0, -9.81)  # clock went back
     with pytest.raises(MissionError, match="board time went back from 2.00 s to 0.50 s"):
         run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0, stop=lambda: False)  # type: ignore[arg-type]
+
+
+def test_runtime_signs_its_commands_when_the_board_requires_it(tmp_path: Path) -> None:
+    import secrets
+
+    model = attitude_model(tmp_path)
+    key = tmp_path / "link.key"
+    key.write_text(secrets.token_hex(32) + "\n")
+    daemon = [sys.executable, "-m", "runtime.daemon", str(model), "--variant", "attitude", "--duration", "5",
+              "--samples", "50"]  # fmt: skip
+    for signed in (True, False):
+        with running_board("--profile", "field", "--speed", "10", "--signing-key", str(key)) as board:
+            run = subprocess.run([*daemon, "--port", board.path, *(["--signing-key", str(key)] if signed else [])],
+                                 capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip
+            stats = board.stop()
+        assert run.returncode == 0, run.stderr
+        sent = json.loads(run.stdout.strip().splitlines()[-1])["commands_sent"]
+        if signed:
+            assert stats["commands_applied"] == sent and stats["link"]["unsigned_rejected"] == 0
+        else:  # an unsigned runtime moves nothing on a signing board
+            assert stats["commands_applied"] == 0 and stats["link"]["unsigned_rejected"] >= sent

@@ -1,4 +1,4 @@
-"""Benchmark: wall time to generate the default `simulation` dataset (20 x 200 s, RK4 at 20 Hz). Target ≤ 10 s."""
+"""Benchmark: wall time to generate the default `simulation` dataset (24 x 200 s, RK4 at 20 Hz). Target ≤ 10 s."""
 
 from __future__ import annotations
 

@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--thrust", type=float, default=14.0)
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--out", default="out/closed_loop", help="folder for the step log and plot")
+    parser.add_argument("--signing-key", help="sign the link with this key file (both processes load it)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -86,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     board_cmd = [sys.executable, "-m", "tools.board_emulator", "--profile", profile, "--speed", str(args.speed),
                  "--initial-thrust", str(args.thrust), "--command-log", str(applied),
                  "--exit-after", str(wall_limit + 30.0)]  # fmt: skip
+    signing = ["--signing-key", args.signing_key] if args.signing_key else []
+    board_cmd += signing
     with open(board_log, "w") as board_err:
         board = subprocess.Popen(board_cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=board_err, text=True)
         daemon: subprocess.CompletedProcess[str] | None = None
@@ -100,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                 daemon = subprocess.run([sys.executable, "-m", "runtime.daemon", args.model, "--variant",
                                          args.variant, "--port", pty, "--mission", args.mission, "--duration",
                                          str(args.duration), "--thrust", str(args.thrust), "--samples",
-                                         str(args.samples), "--log", str(log)],
+                                         str(args.samples), "--log", str(log), *signing],
                                         cwd=ROOT, capture_output=True, text=True, timeout=wall_limit)  # fmt: skip
             except subprocess.TimeoutExpired:
                 return fail(parser.prog, TimeoutError(f"auv-runtime did not finish within {wall_limit:.0f} s (wall)"))
