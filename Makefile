@@ -38,8 +38,9 @@ demo: $(STAMP)
 	@echo "demo: exporting both models to ONNX (dynamics + fused MPPI rollout-cost graph), verified against torch"
 	$(VENV)/bin/auv-export $(OUT)/models/pinn_6dof_short.pt --dataset $(OUT)/data/simulation.npz --out-dir $(OUT)/models
 	$(VENV)/bin/auv-export $(OUT)/models/pinn_attitude_short.pt --dataset $(OUT)/data/field.npz --out-dir $(OUT)/models
-	@echo "demo: closed loop: auv-runtime (MPPI, K=1000, H=10, on the exported attitude model) drives auv-board over a pty"
+	@echo "demo: closed loop: auv-runtime (MPPI, K=1000, H=10, on each exported model) drives auv-board over a pty"
 	$(VENV)/bin/auv-closed-loop $(OUT)/models/pinn_attitude_short.rollout.onnx --variant attitude --mission zigzag --duration 120 --out $(OUT)/closed_loop
+	$(VENV)/bin/auv-closed-loop $(OUT)/models/pinn_6dof_short.rollout.onnx --variant 6dof --mission helix --duration 120 --out $(OUT)/closed_loop_6dof
 
 bench: $(STAMP)
 	$(VENV)/bin/auv-bench-datagen
