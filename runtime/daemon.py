@@ -163,6 +163,7 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
     servo = getattr(link, "servo_output", None)
     fins = (servo.command.elevator_rad, servo.command.rudder_rad) if servo is not None else (0.0, 0.0)
     controller.reset(np.array([thrust_n, *fins]))
+    last_sent, elapsed = controller.a_prev.copy(), 1
     horizon = controller.horizon
     next_tick, latest = t0, first
     last_new = time.monotonic()
@@ -185,14 +186,17 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
         missed = int((now - next_tick + TIME_EPS_S) // dt_s)
         stats.skipped_ticks += missed
         next_tick += (missed + 1) * dt_s
+        elapsed += missed
         x = state_of(latest, variant)
         if not np.isfinite(x).all():
             stats.bad_telemetry += 1
+            elapsed += 1  # no step this tick: the warm start moves on by one more
             continue
         t = now - t0
         ref = reference_of(mission, variant, t + dt_s * np.arange(1, horizon + 1), x)
         c0 = time.perf_counter()
-        step = controller.command(x, ref)
+        step = controller.command(x, ref, elapsed_steps=elapsed)
+        elapsed = 1
         ms = 1e3 * (time.perf_counter() - c0)
         wall = time.monotonic() - wall0
         if t > 0 and wall > 0:
@@ -200,8 +204,12 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
             stats.board_speed = t / wall
             stats.overruns += int(ms / 1e3 > dt_s / stats.board_speed)
         command = ActuatorCommand(*(float(v) for v in step.action))
-        if command.is_finite():  # the controller never returns NaN; belt and braces before the vehicle
-            link.send_actuators(command)
+        # the controller never returns NaN (belt and braces before the vehicle); a command that could not be
+        # written leaves the actuators on the last one that was, and the slew counts from there
+        if command.is_finite() and link.send_actuators(command):
+            last_sent = step.action
+        else:
+            controller.applied(last_sent)
         stats.steps += 1
         stats.failed_steps += int(not step.ok)
         stats.compute_ms.append(ms)  # type: ignore[union-attr]

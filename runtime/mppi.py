@@ -126,13 +126,25 @@ class Mppi:
             out[:, i] = prev = np.clip(step, -self.max, self.max)
         return out
 
-    def command(self, x0: np.ndarray, reference: np.ndarray) -> MppiStep:
-        """One MPPI step from state x0 (n,) towards reference (H, n) (the desired S_1 … S_H)."""
+    def applied(self, action: np.ndarray) -> None:
+        """Tell the controller which command the actuators actually hold (e.g. the last one sent, when the newest
+        could not be): the next step's slew limit starts from it."""
+        self.a_prev = np.clip(self._checked(action, (3,), "action"), -self.max, self.max)
+
+    def command(self, x0: np.ndarray, reference: np.ndarray, elapsed_steps: int = 1) -> MppiStep:
+        """One MPPI step from state x0 (n,) towards reference (H, n) (the desired S_1 … S_H).
+
+        elapsed_steps: control steps since the last call (more than 1 after missed ticks): the warm start is the
+        last solution shifted by that many steps.
+        """
         x0 = self._checked(x0, (self.n_state,), "state")
         reference = self._checked(reference, (self.horizon, self.n_state), "reference")
+        if not (isinstance(elapsed_steps, int) and elapsed_steps >= 1):
+            raise MppiError(f"elapsed_steps={elapsed_steps!r}: expected an integer >= 1")
         k, h = self.config.samples, self.horizon
-        # warm start: last solution shifted by one step, its last action repeated
-        base = np.concatenate([self.nominal[1:], self.nominal[-1:]], 0)
+        # warm start: last solution shifted by the elapsed steps, its last action repeated
+        shift = min(elapsed_steps, h)
+        base = np.concatenate([self.nominal[shift:], np.repeat(self.nominal[-1:], shift, 0)], 0)
         noise = self.rng.standard_normal((k, h, 3)) * self.sigma
         noise[0] = 0.0  # the nominal sequence itself is one of the samples
         actions = self.feasible(base[None] + noise, self.a_prev)

@@ -99,3 +99,23 @@ def test_bad_settings_and_inputs_are_refused_in_one_line() -> None:
         ctl.command(np.array([0, 0, 0, np.nan, 0, 0]), np.zeros((H, 6)))
     with pytest.raises(MppiError, match=r"reference has shape \(9, 6\)"):
         ctl.command(np.zeros(6), np.zeros((H - 1, 6)))
+
+
+def test_warm_start_shifts_by_the_elapsed_steps_and_slew_counts_from_the_applied_command() -> None:
+    seen = []
+
+    def record(x0, actions, reference, a_prev, w):  # type: ignore[no-untyped-def]
+        seen.append((actions[0].copy(), a_prev.copy()))  # sample 0 is the (feasible) warm start itself
+        return np.zeros(actions.shape[0])
+
+    ctl = Mppi(record, 4, WEIGHTS, DT, config=MppiConfig(samples=4, noise_std=(0.0, 0.0, 0.0)))
+    ctl.nominal = np.array([[10.0, 0.00, 0.0], [10.0, 0.05, 0.0], [10.0, 0.10, 0.0], [10.0, 0.15, 0.0]])
+    ctl.a_prev = ctl.nominal[0].copy()
+    ctl.command(np.zeros(6), np.zeros((4, 6)), elapsed_steps=2)
+    np.testing.assert_allclose(seen[-1][0][:, 1], [0.10, 0.15, 0.15, 0.15])
+    ctl.applied(np.array([10.0, -0.2, 0.0]))  # the last command could not be sent: the fins hold -0.2 rad
+    ctl.command(np.zeros(6), np.zeros((4, 6)))
+    np.testing.assert_allclose(seen[-1][1], [10.0, -0.2, 0.0])
+    assert seen[-1][0][0, 1] <= -0.2 + math.radians(10) + 1e-6  # one slew step from where the fins are
+    with pytest.raises(MppiError, match="elapsed_steps=0"):
+        ctl.command(np.zeros(6), np.zeros((4, 6)), elapsed_steps=0)
