@@ -4,7 +4,8 @@ A checkpoint is one `torch.save` file of plain types and tensors (loaded with `w
     format "auv-pinn-checkpoint", version 1, model_config (PinnConfig.as_dict), state_dict (weights and scaling
     buffers), vehicle (constants), dataset {sha256, profile, generator, path}, train_config, epoch,
     optimizer_state, rng_state, history (loss per epoch), wall_s, selection (which epoch's weights these are, when
-    chosen on the validation split; empty: the last epoch's).
+    chosen on the validation split; empty: the last epoch's), members (0: one Pinn; N: a PinnEnsemble of N, its
+    state_dict keyed members.<i>.…).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 
 import torch
 
-from export.model import ConfigError, Pinn, PinnConfig
+from export.model import ConfigError, Pinn, PinnConfig, PinnEnsemble
 from runtime.vehicle import VehicleConstants
 
 log = logging.getLogger(__name__)
@@ -35,7 +36,7 @@ class CheckpointError(ValueError):
 class Checkpoint:
     """A loaded checkpoint: the model (eval mode) and the training state stored with it."""
 
-    model: Pinn
+    model: Pinn | PinnEnsemble
     dataset: dict[str, Any]
     train_config: dict[str, Any]
     epoch: int
@@ -48,7 +49,7 @@ class Checkpoint:
 
 def save_checkpoint(
     path: str | Path,
-    model: Pinn,
+    model: Pinn | PinnEnsemble,
     *,
     dataset: dict[str, Any],
     train_config: dict[str, Any],
@@ -75,6 +76,7 @@ def save_checkpoint(
         "history": history or [],
         "wall_s": float(wall_s),
         "selection": selection or {},
+        "members": len(model.members) if isinstance(model, PinnEnsemble) else 0,
     }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(blob, tmp)
@@ -100,7 +102,12 @@ def load_checkpoint(path: str | Path, variant: str | None = None) -> Checkpoint:
         config = PinnConfig.from_dict(blob["model_config"])
         vd = dict(blob["vehicle"])
         vd["inertia_kg_m2"] = tuple(vd["inertia_kg_m2"])
-        model = Pinn(config, vehicle=VehicleConstants(**vd))
+        vehicle = VehicleConstants(**vd)
+        n_members = int(blob.get("members", 0))
+        model: Pinn | PinnEnsemble = (
+            PinnEnsemble([Pinn(config, vehicle=vehicle) for _ in range(n_members)]) if n_members
+            else Pinn(config, vehicle=vehicle)
+        )  # fmt: skip
         model.load_state_dict(blob["state_dict"])
     except (KeyError, TypeError, ConfigError, RuntimeError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0]

@@ -201,6 +201,7 @@ def build_metadata(pinn: Pinn, kind: str, cfg: ExportConfig, provenance: Provena
         "dt_s": c.dt_s,
         "substeps": c.substeps,
         "scaling": {k: getattr(pinn, k).tolist() for k in ("in_mean", "in_std", "out_mean", "out_std")},
+        "ensemble": _ensemble_meta(pinn),
         "scaling_folded": layout == "channels",
         "vehicle": pinn.vehicle.as_dict(),
         "actuators": {"thrust_max_n": lim.thrust_max_n, "fin_max_rad": lim.fin_max_rad,
@@ -221,6 +222,17 @@ def build_metadata(pinn: Pinn, kind: str, cfg: ExportConfig, provenance: Provena
         meta["cost"] = {"equation": "eq (24) over S_1..S_H and A_0..A_{H-1}; V_i = A_i - A_{i-1}, V_0 = A_0 - a_prev",
                         "angle_mask": angle_mask(c.n_state).tolist(), "angle_wrap": "[-pi, pi)"}  # fmt: skip
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()}
+
+
+def _ensemble_meta(pinn: Pinn) -> dict[str, Any]:
+    """members: 1 for a single network; for a PinnEnsemble the count and each member's scaling (`scaling` above is
+    the first member's); the network output is the members' mean."""
+    members = getattr(pinn, "members", None)
+    if members is None:
+        return {"members": 1}
+    keys = ("in_mean", "in_std", "out_mean", "out_std")
+    return {"members": len(members), "combine": "mean of the members' outputs",
+            "scaling": [{k: getattr(m, k).tolist() for k in keys} for m in members]}  # fmt: skip
 
 
 # -- export ------------------------------------------------------------------------------------------------------

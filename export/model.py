@@ -250,3 +250,49 @@ class Pinn(nn.Module):
         for _ in range(self.config.substeps):
             x = rk4_step(f, x, both, h)
         return x
+
+
+class PinnEnsemble(nn.Module):
+    """Several PINNs of one configuration (e.g. trained from different seeds) as one model: the network output is
+    the members' mean, so the vector field, the RK4 step (eq 23) and everything built on them average the members.
+
+    Same interface as `Pinn` (config, vehicle, forward, features, rate, rate_and_output, step); `in_mean` and
+    friends are the first member's (for code that needs one feature scale), `members` holds them all.
+    """
+
+    def __init__(self, members: list[Pinn]) -> None:
+        super().__init__()
+        if not members:
+            raise ConfigError("an ensemble needs at least one member")
+        first = members[0]
+        for i, m in enumerate(members[1:], 1):
+            if m.config != first.config or m.vehicle != first.vehicle:
+                raise ConfigError(f"ensemble member {i} has another configuration or vehicle than member 0")
+        self.members = nn.ModuleList(members)
+        self.config = first.config
+        self.vehicle = first.vehicle
+
+    def forward(self, features: Tensor) -> Tensor:
+        return torch.stack([m(features) for m in self.members]).mean(0)
+
+    @property
+    def in_mean(self) -> Tensor:
+        return self.members[0].in_mean
+
+    @property
+    def in_std(self) -> Tensor:
+        return self.members[0].in_std
+
+    @property
+    def out_mean(self) -> Tensor:
+        return self.members[0].out_mean
+
+    @property
+    def out_std(self) -> Tensor:
+        return self.members[0].out_std
+
+    # the vector field and the step are Pinn's own code, run on the mean network output
+    features = Pinn.features
+    rate = Pinn.rate
+    rate_and_output = Pinn.rate_and_output
+    step = Pinn.step

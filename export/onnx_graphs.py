@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from export.model import Pinn
+from export.model import Pinn, PinnEnsemble
 from runtime.cost import angle_mask, rollout_cost
 from runtime.integrators import rk4_step
 from runtime.state import ACTION_NAMES
@@ -139,7 +139,7 @@ class ChannelRollout(nn.Module):
     the tests hold the whole rollout equal to the numpy one built on `runtime.kinematics`.
     """
 
-    def __init__(self, pinn: Pinn, horizon: int, with_states: bool = True) -> None:
+    def __init__(self, pinn: Pinn | PinnEnsemble, horizon: int, with_states: bool = True) -> None:
         super().__init__()
         c = pinn.config
         if not (isinstance(horizon, int) and 1 <= horizon <= 1000):
@@ -154,7 +154,9 @@ class ChannelRollout(nn.Module):
             names += ["sin_phi", "sin_theta", "cos_phi", "cos_theta"]
         names += list(ACTION_NAMES) + ([f"{n}_prev" for n in ACTION_NAMES] if self.prev else [])
         self.attitude_inputs = c.attitude_inputs
-        self.net = FoldedNet(pinn, [c.input_names.index(n) for n in names])
+        order = [c.input_names.index(n) for n in names]
+        members = list(pinn.members) if isinstance(pinn, PinnEnsemble) else [pinn]
+        self.nets = nn.ModuleList([FoldedNet(m, order) for m in members])  # an ensemble: one per member
         # Z = [φ, θ, ν]: indices into the rollout state x
         self.z_index = [3, 4, *range(6, 12)] if self.six else [0, 1, 3, 4, 5]
         self.h = c.dt_s / c.substeps
@@ -168,7 +170,9 @@ class ChannelRollout(nn.Module):
         trig_s, trig_c = torch.sin(z[:, 0:2]), torch.cos(z[:, 0:2])
         nu = z[:, 2:]
         parts = [nu, trig_s, trig_c, act] if self.attitude_inputs else [nu, act]
-        nu_dot = self.net(torch.cat(parts, 1))[:, : self.n_nu]
+        z_in = torch.cat(parts, 1)
+        out = self.nets[0](z_in) if len(self.nets) == 1 else torch.stack([n(z_in) for n in self.nets]).mean(0)
+        nu_dot = out[:, : self.n_nu]
         s_phi, s_theta, c_phi, c_theta = trig_s[:, 0:1], trig_s[:, 1:2], trig_c[:, 0:1], trig_c[:, 1:2]
         p, q, r = nu[:, -3:-2], nu[:, -2:-1], nu[:, -1:]
         # eq (3): φ̇ = p + (sφ q + cφ r) tθ,  θ̇ = cφ q − sφ r

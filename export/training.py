@@ -225,6 +225,13 @@ class TrainResult:
 Monitor = Callable[[Pinn, int], tuple[dict[str, float], bool, float | None]]
 
 
+def dataset_record(dataset: Dataset) -> dict[str, Any]:
+    """What a checkpoint records of its training dataset: content hash, profile, dt, seed, generator settings."""
+    h = dataset.header
+    return {"sha256": dataset.content_sha256, "profile": dataset.profile, "dt_s": dataset.dt_s,
+            "seed": h.get("seed"), "generator": h.get("generator", {})}  # fmt: skip
+
+
 def last_checkpoint_path(path: str | Path) -> Path:
     """Where a run whose kept weights are an earlier epoch's leaves its last epoch (to resume from): M.last.pt."""
     p = Path(path)
@@ -291,9 +298,7 @@ class Trainer:
         self.windows = np.stack(np.meshgrid(np.arange(n_traj), starts, indexing="ij"), -1).reshape(-1, 2)
 
     def dataset_record(self) -> dict[str, Any]:
-        h = self.dataset.header
-        return {"sha256": self.dataset.content_sha256, "profile": self.dataset.profile, "dt_s": self.dataset.dt_s,
-                "seed": h.get("seed"), "generator": h.get("generator", {})}  # fmt: skip
+        return dataset_record(self.dataset)
 
     def window_loss(self, traj: Tensor, k0: Tensor) -> tuple[Tensor, dict[str, float]]:
         """Loss of Algorithm 1 over a batch of windows (traj, k0): N RK4 steps from the recorded state at k0."""

@@ -142,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"auv-eval: error: {exc}", file=sys.stderr)
         return 2
     c = model.config
-    print(f"{args.checkpoint}: {c.variant}, {c.hidden_layers}x{c.width} {c.activation}, "
+    n_members = len(getattr(model, "members", [])) or 1
+    kind = f"an ensemble of {n_members} x " if n_members > 1 else ""
+    print(f"{args.checkpoint}: {c.variant}, {kind}{c.hidden_layers}x{c.width} {c.activation}, "
           f"inputs {', '.join(c.input_names)}; ν̇ from τ: {c.nu_dot_from_tau}; RK4 substeps {c.substeps}; "
           f"trained {ckpt.epoch} epochs in {ckpt.wall_s:.0f} s")
     print(f"test split of {args.data}: {test.x.shape[0]} trajectories x {test.x.shape[1]} samples, forecast open loop")

@@ -20,15 +20,16 @@ from typing import Any
 
 import torch
 
-from export.checkpoint import CheckpointError, load_checkpoint
+from export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from export.evaluation import evaluate, noise_levels
-from export.model import ConfigError, Pinn, PinnConfig
+from export.model import ConfigError, Pinn, PinnConfig, PinnEnsemble
 from export.training import (
     TrainConfig,
     TrainConfigError,
     Trainer,
     TrainingDataError,
     TrainResult,
+    dataset_record,
     last_checkpoint_path,
     trajectories,
 )
@@ -126,6 +127,33 @@ def fit(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, *, out: 
     return trainer.run(out, monitor=monitor, monitor_every=monitor_every, progress=progress)
 
 
+def train_ensemble(args: argparse.Namespace, mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset,
+                   t0: float) -> int:  # fmt: skip
+    """`--ensemble N`: N members with seeds seed … seed+N−1, each trained and selected as a single model
+    (checkpoints M.member<i>.pt), then one PinnEnsemble checkpoint at M whose output is their mean."""
+    out = Path(args.out)
+    members, history, wall_s = [], [], 0.0
+    for i in range(args.ensemble):
+        member_tc = dataclasses.replace(tc, seed=tc.seed + i)
+        path = out.with_name(f"{out.stem}.member{i}{out.suffix}")
+        res = fit(mc, member_tc, ds, test_ds, out=path, monitor_every=args.monitor_every,
+                  progress=not args.no_progress, select=args.select)  # fmt: skip
+        members.append(res.model)
+        wall_s += res.wall_s
+        history.append({"member": float(i), "seed": float(member_tc.seed), "epoch_kept": float(
+            res.selection.get("epoch", res.epochs_done)), "wall_s": res.wall_s})  # fmt: skip
+        print(f"member {i} (seed {member_tc.seed}): {res.epochs_done} epochs in {res.wall_s:.1f} s, kept epoch "
+              f"{res.selection.get('epoch', res.epochs_done)} -> {path}")  # fmt: skip
+    ensemble = PinnEnsemble(members).eval()
+    save_checkpoint(out, ensemble, dataset=dataset_record(ds), train_config=tc.as_dict(), epoch=tc.epochs,
+                    history=history, wall_s=wall_s)  # fmt: skip
+    s, _ = evaluate(ensemble, trajectories(test_ds, "test", mc.variant), noise_levels(test_ds.header))
+    print(f"wrote {out}: an ensemble of {args.ensemble} {mc.variant} members, training wall time {wall_s:.1f} s "
+          f"(this call {time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    print(f"test forecast of the ensemble: { {k: round(v, 4) for k, v in s.summary().items()} }")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(prog="auv-train", description=__doc__.split("\n")[0],
                            epilog="Example: auv-train out/data/simulation.npz --out out/models/6dof.pt")
@@ -139,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="weights to keep: the best validation forecast (default, when the dataset has a "
                              "val split) or the last epoch's")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--ensemble", type=int, default=1,
+                        help="train N members (seeds seed, seed+1, …); save their mean as one model (default 1)")
     add_model_args(parser)
     add_train_args(parser)
     args = parser.parse_args(argv)
@@ -148,12 +178,18 @@ def main(argv: list[str] | None = None) -> int:
             raise TrainConfigError(f"--threads {args.threads}: expected >= 1")
         if args.monitor_every < 1:
             raise TrainConfigError(f"--monitor-every {args.monitor_every}: expected >= 1")
+        if not 1 <= args.ensemble <= 16:
+            raise TrainConfigError(f"--ensemble {args.ensemble}: expected 1..16 members")
+        if args.ensemble > 1 and args.resume:
+            raise TrainConfigError("--resume continues one network; it cannot be combined with --ensemble")
         torch.set_num_threads(args.threads)
         ds, test_ds = load_pair(args.data, args.test_data, args.variant)
         mc, tc = model_config(args, ds.dt_s), train_config(args)
         if args.short:
             print(f"auv-train: SHORT budget ({tc.epochs} epochs) for the demo; the model is not converged")
         t0 = time.perf_counter()
+        if args.ensemble > 1:
+            return train_ensemble(args, mc, tc, ds, test_ds, t0)
         res = fit(mc, tc, ds, test_ds, out=Path(args.out), resume=args.resume, monitor_every=args.monitor_every,
                   progress=not args.no_progress, select=args.select)  # fmt: skip
         wall = time.perf_counter() - t0

@@ -1,0 +1,85 @@
+"""PINN ensembles: the mean of several networks as one model, through checkpoints, training, export and ONNX."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export.checkpoint import load_checkpoint, save_checkpoint
+from export.export_model import ExportConfig, Provenance, export_graph, verify_graph
+from export.model import ConfigError, Pinn, PinnConfig, PinnEnsemble
+from runtime.dataset import save_dataset
+from tools import train as train_cli
+from tools.datagen import GeneratorConfig, generate
+
+CFG = PinnConfig(variant="attitude", hidden_layers=2, width=16)
+
+
+def members(n: int, config: PinnConfig = CFG) -> list[Pinn]:
+    out = []
+    for seed in range(n):
+        torch.manual_seed(seed)
+        out.append(Pinn(config, in_mean=0.1 * torch.randn(config.n_in), in_std=0.5 + torch.rand(config.n_in),
+                        out_mean=0.01 * torch.randn(config.n_out),
+                        out_std=0.01 + 0.05 * torch.rand(config.n_out)).eval())  # fmt: skip
+    return out
+
+
+def test_ensemble_is_the_mean_of_its_members() -> None:
+    ms = members(3)
+    e = PinnEnsemble(ms).eval()
+    x, a = torch.randn(7, 6) * 0.1, torch.randn(7, 3) * 0.1
+    with torch.no_grad():
+        torch.testing.assert_close(e.rate(x, a, a), torch.stack([m.rate(x, a, a) for m in ms]).mean(0))
+        assert not torch.allclose(e.step(x, a, a), ms[0].step(x, a, a))
+    with pytest.raises(ConfigError, match="member 1 has another configuration"):
+        PinnEnsemble([ms[0], Pinn(PinnConfig(variant="attitude", hidden_layers=3, width=16))])
+
+
+def test_ensemble_checkpoint_round_trip(tmp_path: Path) -> None:
+    e = PinnEnsemble(members(2)).eval()
+    save_checkpoint(tmp_path / "e.pt", e, dataset={"sha256": "ab" * 32}, train_config={}, epoch=5)
+    back = load_checkpoint(tmp_path / "e.pt", variant="attitude").model
+    assert isinstance(back, PinnEnsemble) and len(back.members) == 2
+    f = torch.randn(4, CFG.n_in)
+    with torch.no_grad():
+        torch.testing.assert_close(back(f), e(f))
+
+
+@pytest.mark.parametrize("layout", ["channels", "batch"])
+def test_ensemble_exports_and_verifies(tmp_path: Path, layout: str) -> None:
+    e = PinnEnsemble(members(2)).eval()
+    cfg = ExportConfig(horizon=4, layout=layout)
+    path = export_graph(e, "rollout", tmp_path / "e.onnx", cfg, Provenance())
+    errors = verify_graph(e, "rollout", path, cfg)
+    assert max(errors.values()) <= 1e-5
+    meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    ens = json.loads(meta["ensemble"])
+    assert ens["members"] == 2 and len(ens["scaling"]) == 2
+    with pytest.raises(Exception, match="differs from torch"):  # the file is the mean, not member 0
+        verify_graph(e.members[0], "rollout", path, cfg)
+
+
+def test_train_cli_ensemble(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ds = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5))
+    data = save_dataset(ds, tmp_path / "f.npz")
+    argv = [str(data), "--variant", "attitude", "--out", str(tmp_path / "e.pt"), "--hidden-layers", "2", "--width",
+            "8", "--epochs", "2", "--steps", "2", "--no-progress", "--ensemble", "2"]  # fmt: skip
+    assert train_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "an ensemble of 2 attitude members" in out and "test forecast of the ensemble" in out
+    model = load_checkpoint(tmp_path / "e.pt").model
+    assert isinstance(model, PinnEnsemble) and len(model.members) == 2
+    m0 = load_checkpoint(tmp_path / "e.member0.pt").model
+    m1 = load_checkpoint(tmp_path / "e.member1.pt").model
+    f = torch.randn(3, model.config.n_in)
+    with torch.no_grad():
+        torch.testing.assert_close(model(f), (m0(f) + m1(f)) / 2)
+    assert not np.allclose(m0.net[0].weight.detach().numpy(), m1.net[0].weight.detach().numpy())  # other seeds
+    assert train_cli.main([*argv, "--resume", str(tmp_path / "e.pt")]) == 2
+    assert "cannot be combined with --ensemble" in capsys.readouterr().err
