@@ -35,6 +35,7 @@ from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, TelemetryRecord
 from runtime.cli import OneLineParser
 from runtime.cost import CostWeights
+from runtime.kinematics import wrap_pi
 from runtime.mppi import Mppi, MppiConfig
 from runtime.onnx_model import Expectation, SessionConfig, open_model
 
@@ -217,7 +218,7 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
         i_psi, i_2nd = (2, 1) if variant == "attitude" else (5, 2)
         psi_ref = float(mission.heading(tt)[0])
         ref_2nd = float(mission.pitch(tt)[0] if variant == "attitude" else mission.depth(tt)[0])
-        stats.heading_err.append(math.remainder(psi_ref - x[i_psi], 2 * math.pi))  # type: ignore[union-attr]
+        stats.heading_err.append(float(wrap_pi(psi_ref - x[i_psi])))  # type: ignore[union-attr]
         stats.second_err.append(ref_2nd - x[i_2nd])  # type: ignore[union-attr]
         if log_rows is not None:
             name_2nd = "pitch_rad" if variant == "attitude" else "depth_m"
