@@ -23,7 +23,7 @@ import signal
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -130,9 +130,9 @@ class LoopStats:
     overruns: int = 0  # MPPI steps that took longer than the control period in wall time
     board_speed: float = math.nan  # board time per wall time, as measured over the mission
     bad_telemetry: int = 0
-    compute_ms: list[float] | None = None
-    heading_err: list[float] | None = None
-    second_err: list[float] | None = None
+    compute_ms: list[float] = field(default_factory=list)
+    heading_err: list[float] = field(default_factory=list)
+    second_err: list[float] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         ms = np.array(self.compute_ms or [np.nan])
@@ -154,7 +154,7 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
     the board's own failsafe neutralises the actuators), or when board time goes backwards (the board restarted:
     the mission's clock and its start attitude no longer hold).
     """
-    stats = LoopStats(compute_ms=[], heading_err=[], second_err=[])
+    stats = LoopStats()
     first = link.read_state(start_timeout_s)
     if first is None:
         raise MissionError(f"no telemetry from the board within {start_timeout_s} s (wall)")
@@ -213,13 +213,13 @@ def run_loop(link: RuntimeLink, controller: Mppi, variant: str, mission_name: st
             controller.applied(last_sent)
         stats.steps += 1
         stats.failed_steps += int(not step.ok)
-        stats.compute_ms.append(ms)  # type: ignore[union-attr]
+        stats.compute_ms.append(ms)
         tt = np.array([t])
         i_psi, i_2nd = (2, 1) if variant == "attitude" else (5, 2)
         psi_ref = float(mission.heading(tt)[0])
         ref_2nd = float(mission.pitch(tt)[0] if variant == "attitude" else mission.depth(tt)[0])
-        stats.heading_err.append(float(wrap_pi(psi_ref - x[i_psi])))  # type: ignore[union-attr]
-        stats.second_err.append(ref_2nd - x[i_2nd])  # type: ignore[union-attr]
+        stats.heading_err.append(float(wrap_pi(psi_ref - x[i_psi])))
+        stats.second_err.append(ref_2nd - x[i_2nd])
         if log_rows is not None:
             name_2nd = "pitch_rad" if variant == "attitude" else "depth_m"
             log_rows.append({"t_s": t, "board_time_s": now, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
