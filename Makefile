@@ -12,7 +12,7 @@ OUT ?= out
 $(STAMP): setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet -e ".[runtime,train,dev]"
+	$(PY) -m pip install --quiet -e ".[runtime,train,scale,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -11,7 +11,7 @@ The file (deploy/runtime.example.toml shows every key with its default):
     [model]       path, providers, ort_threads, shards, variant, dt_s        the rollout model (runtime.onnx_model)
     [controller]  kind ("mppi" or "pid"), samples, temperature, seed, noise_thrust, noise_elevator_deg,
                   noise_rudder_deg, q_s, q_a, q_v                            MPPI (runtime.mppi, runtime.cost)
-    [mission]     name (zigzag, helix, sysid or a .csv/.toml file), duration_s, thrust, seed, max_depth_m
+    [mission]     name (zigzag, helix, steps, sysid or a .csv/.toml file), duration_s, thrust, seed, max_depth_m
     [logs]        step_csv, tlog, max_bytes, keep                 the step CSV, the .tlog, their rotation
     [gcs]         url, signing_key, system_id, target_timeout_s, on_gcs_lost      the ground station (runtime.gcs)
     [status]      every_s, max_overrun_fraction                   stderr status lines, the run's verdict
@@ -43,6 +43,7 @@ from typing import Any, ClassVar
 
 from firmware_bridge.actuators import ActuatorLimits
 from runtime.cost import CostWeights, CostWeightsError
+from runtime.mppi import MppiConfig
 from runtime.state import N_ATT_STATE, N_STATE
 
 if sys.version_info >= (3, 11):
@@ -50,7 +51,7 @@ if sys.version_info >= (3, 11):
 else:  # JetPack 6 ships Python 3.10
     import tomli as tomllib
 
-BUILTIN_MISSIONS = ("zigzag", "helix", "sysid", "gcs")
+BUILTIN_MISSIONS = ("zigzag", "helix", "steps", "sysid", "gcs")
 MISSION_FILE_SUFFIXES = (".csv", ".toml")
 VARIANTS = ("6dof", "attitude")
 UINT32_MAX = 2**32 - 1
@@ -283,6 +284,8 @@ class ControllerSettings(_Section):
                                                 "(unset: 15 % of its range, 6° on the micro-AUV)", optional=True)
     noise_rudder_deg: float | None = _setting(None, _Float(0.0, 90.0), "sampling noise std of the rudder, deg "
                                               "(unset: 15 % of its range)", optional=True)  # fmt: skip
+    noise_smoothing: float = _setting(0.0, _Float(0.0, 0.99), "time correlation of the sampling noise over the "
+                                      "horizon, 0 (white) to 0.99")  # fmt: skip
     q_s: tuple[float, ...] | None = _setting(None, _Floats((N_ATT_STATE, N_STATE)),
                                              "state-error weights, 6 (attitude) or 12 (6dof); unset: the variant's",
                                              optional=True)  # fmt: skip
@@ -298,6 +301,11 @@ class ControllerSettings(_Section):
         e = math.radians(self.noise_elevator_deg) if self.noise_elevator_deg is not None else 0.15 * float(fin[0])
         r = math.radians(self.noise_rudder_deg) if self.noise_rudder_deg is not None else 0.15 * float(fin[1])
         return (self.noise_thrust, e, r)
+
+    def mppi_config(self, actuators: ActuatorLimits | None = None) -> MppiConfig:
+        """MPPI's settings of this section (noise σ as noise_std gives it)."""
+        return MppiConfig(samples=self.samples, temperature=self.temperature, seed=self.seed,
+                          noise_std=self.noise_std(actuators), noise_smoothing=self.noise_smoothing)  # fmt: skip
 
     def weights(self, variant: str, actuators: ActuatorLimits | None = None) -> CostWeights:
         """The cost weights for a model variant: q_s as set (its length must fit the variant) or the variant's;
@@ -322,7 +330,7 @@ class MissionSettings(_Section):
     """[mission]: what to fly, for how long, at which thrust (runtime.missions)."""
 
     SECTION: ClassVar[str] = "mission"
-    name: str = _setting("zigzag", _Mission(), "zigzag, helix, sysid, gcs (the ground station's targets), or a "
+    name: str = _setting("zigzag", _Mission(), "zigzag, helix, steps, sysid, gcs (the ground station's targets), or a "
                          "mission file (.csv, .toml)")
     duration_s: float = _setting(120.0, _Float(0.0, 86400.0, lo_open=True), "board seconds of control")
     thrust: float | None = _setting(None, _Float(-1e6, 1e6), "thrust held by the built-in missions, the vehicle's "

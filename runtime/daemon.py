@@ -48,7 +48,7 @@ from runtime.cost import CostWeights
 from runtime.gcs import GcsCommand, GroundStation, Targets
 from runtime.kinematics import wrap_pi
 from runtime.missions import BUILTIN, SYSID, BuiltinPlan, MissionError, MissionPlan, Setpoints, resolve_mission
-from runtime.mppi import Mppi, MppiConfig
+from runtime.mppi import Mppi
 from runtime.onnx_model import Expectation, OnnxModel, SessionConfig, open_model
 from runtime.pid import PidController
 from runtime.vehicle import Vehicle, load_vehicle
@@ -462,6 +462,9 @@ def build_parser() -> OneLineParser:
     parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True),
                         help="MPPI λ in cost units (default 1)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), help="seed of MPPI's sampling noise (default 0)")
+    parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99),
+                        help="time correlation β of MPPI's sampling noise over the horizon, 0..0.99 (default 0: "
+                             "white)")  # fmt: skip
     parser.add_argument("--providers",
                         help="onnxruntime providers in order, comma-separated (default CPUExecutionProvider; e.g. "
                              "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider)")  # fmt: skip
@@ -490,7 +493,8 @@ def settings_of(args: argparse.Namespace) -> RuntimeConfig:
         "model.path": args.model, "model.providers": providers, "model.ort_threads": args.ort_threads,
         "model.shards": args.shards, "model.variant": args.variant, "model.dt_s": args.dt,
         "controller.kind": args.controller, "controller.samples": args.samples,
-        "controller.temperature": args.temperature, "controller.seed": args.seed, "mission.name": args.mission,
+        "controller.temperature": args.temperature, "controller.seed": args.seed,
+        "controller.noise_smoothing": args.noise_smoothing, "mission.name": args.mission,
         "mission.seed": args.mission_seed, "mission.duration_s": args.duration, "mission.thrust": args.thrust,
         "logs.step_csv": args.log, "logs.tlog": args.tlog, "gcs.url": args.gcs, "status.every_s": args.status_every,
         "status.max_overrun_fraction": args.max_overruns,
@@ -538,8 +542,7 @@ def build(cfg: RuntimeConfig) -> Setup:
     if model is not None:
         horizon = model.metadata.horizon
         assert horizon is not None
-        mppi_cfg = MppiConfig(samples=c.samples, temperature=c.temperature, seed=c.seed,
-                              noise_std=c.noise_std(limits))  # fmt: skip
+        mppi_cfg = c.mppi_config(limits)
         weights = c.weights(variant, limits) if c.q_s or c.q_a or c.q_v else default_weights(variant, limits)
         controller = Mppi(model.score, horizon, weights, dt_s, limits, config=mppi_cfg)
     else:

@@ -71,7 +71,7 @@ else:  # JetPack 6 ships Python 3.10
 
 DEG = math.pi / 180
 PITCH_LIMIT_DEG = 45.0
-BUILTIN = ("zigzag", "helix")
+BUILTIN = ("zigzag", "helix", "steps")
 SYSID = "sysid"
 COLUMNS = ("t_s", "heading_deg", "pitch_deg", "depth_m", "thrust", "mode")
 REQUIRED_COLUMNS = ("t_s", "heading_deg", "thrust")
@@ -114,7 +114,10 @@ class Mission:
     heading(t), pitch(t) in rad; depth(t) in m (6dof only). `zigzag`: heading steps of ±20° about the start heading
     every 30 s, pitch ±5° every 40 s (attitude variant; the 6dof variant holds the start depth + 2 m instead of
     pitch). `helix`: a 3°/s turn with a 0.03 m/s descent (6dof; the attitude variant turns at level pitch).
-    thrust(t): `thrust_hold` throughout, in the vehicle's thrust unit.
+    `steps`: heading steps of ±25° about the start heading every 40 s, and depth steps between start + 1 m and
+    start + 3 m every 40 s, 20 s after each heading step (the attitude variant: pitch steps of ±5° instead), so
+    that each channel holds for 20 s before the other moves. thrust(t): `thrust_hold` throughout, in the
+    vehicle's thrust unit.
     """
 
     name: str
@@ -130,22 +133,28 @@ class Mission:
         t = np.asarray(t, dtype=float)
         if self.name == "zigzag":
             return self.psi0 + 20 * DEG * np.where((t // 30) % 2 == 0, 1.0, -1.0)
+        if self.name == "steps":
+            return self.psi0 + 25 * DEG * np.where((t // 40) % 2 == 0, 1.0, -1.0)
         return self.psi0 + 3 * DEG * t
 
     def heading_rate(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
-        return np.zeros_like(t) if self.name == "zigzag" else np.full_like(t, 3 * DEG)
+        return np.full_like(t, 3 * DEG) if self.name == "helix" else np.zeros_like(t)
 
     def pitch(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         if self.name == "zigzag":
             return 5 * DEG * np.where((t // 40) % 2 == 0, 1.0, -1.0)
+        if self.name == "steps":
+            return 5 * DEG * np.where(((t + 20) // 40) % 2 == 0, 1.0, -1.0)
         return np.zeros_like(t)
 
     def depth(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         if self.name == "zigzag":
             return np.full_like(t, self.depth0 + 2.0)
+        if self.name == "steps":
+            return self.depth0 + 1.0 + 2.0 * (((t + 20) // 40) % 2)
         return self.depth0 + 0.03 * t
 
     def thrust(self, t: np.ndarray) -> np.ndarray:
@@ -298,7 +307,7 @@ class ScheduledMission:
 
 @dataclass(frozen=True)
 class BuiltinPlan:
-    """A built-in mission (zigzag, helix) as a plan: `start(psi0, depth0)` gives its Mission."""
+    """A built-in mission (zigzag, helix, steps) as a plan: `start(psi0, depth0)` gives its Mission."""
 
     name: str
     thrust_hold: float = 14.0

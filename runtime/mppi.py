@@ -43,12 +43,17 @@ class MppiConfig:
         samples: K, sequences scored per step (one of them is the nominal sequence itself).
         temperature: λ of the update, in cost units; smaller follows the best sample more closely.
         noise_std: σ of the Gaussian perturbation per step of (thrust N, elevator rad, rudder rad).
+        noise_smoothing: β in [0, 1) of the perturbation's correlation in time, an AR(1) over the horizon:
+            ε_i ← β ε_{i−1} + √(1 − β²) ε_i, the same σ at every step; 0: white noise, each step drawn on its own.
+            Correlated samples are smoother sequences (a turn held over several steps rather than a new
+            direction each step), so fewer of them cover the moves the cost prefers.
         seed: seed of the sampling noise.
     """
 
     samples: int = 1000
     temperature: float = 1.0
     noise_std: tuple[float, float, float] = (4.0, math.radians(6.0), math.radians(6.0))
+    noise_smoothing: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -58,6 +63,8 @@ class MppiConfig:
             raise MppiError(f"temperature={self.temperature!r}: expected a finite value > 0")
         if len(self.noise_std) != 3 or not all(math.isfinite(s) and s >= 0 for s in self.noise_std):
             raise MppiError(f"noise_std={self.noise_std!r}: expected three finite values >= 0")
+        if not (math.isfinite(self.noise_smoothing) and 0.0 <= self.noise_smoothing < 1.0):
+            raise MppiError(f"noise_smoothing={self.noise_smoothing!r}: expected a value in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -138,6 +145,16 @@ class Mppi:
         thrust noise MPPI optimises the fins only)."""
         self.nominal[:, 0] = np.clip(np.asarray(thrust, dtype=float), -self.max[0], self.max[0])
 
+    def sample_noise(self, k: int, h: int) -> np.ndarray:
+        """(k, h, 3) perturbations: N(0, σ²) at every step, correlated in time by noise_smoothing."""
+        eps = self.rng.standard_normal((k, h, 3))
+        beta = self.config.noise_smoothing
+        if beta > 0.0:
+            keep = math.sqrt(1.0 - beta * beta)
+            for i in range(1, h):
+                eps[:, i] = beta * eps[:, i - 1] + keep * eps[:, i]
+        return eps * self.sigma
+
     def command(self, x0: np.ndarray, reference: np.ndarray, elapsed_steps: int = 1) -> MppiStep:
         """One MPPI step from state x0 (n,) towards reference (H, n) (the desired S_1 … S_H).
 
@@ -152,7 +169,7 @@ class Mppi:
         # warm start: last solution shifted by the elapsed steps, its last action repeated
         shift = min(elapsed_steps, h)
         base = np.concatenate([self.nominal[shift:], np.repeat(self.nominal[-1:], shift, 0)], 0)
-        noise = self.rng.standard_normal((k, h, 3)) * self.sigma
+        noise = self.sample_noise(k, h)
         noise[0] = 0.0  # the nominal sequence itself is one of the samples
         actions = self.feasible(base[None] + noise, self.a_prev)
         costs = np.asarray(

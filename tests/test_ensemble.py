@@ -69,7 +69,7 @@ def test_train_cli_ensemble(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     ds = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5))
     data = save_dataset(ds, tmp_path / "f.npz")
     argv = [str(data), "--variant", "attitude", "--out", str(tmp_path / "e.pt"), "--hidden-layers", "2", "--width",
-            "8", "--epochs", "2", "--steps", "2", "--no-progress", "--ensemble", "2"]  # fmt: skip
+            "8", "--epochs", "2", "--steps", "2", "--no-progress", "--ensemble", "2", "--workers", "1"]  # fmt: skip
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out
     assert "an ensemble of 2 attitude members" in out and "test forecast of the ensemble" in out

@@ -39,7 +39,13 @@ def test_builtin_missions_are_as_documented() -> None:
     np.testing.assert_allclose(h.heading(T), 1.2 + 3 * deg * T)
     np.testing.assert_allclose(h.depth(T), 3.0 + 0.03 * T) and np.testing.assert_allclose(h.pitch(T), 0.0)
     np.testing.assert_array_equal(h.thrust(T), np.full_like(T, 14.0))
-    for name in ("zigzag", "helix"):
+    s = Mission("steps", 1.2, 3.0)
+    t = np.array([0.0, 19.0, 20.0, 39.0, 40.0, 59.0, 60.0, 80.0])
+    np.testing.assert_allclose(s.heading(t), 1.2 + 25 * deg * np.array([1, 1, 1, 1, -1, -1, -1, 1]))
+    np.testing.assert_allclose(s.depth(t), 3.0 + np.array([1, 1, 3, 3, 3, 3, 1, 1]))
+    np.testing.assert_allclose(s.pitch(t), 5 * deg * np.array([1, 1, -1, -1, -1, -1, 1, 1]))
+    np.testing.assert_allclose(s.heading_rate(t), 0.0)
+    for name in ("zigzag", "helix", "steps"):
         plan = resolve_mission(name, MICRO, thrust=9.0)
         assert isinstance(plan, BuiltinPlan) and plan.start(1.2, 3.0) == Mission(name, 1.2, 3.0, 9.0)
 

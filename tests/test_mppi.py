@@ -119,3 +119,21 @@ def test_warm_start_shifts_by_the_elapsed_steps_and_slew_counts_from_the_applied
     assert seen[-1][0][0, 1] <= -0.2 + math.radians(10) + 1e-6  # one slew step from where the fins are
     with pytest.raises(MppiError, match="elapsed_steps=0"):
         ctl.command(np.zeros(6), np.zeros((4, 6)), elapsed_steps=0)
+
+
+def test_smoothed_noise_keeps_sigma_and_correlates_steps() -> None:
+    """noise_smoothing β: every step's perturbation has the configured σ and neighbouring steps correlate by β;
+    β = 0 is the white noise drawn before the option existed (same seed, same draws)."""
+    w = WEIGHTS
+    sigma = np.array(MppiConfig().noise_std)
+    white = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3)).sample_noise(20000, H)
+    np.testing.assert_array_equal(white, np.random.default_rng(3).standard_normal((20000, H, 3)) * sigma)
+    for beta in (0.5, 0.9):
+        m = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3, noise_smoothing=beta))
+        e = m.sample_noise(20000, H) / sigma
+        np.testing.assert_allclose(e.std(axis=0), 1.0, atol=0.03)
+        lag1 = np.mean(e[:, 1:] * e[:, :-1], axis=(0, 1))
+        np.testing.assert_allclose(lag1, beta, atol=0.03)
+    for bad in (-0.1, 1.0, math.nan):
+        with pytest.raises(MppiError, match="noise_smoothing="):
+            MppiConfig(noise_smoothing=bad)

@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import logging
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from export.model import PinnConfig
 from export.training import TrainConfig, Trainer, TrainingDataError, trajectories
 from runtime.cli import OneLineParser, StagedDir, check_output_dir, float_arg, int_arg, run_main
 from runtime.dataset import load_dataset
+from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
@@ -57,20 +59,31 @@ def rows(base_model: PinnConfig, base_train: TrainConfig, steps: int, constraine
     return out
 
 
-def run(rows_: list[Row], ds: Any, out_dir: Path | None) -> list[dict[str, Any]]:
-    test = trajectories(ds, "test", rows_[0].model.variant)
-    noise = noise_levels(ds.header)
-    results = []
-    for i, row in enumerate(rows_):
-        t0 = time.perf_counter()
-        ckpt = out_dir / f"row{i}.pt" if out_dir else None
-        res = Trainer(row.model, row.train, ds).run(ckpt, progress=False)
-        s, _ = evaluate(res.model, test, noise)
-        summ = s.summary()
-        results.append({"row": row, "summary": summ, "wall_s": time.perf_counter() - t0,
-                        "loss": res.history[-1]["loss"] if res.history else float("nan")})  # fmt: skip
-        log.info("%s: pooled R² %.4f, median %.4f, MSE %.3g, %.0f s", row.label, summ["pooled_mean_nu"],
-                 summ["median_traj_mean_nu"], summ["mse_nu"], results[-1]["wall_s"])  # fmt: skip
+def train_row(row: Row, ds: Any) -> dict[str, Any]:
+    """One row's training and test forecast (a task of `tools.tasks.run_tasks`); its checkpoint's bytes with it,
+    written by the caller."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="auv-ablation-row-") as tmp:
+        path = Path(tmp) / "row.pt"
+        res = Trainer(row.model, row.train, ds).run(path, progress=False)
+        blob = path.read_bytes()
+    s, _ = evaluate(res.model, trajectories(ds, "test", row.model.variant), noise_levels(ds.header))
+    return {"row": row, "summary": s.summary(), "wall_s": time.perf_counter() - t0, "checkpoint": blob,
+            "loss": res.history[-1]["loss"] if res.history else float("nan")}  # fmt: skip
+
+
+def run(rows_: list[Row], ds: Any, out_dir: Path | None, workers: int = 1,
+        ray_address: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Every row as an independent task; each row's checkpoint goes to out_dir/row<i>.pt."""
+    results = run_tasks(train_row, [{"row": r, "ds": ds} for r in rows_], workers=workers, ray_address=ray_address,
+                        what="ablation rows")  # fmt: skip
+    for i, r in enumerate(results):
+        blob = r.pop("checkpoint")
+        if out_dir is not None:
+            (out_dir / f"row{i}.pt").write_bytes(blob)
+        summ = r["summary"]
+        log.info("%s: pooled R² %.4f, median %.4f, MSE %.3g, %.0f s", r["row"].label, summ["pooled_mean_nu"],
+                 summ["median_traj_mean_nu"], summ["mse_nu"], r["wall_s"])  # fmt: skip
     return results
 
 
@@ -108,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-constrained", action="store_true", help="skip the ν̇-from-τ rows")
     parser.add_argument("--paper", action="store_true", help="the paper's schedule (lr 1e-4 constant)")
     parser.add_argument("--seed", type=int_arg(0, 10**9), default=0, help="seed of every row's training")
+    add_scale_args(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
@@ -127,7 +141,8 @@ def ablate(args: argparse.Namespace) -> int:
     tc = dataclasses.replace(base, epochs=args.epochs, w_state=args.w_state, seed=args.seed)
     out = check_output_dir(args.out_dir)
     with StagedDir(out) as staged:
-        results = run(rows(mc, tc, args.steps, not args.no_constrained), ds, staged.path)
+        results = run(rows(mc, tc, args.steps, not args.no_constrained), ds, staged.path, args.workers,
+                      args.ray_address)
         text = table(results, args.epochs, args.w_state)
         (staged.path / "ablation.md").write_text(text + "\n")
         staged.commit()

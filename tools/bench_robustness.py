@@ -34,6 +34,7 @@ from runtime.dataset import Dataset
 from runtime.vehicle import Vehicle, builtin, builtin_vehicles
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate
+from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--time-per-cell", type=float_arg(0), default=0.0,
                         help="stop each training after this many seconds (0: no limit)")
     parser.add_argument("--out", help="also write the table to this Markdown file (default: none)")
+    add_scale_args(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     torch.set_num_threads(1)
@@ -164,8 +166,8 @@ def run(args: argparse.Namespace) -> int:
     ablation = args.ablation is not None
     guards = {k: ABLATION[k] for k in (args.ablation or ABLATION)} if ablation else {"default": {}}
     variants = ["6dof"] if ablation else args.model_variants
-    rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
+    calls, labels = [], []
     for vehicle in vehicles(args.vehicles, n_plants):
         data = datasets(vehicle, args.data_seed)
         for variant in variants:
@@ -173,10 +175,11 @@ def run(args: argparse.Namespace) -> int:
                 if args.time_per_cell > 0:
                     over = {**over, "time_budget_s": args.time_per_cell}
                 for seed in range(seeds):
-                    row = train_cell(data[variant], variant, seed, epochs, over)
-                    row.update(vehicle=vehicle.name, variant=variant, guards=label, seed=seed)
-                    rows.append(row)
-                    print(table([row]).splitlines()[-1], flush=True)
+                    calls.append({"ds": data[variant], "variant": variant, "seed": seed, "epochs": epochs,
+                                  "overrides": over})  # fmt: skip
+                    labels.append({"vehicle": vehicle.name, "variant": variant, "guards": label, "seed": seed})
+    results = run_tasks(train_cell, calls, workers=args.workers, ray_address=args.ray_address, what="cells")
+    rows: list[dict[str, Any]] = [{**r, **lab} for r, lab in zip(results, labels, strict=True)]
     text = table(rows)
     print(f"\n{len(rows)} trainings of {epochs} epochs in {time.perf_counter() - t0:.0f} s:\n{text}")
     if out is not None:

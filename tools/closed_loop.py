@@ -210,6 +210,8 @@ def build_parser() -> OneLineParser:
                                           "its metadata; needed without a model)")  # fmt: skip
     parser.add_argument("--samples", type=int_arg(1, 100_000), default=1000, help="MPPI samples K")
     parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True), default=1.0, help="MPPI λ")
+    parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99), default=0.0,
+                        help="time correlation β of MPPI's sampling noise over the horizon (auv-runtime)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of MPPI and of the board's noise")
     parser.add_argument("--ort-threads", type=int_arg(1, 256), default=1, help="onnxruntime threads per session")
     parser.add_argument("--shards", type=int_arg(1, 64), default=1, help="onnxruntime sessions (auv-runtime)")
@@ -394,7 +396,8 @@ def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, e
     common = ["--variant", flight.variant, "--mission", args.mission, "--duration", str(args.duration),
               "--thrust", str(args.thrust), "--seed", str(args.seed), "--log", str(log), *signing,
               *(["--max-overruns", "1"] if lockstep else [])]  # in lockstep the board waits: no overruns  # fmt: skip
-    mppi = ["--samples", str(args.samples), "--temperature", str(args.temperature)]
+    mppi = ["--samples", str(args.samples), "--temperature", str(args.temperature), "--noise-smoothing",
+            str(args.noise_smoothing)]  # fmt: skip
     if flight.controller == "pinn-mppi":
         assert flight.model is not None
         daemon_cmd = [sys.executable, "-m", "runtime.daemon", str(Path(flight.model).resolve()), *common, *mppi,

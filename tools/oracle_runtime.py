@@ -27,7 +27,7 @@ from runtime.cli import OneLineParser, fail, float_arg, int_arg
 from runtime.config import ControllerKind
 from runtime.cost import CostWeights, angle_mask, rollout_cost
 from runtime.kinematics import pitch_out_of_bounds
-from runtime.mppi import Mppi, MppiConfig
+from runtime.mppi import Mppi
 from tools.sim.dynamics import N_PLANT, S_ETA, S_FINS, S_NU, S_PROP
 from tools.sim.simulator import Simulator
 
@@ -126,8 +126,7 @@ def oracle_setup(args: argparse.Namespace, cfg: daemon.RuntimeConfig) -> daemon.
     sim = Simulator.for_vehicle(setup.vehicle, dt_plant_s=1.0 / args.plant_rate)
     score = OracleScore(sim, setup.variant, setup.dt_s, limits)
     score.steady_speed(setup.thrust)  # before the link opens, not in the first control step
-    config = MppiConfig(samples=c.samples, temperature=c.temperature, seed=c.seed, noise_std=c.noise_std(limits))
-    setup.controller = Mppi(score, args.horizon, weights, setup.dt_s, limits, config=config)
+    setup.controller = Mppi(score, args.horizon, weights, setup.dt_s, limits, config=c.mppi_config(limits))
     setup.cfg = cfg.merged({"controller.kind": ControllerKind.MPPI.value})
     return setup
 

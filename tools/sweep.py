@@ -24,6 +24,7 @@ from export.model import PinnConfig
 from export.training import TrainConfig, Trainer, TrainingDataError, trajectories
 from runtime.cli import OneLineParser, StagedDir, check_output_dir, int_arg, run_main
 from runtime.dataset import load_dataset
+from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
@@ -39,21 +40,30 @@ def settings(which: str, value: int, base: PinnConfig, tc: TrainConfig) -> tuple
     return dataclasses.replace(base, hidden_layers=8, width=64), dataclasses.replace(tc, steps=value)
 
 
-def sweep(which: str, values: list[int], ds: Any, base: PinnConfig, tc: TrainConfig) -> list[dict[str, Any]]:
-    test = trajectories(ds, "test", base.variant)
-    noise = noise_levels(ds.header)
-    out = []
-    for v in values:
-        mc, t = settings(which, v, base, tc)
-        t0 = time.perf_counter()
-        res = Trainer(mc, t, ds).run(progress=False)
-        s, _ = evaluate(res.model, test, noise)
-        summ = s.summary()
-        out.append({"value": v, "train_loss": res.history[-1]["loss"], "test_mse": summ["mse_nu"],
-                    "test_r2": summ["pooled_mean_nu"], "test_r2_median": summ["median_traj_mean_nu"],
-                    "wall_s": time.perf_counter() - t0})  # fmt: skip
-        log.info("%s=%d: train loss %.4g, test MSE %.4g, R² pooled %.3f (%.0f s)", which, v, out[-1]["train_loss"],
-                 out[-1]["test_mse"], out[-1]["test_r2"], out[-1]["wall_s"])  # fmt: skip
+def sweep_point(mc: PinnConfig, tc: TrainConfig, ds: Any) -> dict[str, Any]:
+    """One setting's training and test forecast (a task of `tools.tasks.run_tasks`)."""
+    t0 = time.perf_counter()
+    res = Trainer(mc, tc, ds).run(progress=False)
+    s, _ = evaluate(res.model, trajectories(ds, "test", mc.variant), noise_levels(ds.header))
+    summ = s.summary()
+    return {"train_loss": res.history[-1]["loss"], "test_mse": summ["mse_nu"], "test_r2": summ["pooled_mean_nu"],
+            "test_r2_median": summ["median_traj_mean_nu"], "wall_s": time.perf_counter() - t0}  # fmt: skip
+
+
+def sweep(which: list[str], ds: Any, base: PinnConfig, tc: TrainConfig, workers: int = 1,
+          ray_address: str | None = None) -> dict[str, list[dict[str, Any]]]:  # fmt: skip
+    """Every setting of the sweeps named, as independent tasks; {sweep: [row per value]}."""
+    points = [(w, v) for w in which for v in SWEEPS[w]]
+    calls = []
+    for w, v in points:
+        mc, t = settings(w, v, base, tc)
+        calls.append({"mc": mc, "tc": t, "ds": ds})
+    rows = run_tasks(sweep_point, calls, workers=workers, ray_address=ray_address, what="settings")
+    out: dict[str, list[dict[str, Any]]] = {w: [] for w in which}
+    for (w, v), r in zip(points, rows, strict=True):
+        out[w].append({"value": v, **r})
+        log.info("%s=%d: train loss %.4g, test MSE %.4g, R² pooled %.3f (%.0f s)", w, v, r["train_loss"],
+                 r["test_mse"], r["test_r2"], r["wall_s"])  # fmt: skip
     return out
 
 
@@ -90,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"the paper's budget: {PAPER_EPOCHS} epochs per setting (replaces --epochs)")
     parser.add_argument("--out-dir", default="out/sweep", help="folder for the table (sweep.md) and plot (sweep.png)")
     parser.add_argument("--seed", type=int_arg(0, 10**9), default=0, help="seed of every setting's training")
+    add_scale_args(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
@@ -107,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     base = PinnConfig(dt_s=ds.dt_s)
     tc = TrainConfig(epochs=epochs, seed=args.seed)
     out = check_output_dir(args.out_dir)
-    results = {w: sweep(w, SWEEPS[w], ds, base, tc) for w in args.which}
+    results = sweep(args.which, ds, base, tc, args.workers, args.ray_address)
     lines = [f"{epochs} epochs per setting{' (SHORT budget: trends only)' if not args.full else ''}", "",
              "| sweep | value | train loss | test MSE (ν) | test R² pooled | test R² median | time (s) |",
              "|---|---|---|---|---|---|---|"]  # fmt: skip

@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import logging
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -45,11 +46,12 @@ from export.training import (
     last_checkpoint_path,
     trajectories,
 )
-from runtime.cli import OneLineParser, check_output_file, float_arg, int_arg, run_main
+from runtime.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
 from runtime.dataset import Dataset, load_dataset
 from tools.eigen import analyse, jacobians, rk4_amplification
 from tools.sim.dynamics import N_PLANT, S_PROP, propeller_speed_for_thrust
 from tools.sim.params import HydroParams
+from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
@@ -237,30 +239,50 @@ def fit(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, *, out: 
     return trainer.run(out, monitor=monitor, monitor_every=monitor_every, progress=progress)
 
 
+def ensemble_member(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, monitor_every: int,
+                    select: str, notes: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+    """One ensemble member, trained and selected as a single model (a task of `tools.tasks.run_tasks`): its
+    model, its checkpoint's bytes (written by the caller, so that a task on another machine writes nothing there),
+    and what the summary line says."""
+    with tempfile.TemporaryDirectory(prefix="auv-train-member-") as tmp:
+        path = Path(tmp) / "member.pt"
+        res = fit(mc, tc, ds, test_ds, out=path, monitor_every=monitor_every, progress=False, select=select,
+                  notes=notes)  # fmt: skip
+        blob = path.read_bytes()
+    return {"model": res.model, "checkpoint": blob, "epochs_done": res.epochs_done, "wall_s": res.wall_s,
+            "epoch_kept": res.selection.get("epoch", res.epochs_done)}  # fmt: skip
+
+
 def train_ensemble(args: argparse.Namespace, mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset,
                    t0: float, notes: dict[str, Any]) -> int:  # fmt: skip
     """`--ensemble N`: N members with seeds seed … seed+N−1, each trained and selected as a single model
-    (checkpoints M.member<i>.pt), then one PinnEnsemble checkpoint at M whose output is their mean."""
+    (checkpoints M.member<i>.pt), as independent tasks (`tools.tasks`: Ray when installed, else one after
+    another), then one PinnEnsemble checkpoint at M whose output is their mean."""
     out = Path(args.out)
+    calls = [{"mc": mc, "tc": dataclasses.replace(tc, seed=tc.seed + i), "ds": ds, "test_ds": test_ds,
+              "monitor_every": args.monitor_every, "select": args.select, "notes": notes}
+             for i in range(args.ensemble)]  # fmt: skip
+    results = run_tasks(ensemble_member, calls, workers=args.workers, ray_address=args.ray_address,
+                        torch_threads=args.torch_threads, what="ensemble members")  # fmt: skip
     members, history, wall_s = [], [], 0.0
-    for i in range(args.ensemble):
-        member_tc = dataclasses.replace(tc, seed=tc.seed + i)
+    for i, (call, r) in enumerate(zip(calls, results, strict=True)):
         path = out.with_name(f"{out.stem}.member{i}{out.suffix}")
-        res = fit(mc, member_tc, ds, test_ds, out=path, monitor_every=args.monitor_every,
-                  progress=not args.no_progress, select=args.select, notes=notes)  # fmt: skip
-        members.append(res.model)
-        wall_s += res.wall_s
-        history.append({"member": float(i), "seed": float(member_tc.seed), "epoch_kept": float(
-            res.selection.get("epoch", res.epochs_done)), "wall_s": res.wall_s})  # fmt: skip
-        print(f"member {i} (seed {member_tc.seed}): {res.epochs_done} epochs in {res.wall_s:.1f} s, kept epoch "
-              f"{res.selection.get('epoch', res.epochs_done)} -> {path}")  # fmt: skip
+        with atomic_output(path) as tmp:
+            tmp.write_bytes(r["checkpoint"])
+        members.append(r["model"])
+        wall_s += r["wall_s"]
+        seed = call["tc"].seed
+        history.append({"member": float(i), "seed": float(seed), "epoch_kept": float(r["epoch_kept"]),
+                        "wall_s": r["wall_s"]})  # fmt: skip
+        print(f"member {i} (seed {seed}): {r['epochs_done']} epochs in {r['wall_s']:.1f} s, kept epoch "
+              f"{r['epoch_kept']} -> {path}")  # fmt: skip
     ensemble = PinnEnsemble(members).eval()
     save_checkpoint(out, ensemble, dataset=dataset_record(ds), train_config={**tc.as_dict(), "notes": notes},
                     epoch=tc.epochs,
                     history=history, wall_s=wall_s)  # fmt: skip
     s, _ = evaluate(ensemble, trajectories(test_ds, "test", mc.variant), noise_levels(test_ds.header))
     print(f"wrote {out}: an ensemble of {args.ensemble} {mc.variant} members, training wall time {wall_s:.1f} s "
-          f"(this call {time.perf_counter() - t0:.1f} s)")  # fmt: skip
+          f"summed over members (this call {time.perf_counter() - t0:.1f} s)")  # fmt: skip
     print(f"test forecast of the ensemble: { {k: round(v, 4) for k, v in s.summary().items()} }")
     return 0
 
@@ -284,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="train N members, 1..16 (seeds seed, seed+1, …); save their mean as one model")
     add_model_args(parser)
     add_train_args(parser)
+    add_scale_args(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     interrupted: list[TrainingInterrupted] = []
