@@ -144,6 +144,14 @@ class _Float:
 
 
 @dataclass(frozen=True)
+class _Bool:
+    def check(self, v: Any) -> bool:
+        if not isinstance(v, bool):
+            raise _Bad("expected true or false")
+        return v
+
+
+@dataclass(frozen=True)
 class _Floats:
     lengths: tuple[int, ...]
 
@@ -286,6 +294,7 @@ class ControllerSettings(_Section):
                                               "(unset: 15 % of its range)", optional=True)  # fmt: skip
     noise_smoothing: float = _setting(0.0, _Float(0.0, 0.99), "time correlation of the sampling noise over the "
                                       "horizon, 0 (white) to 0.99")  # fmt: skip
+    antithetic: bool = _setting(False, _Bool(), "sampling noise in pairs +e, -e (their mean is zero)")
     q_s: tuple[float, ...] | None = _setting(None, _Floats((N_ATT_STATE, N_STATE)),
                                              "state-error weights, 6 (attitude) or 12 (6dof); unset: the variant's",
                                              optional=True)  # fmt: skip
@@ -305,7 +314,8 @@ class ControllerSettings(_Section):
     def mppi_config(self, actuators: ActuatorLimits | None = None) -> MppiConfig:
         """MPPI's settings of this section (noise σ as noise_std gives it)."""
         return MppiConfig(samples=self.samples, temperature=self.temperature, seed=self.seed,
-                          noise_std=self.noise_std(actuators), noise_smoothing=self.noise_smoothing)  # fmt: skip
+                          noise_std=self.noise_std(actuators), noise_smoothing=self.noise_smoothing,
+                          antithetic=self.antithetic)  # fmt: skip
 
     def weights(self, variant: str, actuators: ActuatorLimits | None = None) -> CostWeights:
         """The cost weights for a model variant: q_s as set (its length must fit the variant) or the variant's;

@@ -462,6 +462,8 @@ def build_parser() -> OneLineParser:
     parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True),
                         help="MPPI λ in cost units (default 1)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), help="seed of MPPI's sampling noise (default 0)")
+    parser.add_argument("--antithetic", action="store_const", const=True,
+                        help="MPPI's sampling noise in pairs ε, −ε, whose mean is zero (default: independent draws)")
     parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99),
                         help="time correlation β of MPPI's sampling noise over the horizon, 0..0.99 (default 0: "
                              "white)")  # fmt: skip
@@ -494,7 +496,8 @@ def settings_of(args: argparse.Namespace) -> RuntimeConfig:
         "model.shards": args.shards, "model.variant": args.variant, "model.dt_s": args.dt,
         "controller.kind": args.controller, "controller.samples": args.samples,
         "controller.temperature": args.temperature, "controller.seed": args.seed,
-        "controller.noise_smoothing": args.noise_smoothing, "mission.name": args.mission,
+        "controller.noise_smoothing": args.noise_smoothing, "controller.antithetic": args.antithetic,
+        "mission.name": args.mission,
         "mission.seed": args.mission_seed, "mission.duration_s": args.duration, "mission.thrust": args.thrust,
         "logs.step_csv": args.log, "logs.tlog": args.tlog, "gcs.url": args.gcs, "status.every_s": args.status_every,
         "status.max_overrun_fraction": args.max_overruns,

@@ -47,6 +47,10 @@ class MppiConfig:
             ε_i ← β ε_{i−1} + √(1 − β²) ε_i, the same σ at every step; 0: white noise, each step drawn on its own.
             Correlated samples are smoother sequences (a turn held over several steps rather than a new
             direction each step), so fewer of them cover the moves the cost prefers.
+        antithetic: draw the perturbations in pairs, ε and −ε (the nominal sequence stays sample 0), so that
+            their plain mean is exactly zero: where the weights are nearly even (a temperature λ large against the
+            spread of the costs) the update then moves by the costs' preference only, not by the sampling error of
+            the mean (σ/√K per step, which is what makes a small K's command jitter).
         seed: seed of the sampling noise.
     """
 
@@ -54,6 +58,7 @@ class MppiConfig:
     temperature: float = 1.0
     noise_std: tuple[float, float, float] = (4.0, math.radians(6.0), math.radians(6.0))
     noise_smoothing: float = 0.0
+    antithetic: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -146,7 +151,15 @@ class Mppi:
         self.nominal[:, 0] = np.clip(np.asarray(thrust, dtype=float), -self.max[0], self.max[0])
 
     def sample_noise(self, k: int, h: int) -> np.ndarray:
-        """(k, h, 3) perturbations: N(0, σ²) at every step, correlated in time by noise_smoothing."""
+        """(k, h, 3) perturbations: N(0, σ²) at every step, correlated in time by noise_smoothing; with antithetic,
+        row 0 is zero (the nominal's place) and rows 1 … are pairs ε, −ε."""
+        if self.config.antithetic:
+            pairs = (k - 1) // 2
+            eps = self._white(pairs + (k - 1) % 2, h)  # one unpaired draw when k − 1 is odd
+            return np.concatenate([np.zeros((1, h, 3)), eps[:pairs], -eps[:pairs], eps[pairs:]])
+        return self._white(k, h)
+
+    def _white(self, k: int, h: int) -> np.ndarray:
         eps = self.rng.standard_normal((k, h, 3))
         beta = self.config.noise_smoothing
         if beta > 0.0:

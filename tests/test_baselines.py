@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import subprocess
 import sys
@@ -16,7 +17,7 @@ from runtime.daemon import STEP_LOG_FIELDS, default_weights
 from runtime.mppi import Mppi, MppiConfig
 from runtime.vehicle import load_vehicle
 from tests.board_fixtures import ROOT
-from tools.closed_loop import metrics
+from tools.closed_loop import _read_csv, metrics, true_states
 from tools.oracle_runtime import OracleScore
 from tools.sim.simulator import Simulator
 
@@ -93,7 +94,19 @@ def test_metrics_of_a_known_step_log(tmp_path: Path) -> None:
     assert math.isclose(m["hold_heading_deg"], 0.5, rel_tol=1e-9)
     assert math.isclose(m["overshoot_heading_deg"], 4.0, rel_tol=1e-9)
     assert math.isclose(m["rms_rudder_rate_deg_s"], 2.0, rel_tol=1e-9) and m["rms_pitch_deg"] == 0.0
-    assert m["step_ms_median"] == 2.0
+    assert m["step_ms_median"] == 2.0 and "hold_heading_true_deg" not in m
+    # the board's truth log: the true heading 0.2° nearer the reference than the measured one during the hold,
+    # one sample missing (skipped, not counted as an error)
+    truth = tmp_path / "truth.csv"
+    with open(truth, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["board_time_s", "roll_rad", "pitch_rad", "yaw_rad", "depth_m"])
+        for i in range(60):
+            if i != 45:
+                w.writerow([t[i], 0.0, 0.0, psi[i] - (0.2 * DEG if t[i] >= 35 else 0.0), 0.0])
+    m = metrics(log, "attitude", 1.0, truth)
+    assert math.isclose(m["hold_heading_true_deg"], 0.3, rel_tol=1e-9)
+    assert math.isclose(m["hold_heading_deg"], 0.5, rel_tol=1e-9) and m["rms_pitch_true_deg"] == 0.0
 
 
 def _closed_loop(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
@@ -106,6 +119,14 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
                        "--duration", "8")  # fmt: skip
     assert run.returncode == 0, run.stderr
     assert "verdict: valid run" in run.stdout and '"controller": "pid"' in run.stdout
+    # the truth log is the plant before the sensors: the measured heading differs from it by the field profile's
+    # 0.5° heading noise
+    m = json.loads(next(line for line in run.stdout.splitlines() if line.startswith("metrics: "))[9:])
+    assert m["rms_heading_true_deg"] > 0 and m["rms_pitch_true_deg"] > 0
+    steps = _read_csv(tmp_path / "cl" / "steps.csv")
+    true = true_states(steps, tmp_path / "cl" / "truth.csv")
+    diff = np.degrees((steps["heading_rad"] - true["heading_rad"] + np.pi) % (2 * np.pi) - np.pi)
+    assert np.isfinite(diff).all() and 0.3 < float(np.std(diff)) < 0.8, diff
     run = _closed_loop(tmp_path, "--controller", "oracle-mppi", "--variant", "attitude", "--vehicle", "micro_auv",
                        "--duration", "4", "--samples", "20")  # fmt: skip
     assert run.returncode == 0, run.stderr
@@ -114,3 +135,22 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
                        ((), "no model: pinn-mppi flies the exported rollout model")):  # fmt: skip
         run = _closed_loop(tmp_path, *args)
         assert run.returncode == 2 and said in run.stderr and run.stderr.count("\n") == 1, run.stderr
+
+
+def test_bench_mppi_sweeps_k_in_lockstep_and_writes_its_table_and_plot(tmp_path: Path) -> None:
+    from tests.test_runtime_loop import attitude_model
+
+    model = attitude_model(tmp_path)
+    out = tmp_path / "bm"
+    run = subprocess.run([sys.executable, "-m", "tools.bench_mppi", str(model), "--controllers", "pinn-mppi",
+                          "--sampling", "plain", "antithetic", "--samples", "20", "40", "--duration", "6",
+                          "--out-dir", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    rows = [line for line in run.stdout.splitlines() if line.startswith("| pid") or line.startswith("| pinn-mppi")]
+    assert len(rows) == 2 * 5, run.stdout  # pid, then 2 samplings x 2 K, each printed as it ends and in the table
+    table = (out / "mppi_k.md").read_text()
+    assert "hold_heading_true_deg" in table and "| pinn-mppi | antithetic | 1 | 0 | 40 | 1 |" in table, table
+    assert (out / "mppi_k.png").stat().st_size > 10_000
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "pid-s0", "pinn-mppi-antithetic-l1-b0-k20-s0", "pinn-mppi-antithetic-l1-b0-k40-s0",
+        "pinn-mppi-plain-l1-b0-k20-s0", "pinn-mppi-plain-l1-b0-k40-s0"]  # fmt: skip

@@ -150,7 +150,8 @@ BAD_FILES = [
     ("[model]\nproviders = 'CPUExecutionProvider'\n", r"model\.providers=.*: expected a non-empty list of"),
     ("[model]\nproviders = []\n", r"model\.providers=\[\]: expected a non-empty list"),
     ("[model]\nvariant = '3dof'\n", r'model\.variant="3dof": expected one of "6dof", "attitude"'),
-    ("[mission]\nname = 'figure8'\n", r'mission\.name="figure8": expected zigzag, helix, steps, sysid, gcs or a mission file'),
+    ("[mission]\nname = 'figure8'\n", r'mission\.name="figure8": expected zigzag, helix, steps, sysid, gcs or a '
+     r'mission file'),
     ("[mission]\nduration_s = -1\n", r"mission\.duration_s=-1: expected a finite number in \(0, 86400\]"),
     ("[logs]\nkeep = 1001\n", r"logs\.keep=1001: expected an integer in \[0, 1000\]"),
     ("[logs]\nmax_bytes = 10\n", r"logs\.max_bytes=10: expected an integer in \[4096, "),

@@ -4,12 +4,13 @@
     auv-bench-mppi out/models/attitude.rollout.onnx --controllers pinn-mppi --noise-smoothing 0 0.5 0.8
 
 For each controller (`pinn-mppi`: MPPI on the model; `oracle-mppi`: the same MPPI scoring with the board's own
-plant), each noise smoothing β (`auv-runtime --noise-smoothing`) and each K, one `auv-closed-loop` run of the
-mission in lockstep (so each figure is a function of its seeds, not of the machine's load), with the PID flown
-once as the reference. Prints one table row per run as it ends (RMS and hold error of heading and of the second
-channel, RMS fin rates, the median MPPI step), then the whole table; writes it (`mppi_k.md`), the curves of RMS
-and hold error against K (`mppi_k.png`) and every run's files (`runs/<controller>-b<β>-k<K>/`) into `--out-dir`
-when all runs are valid (an invalid run is reported in the table and its files kept in `<run>.failed`).
+plant), each temperature λ, noise smoothing β (`auv-runtime --noise-smoothing`) and K, `--seeds` runs of
+`auv-closed-loop` in lockstep (so each figure is a function of its seeds, not of the machine's load), with the PID
+flown as the reference. Prints one table row per setting as it ends (RMS and hold error of heading and of the
+second channel, measured and true, RMS fin rates, the median MPPI step; means over the seeds), then the whole
+table; writes it (`mppi_k.md`), the curves of RMS and hold error against K (`mppi_k.png`) and every run's files
+(`runs/<controller>-<sampling>-l<λ>-b<β>-k<K>-s<seed>/`) into `--out-dir` (an invalid run is marked in the table and its
+files kept in `<run>.failed`).
 """
 
 from __future__ import annotations
@@ -17,9 +18,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import shlex
 import sys
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from runtime.cli import OneLineParser, StagedDir, check_output_dir, float_arg, int_arg, run_main
 from runtime.daemon import default_thrust
@@ -40,18 +44,26 @@ def build_parser() -> OneLineParser:
                         help="the values of K")
     parser.add_argument("--noise-smoothing", nargs="+", type=float_arg(0.0, 0.99), default=[0.0],
                         help="the values of β (time correlation of the sampling noise)")
+    parser.add_argument("--sampling", nargs="+", choices=("plain", "antithetic"), default=["plain"],
+                        help="MPPI's sampling noise: independent draws, or pairs ε, −ε (auv-runtime --antithetic)")
     parser.add_argument("--no-pid", action="store_true", help="leave out the PID reference run")
     parser.add_argument("--mission", choices=closed_loop.MISSIONS, default="zigzag", help="the mission flown")
     parser.add_argument("--duration", type=float_arg(0.0, 86400.0, lo_open=True), default=120.0,
                         help="board seconds of mission per run")
-    parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True), default=1.0, help="MPPI λ")
-    parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of MPPI and of the board's noise")
+    parser.add_argument("--temperature", nargs="+", type=float_arg(0.0, 1e6, lo_open=True), default=[1.0],
+                        help="the values of MPPI's λ")
+    parser.add_argument("--seeds", type=int_arg(1, 100), default=1,
+                        help="runs per setting, seeds 0, 1, … of MPPI and of the board's noise; the table gives "
+                             "each figure's mean over them")  # fmt: skip
+    parser.add_argument("--runtime-args", default="",
+                        help="more auv-runtime options for every MPPI run, one string (e.g. \"--config sigma.toml\")")
     parser.add_argument("--out-dir", default="out/bench_mppi", help="folder for mppi_k.md, mppi_k.png and runs/")
     return parser
 
 
-COLUMNS = ("controller", "noise_smoothing", "samples", "rms_heading_deg", "hold_heading_deg", "rms_pitch_deg",
-           "hold_pitch_deg", "rms_depth_m", "hold_depth_m", "rms_rudder_rate_deg_s", "rms_elevator_rate_deg_s",
+COLUMNS = ("controller", "sampling", "temperature", "noise_smoothing", "samples", "seeds", "rms_heading_deg",
+           "hold_heading_deg", "hold_heading_true_deg", "rms_pitch_deg", "hold_pitch_deg", "hold_pitch_true_deg",
+           "rms_depth_m", "hold_depth_m", "hold_depth_true_m", "rms_rudder_rate_deg_s", "rms_elevator_rate_deg_s",
            "step_ms_median", "valid")  # fmt: skip
 
 
@@ -65,6 +77,16 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows])
 
 
+def mean_row(runs: list[tuple[int, dict[str, Any]]]) -> dict[str, Any]:
+    """The mean of each figure over the runs of one setting; valid when every run was."""
+    out: dict[str, Any] = {"valid": all(code == 0 for code, _ in runs)}
+    for key in COLUMNS:
+        values = [r[key] for _, r in runs if isinstance(r.get(key), float)]
+        if values:
+            out[key] = float(np.mean(values))
+    return out
+
+
 def plot(rows: list[dict[str, Any]], out: Path, title: str) -> Path:
     import matplotlib
 
@@ -75,16 +97,23 @@ def plot(rows: list[dict[str, Any]], out: Path, title: str) -> Path:
     curves: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
         if r["controller"] != "pid" and r["valid"]:
-            curves.setdefault(f"{r['controller']}, β = {r['noise_smoothing']:g}", []).append(r)
+            curves.setdefault(f"{r['controller']} {r['sampling']}, λ = {r['temperature']:g}, "
+                              f"β = {r['noise_smoothing']:g}",
+                              []).append(r)  # fmt: skip
     for name, rs in curves.items():
         rs = sorted(rs, key=lambda r: r["samples"])
         k = [r["samples"] for r in rs]
         ax[0].semilogx(k, [r["rms_heading_deg"] for r in rs], "o-", label=name)
-        ax[1].semilogx(k, [r["hold_heading_deg"] for r in rs], "o-", label=name)
+        line = ax[1].semilogx(k, [r["hold_heading_deg"] for r in rs], "o-", label=f"{name}, measured")[0]
+        if all("hold_heading_true_deg" in r for r in rs):
+            ax[1].semilogx(k, [r["hold_heading_true_deg"] for r in rs], "s:", color=line.get_color(),
+                           label=f"{name}, true")  # fmt: skip
     for r in rows:
         if r["controller"] == "pid" and r["valid"]:
             ax[0].axhline(r["rms_heading_deg"], color="0.4", ls="--", label="pid")
-            ax[1].axhline(r["hold_heading_deg"], color="0.4", ls="--", label="pid")
+            ax[1].axhline(r["hold_heading_deg"], color="0.4", ls="--", label="pid, measured")
+            if "hold_heading_true_deg" in r:
+                ax[1].axhline(r["hold_heading_true_deg"], color="0.4", ls=":", label="pid, true")
     ax[0].set_ylabel("RMS heading error (°)")
     ax[1].set_ylabel("hold heading error (°, 10–20 s after each step)")
     for a in ax:
@@ -109,31 +138,42 @@ def main(argv: list[str] | None = None) -> int:
 def run(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out_dir)
     loop = closed_loop.build_parser()
-    plan = [(c, b, k) for c in args.controllers for b in args.noise_smoothing for k in args.samples]
+    plan = [(c, smp, lam, b, k) for c in args.controllers for smp in args.sampling for lam in args.temperature
+            for b in args.noise_smoothing for k in args.samples]  # fmt: skip
     if not args.no_pid:
-        plan.insert(0, ("pid", 0.0, 0))
+        plan.insert(0, ("pid", "", 0.0, 0.0, 0))
     rows: list[dict[str, Any]] = []
     status = 0
     with StagedDir(out) as stage:
-        for controller, beta, k in plan:
-            name = "pid" if controller == "pid" else f"{controller}-b{beta:g}-k{k}"
-            cl = loop.parse_args([args.model, "--controller", controller, "--mission", args.mission, "--duration",
-                                  str(args.duration), "--samples", str(max(k, 2)), "--temperature",
-                                  str(args.temperature), "--noise-smoothing", str(beta), "--seed", str(args.seed)])
-            flight = closed_loop._flight(cl, controller)
-            cl.thrust = default_thrust(flight.vehicle.actuators)
-            folder = stage.path / "runs" / name
-            folder.parent.mkdir(parents=True, exist_ok=True)
-            with contextlib.redirect_stdout(io.StringIO()):  # the closed loop's own lines; the row says it all
-                code, row = closed_loop._fly_checked("auv-bench-mppi", cl, flight, folder, [], [])
-            status = max(status, code)
-            r: dict[str, Any] = {**(row or {"controller": controller}), "noise_smoothing": beta,
-                                 "samples": k if controller != "pid" else None, "valid": code == 0}  # fmt: skip
+        extra = args.runtime_args
+        for controller, sampling, lam, beta, k in plan:
+            runs = []
+            for seed in range(args.seeds):
+                name = "pid" if controller == "pid" else f"{controller}-{sampling}-l{lam:g}-b{beta:g}-k{k}"
+                cl = loop.parse_args([args.model, "--controller", controller, "--mission", args.mission,
+                                      "--duration", str(args.duration), "--samples", str(max(k, 2)),
+                                      "--temperature", str(lam or 1.0), "--noise-smoothing", str(beta), "--seed",
+                                      str(seed), *(["--antithetic"] if sampling == "antithetic" else []),
+                                      f"--runtime-args={extra if controller != 'pid' else ''}"])  # fmt: skip
+                flight = closed_loop._flight(cl, controller)
+                cl.thrust = default_thrust(flight.vehicle.actuators)
+                folder = stage.path / "runs" / f"{name}-s{seed}"
+                folder.parent.mkdir(parents=True, exist_ok=True)
+                with contextlib.redirect_stdout(io.StringIO()):  # the closed loop's own lines; the row says it all
+                    code, row = closed_loop._fly_checked("auv-bench-mppi", cl, flight, folder, [],
+                                                         shlex.split(cl.runtime_args))  # fmt: skip
+                status = max(status, code)
+                runs.append((code, row or {}))
+            r = mean_row(runs)
+            r.update(controller=controller, sampling=sampling or None, temperature=lam if controller != "pid" else None,
+                     noise_smoothing=beta if controller != "pid" else None,
+                     samples=k if controller != "pid" else None, seeds=args.seeds)  # fmt: skip
             rows.append(r)
             print(table([r]).splitlines()[-1], flush=True)
         text = table(rows)
         meta = closed_loop._read_metadata(args.model, None)
-        title = f"{meta.variant} {args.mission} on {meta.vehicle.name}, lockstep, {args.duration:g} board s per run"
+        title = (f"{meta.variant} {args.mission} on {meta.vehicle.name}, lockstep, {args.duration:g} board s per run, "
+                 f"mean of {args.seeds} seed(s)")  # fmt: skip
         (stage.path / "mppi_k.md").write_text(f"{title}\n\n{text}\n")
         plot(rows, stage.path / "mppi_k.png", title)
         stage.commit()

@@ -227,6 +227,9 @@ def build_parser() -> OneLineParser:
     p.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="sensor noise seed")
     p.add_argument("--tlog", help="MAVLink telemetry log of every frame the board sends and receives (.tlog, flushed "
                                   "as it goes; mavlogdump.py, MAVProxy and auv-import read it)")  # fmt: skip
+    p.add_argument("--truth-log", help="append the plant's true state at every telemetry sample as CSV: "
+                                       f"{', '.join(TRUTH_COLUMNS)} (what the sensors' noise hides; for scoring "
+                                       "a closed loop)")  # fmt: skip
     p.add_argument("--log", help="append each applied command as CSV: board_time_s, thrust (in the vehicle's unit), "
                                  "elevator_rad, rudder_rad")
     p.add_argument("--exit-after", type=float_arg(0.0, 1e7, lo_open=True),
@@ -304,12 +307,39 @@ def _load_signing_state(path: str) -> SigningState | None:
         raise ValueError(f"--signing-state {exc.path}: {exc.reason}") from None
 
 
-def _open_log(path: str) -> TextIO:
-    check_output_file(path, "--log")
+def _open_log(path: str, option: str = "--log") -> TextIO:
+    check_output_file(path, option)
     try:
         return open(path, "a", encoding="ascii")  # noqa: SIM115 (closed by the caller's ExitStack)
     except OSError as exc:
-        raise OutputError(f"--log {path}: cannot open ({exc.strerror or exc})") from None
+        raise OutputError(f"{option} {path}: cannot open ({exc.strerror or exc})") from None
+
+
+TRUTH_COLUMNS = ("board_time_s", "roll_rad", "pitch_rad", "yaw_rad", "depth_m", "u_m_s", "v_m_s", "w_m_s",
+                 "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")  # fmt: skip
+
+
+class TruthLoggingPlant:
+    """A plant whose every sample (the true state, before the sensors) is also written as a CSV row."""
+
+    def __init__(self, plant: SimulatorPlant, out: TextIO) -> None:
+        self.plant, self.out = plant, out
+        if out.tell() == 0:
+            out.write(",".join(TRUTH_COLUMNS) + "\n")
+
+    @property
+    def dt_s(self) -> float:
+        return self.plant.dt_s
+
+    def advance(self, command: ActuatorCommand, duration_s: float) -> None:
+        self.plant.advance(command, duration_s)
+
+    def sample(self, time_boot_ms: int) -> TelemetryRecord:
+        r = self.plant.sample(time_boot_ms)
+        values = [getattr(r, c) for c in TRUTH_COLUMNS[1:]]
+        self.out.write(f"{time_boot_ms / 1000:.3f}," + ",".join(f"{v!r}" for v in values) + "\n")
+        self.out.flush()
+        return r
 
 
 def _saver(path: str) -> Callable[[SigningState], None]:
@@ -369,6 +399,9 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
     with contextlib.ExitStack() as stack:
         log_file = stack.enter_context(_open_log(args.log)) if args.log else None
         tlog = stack.enter_context(TlogWriter(check_output_file(args.tlog, "--tlog"))) if args.tlog else None
+        driven: SimulatorPlant | TruthLoggingPlant = plant
+        if args.truth_log:
+            driven = TruthLoggingPlant(plant, stack.enter_context(_open_log(args.truth_log, "--truth-log")))
 
         def log_command(t_s: float, c: ActuatorCommand) -> None:
             assert log_file is not None
@@ -386,7 +419,7 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
             endpoint.tlog = tlog
             if signing_state is not None:
                 endpoint.restore_signing_state(signing_state)
-            board = Board(config, plant, endpoint, log_command if log_file else None, save)
+            board = Board(config, driven, endpoint, log_command if log_file else None, save)
             signal.signal(signal.SIGTERM, lambda *_: flags.update(stop=True))
             signal.signal(signal.SIGINT, lambda *_: flags.update(stop=True))
             signal.signal(signal.SIGUSR1, lambda *_: flags.update(replug=True))

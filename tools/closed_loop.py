@@ -114,12 +114,36 @@ def _channel(t: np.ndarray, ref: np.ndarray, y: np.ndarray, angle: bool) -> dict
             "overshoot": float(np.mean(overshoot)) if overshoot else float("nan"), "steps": len(steps)}  # fmt: skip
 
 
-def metrics(log: Path, variant: str, dt_s: float) -> dict[str, float]:
-    """Control-quality figures of one run's step log: heading and pitch (°) or depth (m) RMS, hold error and
-    overshoot; RMS fin rates (°/s, command change per control step over dt); the median and p99 step time (ms)."""
-    with open(log) as fh:
+def _read_csv(path: Path) -> dict[str, np.ndarray]:
+    with open(path) as fh:
         rows = list(csv.DictReader(fh))
-    d = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+TRUE_CHANNELS = {"heading_rad": "yaw_rad", "pitch_rad": "pitch_rad", "depth_m": "depth_m"}
+
+
+def true_states(log: dict[str, np.ndarray], truth: Path) -> dict[str, np.ndarray]:
+    """The plant's true heading, pitch and depth at the board time of each step's state (auv-board --truth-log;
+    NaN where the truth log has no sample of that time)."""
+    tr = _read_csv(truth)
+    if not tr:
+        return {k: np.full(len(log["t_s"]), np.nan) for k in TRUE_CHANNELS}
+    ms = np.round(tr["board_time_s"] * 1000).astype(np.int64)
+    order = np.argsort(ms, kind="stable")
+    ms = ms[order]
+    want = np.round(log["board_time_s"] * 1000).astype(np.int64)
+    i = np.clip(np.searchsorted(ms, want), 0, len(ms) - 1)
+    hit = ms[i] == want
+    return {k: np.where(hit, tr[c][order][i], np.nan) for k, c in TRUE_CHANNELS.items()}
+
+
+def metrics(log: Path, variant: str, dt_s: float, truth: Path | None = None) -> dict[str, float]:
+    """Control-quality figures of one run's step log: heading and pitch (°) or depth (m) RMS, hold error and
+    overshoot against the state the controller was given (the sensors', noise included); with the board's truth log,
+    the RMS and hold error of the true state too (`_true`: what the vehicle did); RMS fin rates (°/s, command change
+    per control step over dt); the median and p99 step time (ms)."""
+    d = _read_csv(log)
     second = "pitch_rad" if variant == "attitude" else "depth_m"
     t = d["t_s"]
     head = _channel(t, d["heading_ref_rad"], d["heading_rad"], angle=True)
@@ -129,10 +153,17 @@ def metrics(log: Path, variant: str, dt_s: float) -> dict[str, float]:
     name = second.split("_")[0]
     rate = {f: float(np.sqrt(np.mean((np.diff(d[f"{f}_rad"]) / dt_s) ** 2)) / DEG) if len(t) > 1 else float("nan")
             for f in ("rudder", "elevator")}  # fmt: skip
-    return {"steps": len(t), "rms_heading_deg": head["rms"] / DEG, "hold_heading_deg": head["hold"] / DEG,
-            "overshoot_heading_deg": head["overshoot"] / DEG, f"rms_{name}_{unit}": sec["rms"] * k,
-            f"hold_{name}_{unit}": sec["hold"] * k, "rms_rudder_rate_deg_s": rate["rudder"],
-            "rms_elevator_rate_deg_s": rate["elevator"], "step_ms_median": float(np.median(d["compute_ms"])),
+    out = {"steps": len(t), "rms_heading_deg": head["rms"] / DEG, "hold_heading_deg": head["hold"] / DEG,
+           "overshoot_heading_deg": head["overshoot"] / DEG, f"rms_{name}_{unit}": sec["rms"] * k,
+           f"hold_{name}_{unit}": sec["hold"] * k}  # fmt: skip
+    if truth is not None:
+        true = true_states(d, truth)
+        head_t = _channel(t, d["heading_ref_rad"], true["heading_rad"], angle=True)
+        sec_t = _channel(t, d[f"{second}_ref"], true[second], angle=second == "pitch_rad")
+        out.update({"rms_heading_true_deg": head_t["rms"] / DEG, "hold_heading_true_deg": head_t["hold"] / DEG,
+                    f"rms_{name}_true_{unit}": sec_t["rms"] * k, f"hold_{name}_true_{unit}": sec_t["hold"] * k})
+    return {**out, "rms_rudder_rate_deg_s": rate["rudder"], "rms_elevator_rate_deg_s": rate["elevator"],
+            "step_ms_median": float(np.median(d["compute_ms"])),
             "step_ms_p99": float(np.percentile(d["compute_ms"], 99))}  # fmt: skip
 
 
@@ -210,6 +241,8 @@ def build_parser() -> OneLineParser:
                                           "its metadata; needed without a model)")  # fmt: skip
     parser.add_argument("--samples", type=int_arg(1, 100_000), default=1000, help="MPPI samples K")
     parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True), default=1.0, help="MPPI λ")
+    parser.add_argument("--antithetic", action="store_true",
+                        help="MPPI's sampling noise in pairs ε, −ε (auv-runtime --antithetic)")
     parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99), default=0.0,
                         help="time correlation β of MPPI's sampling noise over the horizon (auv-runtime)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of MPPI and of the board's noise")
@@ -313,9 +346,10 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     return status
 
 
-TABLE_COLUMNS = ("controller", "samples", "rms_heading_deg", "hold_heading_deg", "overshoot_heading_deg",
-                 "rms_pitch_deg", "hold_pitch_deg", "rms_depth_m", "hold_depth_m", "rms_rudder_rate_deg_s",
-                 "rms_elevator_rate_deg_s", "step_ms_median", "deadline_misses", "valid")  # fmt: skip
+TABLE_COLUMNS = ("controller", "samples", "rms_heading_deg", "hold_heading_deg", "hold_heading_true_deg",
+                 "overshoot_heading_deg", "rms_pitch_deg", "hold_pitch_deg", "hold_pitch_true_deg", "rms_depth_m",
+                 "hold_depth_m", "hold_depth_true_m", "rms_rudder_rate_deg_s", "rms_elevator_rate_deg_s",
+                 "step_ms_median", "deadline_misses", "valid")  # fmt: skip
 
 
 def table(rows: list[dict[str, object]]) -> str:
@@ -352,7 +386,8 @@ def _fly_checked(prog: str, args: argparse.Namespace, flight: Flight, out: Path,
                                   "vehicle": flight.vehicle.name, "mission": args.mission,
                                   "samples": args.samples if flight.controller != "pid" else None,
                                   "lockstep": not args.real_time,
-                                  **metrics(stage.path / "steps.csv", flight.variant, flight.dt_s),
+                                  **metrics(stage.path / "steps.csv", flight.variant, flight.dt_s,
+                                            stage.path / "truth.csv"),
                                   "deadline_misses": board_stats.get("deadline_misses", 0)}  # fmt: skip
         print("metrics: " + json.dumps({k: None if isinstance(v, float) and not np.isfinite(v) else v
                                         for k, v in row.items()}))  # fmt: skip
@@ -383,6 +418,7 @@ def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, e
          extra_runtime: list[str]) -> tuple[dict, dict, np.ndarray]:  # fmt: skip
     """Run the board and the daemon with their files in `folder`; (daemon summary, board statistics, latencies)."""
     applied, log, board_log = folder / "applied.csv", folder / "steps.csv", folder / "board.log"
+    truth = folder / "truth.csv"
     lockstep = not args.real_time
     ticks = args.duration / flight.dt_s + 2
     wall_limit = (ticks * args.lockstep_deadline if lockstep else args.duration / args.speed) + 60.0
@@ -390,14 +426,15 @@ def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, e
     timing = ["--lockstep", "--control-period", str(flight.dt_s), "--lockstep-deadline",
               str(args.lockstep_deadline)] if lockstep else []  # fmt: skip
     board_cmd = [sys.executable, "-m", "tools.board_emulator", "--profile", profile, "--speed", str(args.speed),
-                 "--initial-thrust", str(args.thrust), "--log", str(applied), "--seed", str(args.seed),
+                 "--initial-thrust", str(args.thrust), "--log", str(applied), "--truth-log", str(truth),
+                 "--seed", str(args.seed),
                  "--vehicle", flight.vehicle_spec, "--plant-rate", str(args.plant_rate), *timing,
                  "--exit-after", str(wall_limit + 30.0), *signing, *extra_board]  # fmt: skip
     common = ["--variant", flight.variant, "--mission", args.mission, "--duration", str(args.duration),
               "--thrust", str(args.thrust), "--seed", str(args.seed), "--log", str(log), *signing,
               *(["--max-overruns", "1"] if lockstep else [])]  # in lockstep the board waits: no overruns  # fmt: skip
     mppi = ["--samples", str(args.samples), "--temperature", str(args.temperature), "--noise-smoothing",
-            str(args.noise_smoothing)]  # fmt: skip
+            str(args.noise_smoothing), *(["--antithetic"] if args.antithetic else [])]  # fmt: skip
     if flight.controller == "pinn-mppi":
         assert flight.model is not None
         daemon_cmd = [sys.executable, "-m", "runtime.daemon", str(Path(flight.model).resolve()), *common, *mppi,
