@@ -152,6 +152,9 @@ BAD_FILES = [
     ("[model]\nvariant = '3dof'\n", r'model\.variant="3dof": expected one of "6dof", "attitude"'),
     ("[mission]\nname = 'figure8'\n", r'mission\.name="figure8": expected zigzag, helix, steps, sysid, gcs or a '
      r'mission file'),
+    ("[controller]\nantithetic = 1\n", r"controller\.antithetic=1: expected true or false"),
+    ("[controller]\nnoise_smoothing = 1.0\n",
+     r"controller\.noise_smoothing=1\.0: expected a finite number in \[0, 0\.99\]"),
     ("[mission]\nduration_s = -1\n", r"mission\.duration_s=-1: expected a finite number in \(0, 86400\]"),
     ("[logs]\nkeep = 1001\n", r"logs\.keep=1001: expected an integer in \[0, 1000\]"),
     ("[logs]\nmax_bytes = 10\n", r"logs\.max_bytes=10: expected an integer in \[4096, "),

@@ -137,3 +137,23 @@ def test_smoothed_noise_keeps_sigma_and_correlates_steps() -> None:
     for bad in (-0.1, 1.0, math.nan):
         with pytest.raises(MppiError, match="noise_smoothing="):
             MppiConfig(noise_smoothing=bad)
+
+
+def test_antithetic_noise_comes_in_pairs_around_the_nominal() -> None:
+    """antithetic: sample 0 is the nominal (zero perturbation), then pairs ε, −ε; for an odd K the perturbations'
+    mean is exactly zero, an even K has one unpaired draw; σ per step is kept."""
+    for k in (101, 100, 2):
+        m = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, MppiConfig(samples=k, antithetic=True, seed=1))
+        e = m.sample_noise(k, H)
+        pairs = (k - 1) // 2
+        assert e.shape == (k, H, 3) and not e[0].any()
+        np.testing.assert_array_equal(e[1 : 1 + pairs], -e[1 + pairs : 1 + 2 * pairs])
+        if k % 2:
+            np.testing.assert_allclose(e.mean(axis=0), 0.0, atol=1e-15)
+    e = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, MppiConfig(antithetic=True)).sample_noise(40001, H)
+    np.testing.assert_allclose(e[1:].std(axis=0) / np.array(MppiConfig().noise_std), 1.0, atol=0.03)
+    # the controller still keeps the limits and the slew with paired noise
+    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, MppiConfig(samples=101, antithetic=True, seed=2))
+    step = ctl.command(np.zeros(6), np.tile([0, 0, 0.5, 0, 0, 0], (H, 1)))
+    assert step.ok and np.all(np.abs(step.nominal) <= ctl.max + 1e-12)
+    assert np.all(np.abs(np.diff(np.vstack([np.zeros(3), step.nominal]), axis=0)) <= ctl.max_step + 1e-12)

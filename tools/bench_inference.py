@@ -191,15 +191,22 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     ]
     # the whole step of the runtime's MPPI (sampling, feasibility, the fused channels scoring, the update), as
     # pytorch_mppi's MPPI.command above: the same K, H, weights
+    limits = load_vehicle("micro_auv").actuators
+
+    def mppi_step(scorer: OnnxModel, samples: int) -> Callable[[], np.ndarray]:
+        mppi = Mppi(scorer.score, horizon, weights, c.dt_s, limits, MppiConfig(samples=samples))
+
+        def call() -> np.ndarray:
+            mppi.reset(feeds["a_prev"].astype(float))
+            return mppi.command(feeds["x0"].astype(float), feeds["reference"].astype(float)).action
+
+        return call
+
     channels = model(paths["channels"], exp_r)
-    mppi = Mppi(channels.score, horizon, weights, c.dt_s, load_vehicle("micro_auv").actuators, MppiConfig(samples=k))
-
-    def mppi_step() -> np.ndarray:
-        mppi.reset(feeds["a_prev"].astype(float))
-        return mppi.command(feeds["x0"].astype(float), feeds["reference"].astype(float)).action
-
     rows.append(Row("rollout", "runtime Mppi.command (sampling, feasibility, channels scoring, update), 1 thread",
-                    mppi_step))  # fmt: skip
+                    mppi_step(channels, k)))  # fmt: skip
+    rows.append(Row("rollout", "runtime Mppi.command, channels scoring in 2 shards x 1 thread",
+                    mppi_step(model(paths["channels"], exp_r, shards=2), k)))  # fmt: skip
     ref = {"eval": threads(1, torch_eval)(), "rollout": threads(1, torch_score)(), "mppi": threads(1, mppi_scoring)()}
     if not c.nu_dot_from_tau:
         floor_call, ref["floor"] = _network_floor(pinn, folder, 4 * horizon * c.substeps, k)
@@ -307,6 +314,11 @@ def main(argv: list[str] | None = None) -> int:
         title = {"eval": "model evaluation", "rollout": "rollout scoring", "floor": "arithmetic floor"}[row.group]
         print(f"{title + ': ' + row.label:<86} {med:9.2f} {f'{p10:.1f}-{p90:.1f}':>13} {base[row.group] / med:7.2f}x "
               f"{err:8.1e}")  # fmt: skip
+    med = {row.label: 1e3 * float(np.median(ts)) for row, ts, _ in results}
+    theirs = next(v for label, v in med.items() if "pytorch_mppi MPPI.command" in label)
+    for label, v in med.items():
+        if label.startswith("runtime Mppi.command"):
+            print(f"{label}: {theirs / v:.2f}x pytorch_mppi's MPPI.command in the same run (goal >= 2.5x)")
     best = min(1e3 * float(np.median(ts)) for row, ts, _ in results if row.group == "rollout" and "fused" in row.label)
     print(f"best onnxruntime rollout scoring: {best:.2f} ms median (target <= {TARGET_MS:g} ms)")
     floor = [1e3 * float(np.median(ts)) for row, ts, _ in results if row.group == "floor"]
