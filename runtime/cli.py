@@ -116,6 +116,26 @@ def float_arg(lo: float | None = None, hi: float | None = None, *, lo_open: bool
     return parse
 
 
+def floats_arg(lo: float, hi: float, *, lo_open: bool = False, most: int = 16) -> Callable[[str], tuple[float, ...]]:
+    """argparse `type=` for 1 to `most` comma-separated finite numbers, each within [lo, hi] ((lo, hi] with
+    lo_open)."""
+    one = float_arg(lo, hi, lo_open=lo_open)
+    expected = _bounds_text(f"1 to {most} comma-separated numbers, each", lo, hi, lo_open)
+
+    def parse(text: str) -> tuple[float, ...]:
+        parts = [p.strip() for p in text.split(",")]
+        try:
+            values = tuple(one(p) for p in parts)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(f"{text}: {expected}") from None
+        if not 1 <= len(values) <= most:
+            raise argparse.ArgumentTypeError(f"{text}: {expected}")
+        return values
+
+    parse.__name__ = "numbers"
+    return parse
+
+
 def fail(prog: str, exc: BaseException) -> int:
     """Print an exception as one line on stderr and return the exit code 2, for `return fail(...)` in main()."""
     text = " ".join(str(exc).split()) or type(exc).__name__

@@ -152,6 +152,15 @@ class _Bool:
 
 
 @dataclass(frozen=True)
+class _Scales:
+    def check(self, v: Any) -> tuple[float, ...]:
+        if not (isinstance(v, list | tuple) and 1 <= len(v) <= 16
+                and all(_is_number(x) and math.isfinite(x) and 0 < x <= 10 for x in v)):  # fmt: skip
+            raise _Bad("expected a list of 1 to 16 numbers in (0, 10]")
+        return tuple(float(x) for x in v)
+
+
+@dataclass(frozen=True)
 class _Floats:
     lengths: tuple[int, ...]
 
@@ -294,6 +303,8 @@ class ControllerSettings(_Section):
                                               "(unset: 15 % of its range)", optional=True)  # fmt: skip
     noise_smoothing: float = _setting(0.0, _Float(0.0, 0.99), "time correlation of the sampling noise over the "
                                       "horizon, 0 (white) to 0.99")  # fmt: skip
+    noise_scales: tuple[float, ...] = _setting((1.0,), _Scales(), "multipliers of the noise std given to the "
+                                               "samples in turn, e.g. [1.0, 0.25]")  # fmt: skip
     antithetic: bool = _setting(False, _Bool(), "sampling noise in pairs +e, -e (their mean is zero)")
     q_s: tuple[float, ...] | None = _setting(None, _Floats((N_ATT_STATE, N_STATE)),
                                              "state-error weights, 6 (attitude) or 12 (6dof); unset: the variant's",
@@ -315,7 +326,7 @@ class ControllerSettings(_Section):
         """MPPI's settings of this section (noise σ as noise_std gives it)."""
         return MppiConfig(samples=self.samples, temperature=self.temperature, seed=self.seed,
                           noise_std=self.noise_std(actuators), noise_smoothing=self.noise_smoothing,
-                          antithetic=self.antithetic)  # fmt: skip
+                          noise_scales=self.noise_scales, antithetic=self.antithetic)  # fmt: skip
 
     def weights(self, variant: str, actuators: ActuatorLimits | None = None) -> CostWeights:
         """The cost weights for a model variant: q_s as set (its length must fit the variant) or the variant's;

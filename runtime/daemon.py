@@ -42,7 +42,7 @@ from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, BoardState, TelemetryRecord, vehicle_uid
 from firmware_bridge.port import PortError, open_serial
 from firmware_bridge.tlog import TlogWriter, rotated_path
-from runtime.cli import OneLineParser, check_output_file, fail, first_paragraph, float_arg, int_arg
+from runtime.cli import OneLineParser, check_output_file, fail, first_paragraph, float_arg, floats_arg, int_arg
 from runtime.config import ControllerKind, RuntimeConfig, load_config, to_toml
 from runtime.cost import CostWeights
 from runtime.gcs import GcsCommand, GroundStation, Targets
@@ -462,6 +462,9 @@ def build_parser() -> OneLineParser:
     parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True),
                         help="MPPI λ in cost units (default 1)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), help="seed of MPPI's sampling noise (default 0)")
+    parser.add_argument("--noise-scales", type=floats_arg(0.0, 10.0, lo_open=True),
+                        help="multipliers of MPPI's noise σ given to the samples in turn, comma-separated (default "
+                             "1: every sample at σ; e.g. 1,0.25)")  # fmt: skip
     parser.add_argument("--antithetic", action="store_const", const=True,
                         help="MPPI's sampling noise in pairs ε, −ε, whose mean is zero (default: independent draws)")
     parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99),
@@ -497,6 +500,7 @@ def settings_of(args: argparse.Namespace) -> RuntimeConfig:
         "controller.kind": args.controller, "controller.samples": args.samples,
         "controller.temperature": args.temperature, "controller.seed": args.seed,
         "controller.noise_smoothing": args.noise_smoothing, "controller.antithetic": args.antithetic,
+        "controller.noise_scales": args.noise_scales,
         "mission.name": args.mission,
         "mission.seed": args.mission_seed, "mission.duration_s": args.duration, "mission.thrust": args.thrust,
         "logs.step_csv": args.log, "logs.tlog": args.tlog, "gcs.url": args.gcs, "status.every_s": args.status_every,

@@ -47,6 +47,9 @@ class MppiConfig:
             ε_i ← β ε_{i−1} + √(1 − β²) ε_i, the same σ at every step; 0: white noise, each step drawn on its own.
             Correlated samples are smoother sequences (a turn held over several steps rather than a new
             direction each step), so fewer of them cover the moves the cost prefers.
+        noise_scales: multipliers of σ, given to the samples in turn (1, 2, … of K, the pairs of antithetic
+            sampling sharing one): (1, 0.25) draws every second sample at σ/4, so that a hold, which needs
+            corrections far smaller than a turn does, finds them among few samples; (1,) draws every sample at σ.
         antithetic: draw the perturbations in pairs, ε and −ε (the nominal sequence stays sample 0), so that
             their plain mean is exactly zero: where the weights are nearly even (a temperature λ large against the
             spread of the costs) the update then moves by the costs' preference only, not by the sampling error of
@@ -58,6 +61,7 @@ class MppiConfig:
     temperature: float = 1.0
     noise_std: tuple[float, float, float] = (4.0, math.radians(6.0), math.radians(6.0))
     noise_smoothing: float = 0.0
+    noise_scales: tuple[float, ...] = (1.0,)
     antithetic: bool = False
     seed: int = 0
 
@@ -70,6 +74,8 @@ class MppiConfig:
             raise MppiError(f"noise_std={self.noise_std!r}: expected three finite values >= 0")
         if not (math.isfinite(self.noise_smoothing) and 0.0 <= self.noise_smoothing < 1.0):
             raise MppiError(f"noise_smoothing={self.noise_smoothing!r}: expected a value in [0, 1)")
+        if not (1 <= len(self.noise_scales) <= 16 and all(math.isfinite(v) and 0 < v <= 10 for v in self.noise_scales)):
+            raise MppiError(f"noise_scales={self.noise_scales!r}: expected 1 to 16 values in (0, 10]")
 
 
 @dataclass(frozen=True)
@@ -166,6 +172,8 @@ class Mppi:
             keep = math.sqrt(1.0 - beta * beta)
             for i in range(1, h):
                 eps[:, i] = beta * eps[:, i - 1] + keep * eps[:, i]
+        if self.config.noise_scales != (1.0,):
+            eps *= np.resize(np.asarray(self.config.noise_scales, dtype=float), k)[:, None, None]
         return eps * self.sigma
 
     def command(self, x0: np.ndarray, reference: np.ndarray, elapsed_steps: int = 1) -> MppiStep:

@@ -153,6 +153,8 @@ BAD_FILES = [
     ("[mission]\nname = 'figure8'\n", r'mission\.name="figure8": expected zigzag, helix, steps, sysid, gcs or a '
      r'mission file'),
     ("[controller]\nantithetic = 1\n", r"controller\.antithetic=1: expected true or false"),
+    ("[controller]\nnoise_scales = [1.0, 0.0]\n",
+     r"controller\.noise_scales=\[1\.0, 0\.0\]: expected a list of 1 to 16 numbers in \(0, 10\]"),
     ("[controller]\nnoise_smoothing = 1.0\n",
      r"controller\.noise_smoothing=1\.0: expected a finite number in \[0, 0\.99\]"),
     ("[mission]\nduration_s = -1\n", r"mission\.duration_s=-1: expected a finite number in \(0, 86400\]"),

@@ -157,3 +157,20 @@ def test_antithetic_noise_comes_in_pairs_around_the_nominal() -> None:
     step = ctl.command(np.zeros(6), np.tile([0, 0, 0.5, 0, 0, 0], (H, 1)))
     assert step.ok and np.all(np.abs(step.nominal) <= ctl.max + 1e-12)
     assert np.all(np.abs(np.diff(np.vstack([np.zeros(3), step.nominal]), axis=0)) <= ctl.max_step + 1e-12)
+
+
+def test_noise_scales_are_given_to_the_samples_in_turn() -> None:
+    """noise_scales (1, 0.25): every second sample's perturbation is drawn at σ/4 (the antithetic pairs share one
+    scale); bad scales are refused."""
+    sigma = np.array(MppiConfig().noise_std)
+    e = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS,
+             MppiConfig(seed=4, noise_scales=(1.0, 0.25))).sample_noise(20000, H) / sigma  # fmt: skip
+    np.testing.assert_allclose(e[0::2].std(axis=(0, 1)), 1.0, atol=0.03)
+    np.testing.assert_allclose(e[1::2].std(axis=(0, 1)), 0.25, atol=0.01)
+    a = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS,
+             MppiConfig(seed=4, noise_scales=(1.0, 0.25), antithetic=True)).sample_noise(201, H)  # fmt: skip
+    np.testing.assert_array_equal(a[1:101], -a[101:201])
+    np.testing.assert_allclose(np.abs(a[2:101:2]).mean() / np.abs(a[1:101:2]).mean(), 0.25, rtol=0.15)
+    for bad in ((), (1.0, 0.0), (math.inf,), (11.0,)):
+        with pytest.raises(MppiError, match="noise_scales="):
+            MppiConfig(noise_scales=bad)
