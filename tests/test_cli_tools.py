@@ -138,5 +138,9 @@ def test_eigen_linearises_a_trained_model(small_dataset: Path, tmp_path: Path, c
     out = capsys.readouterr().out
     assert "test samples: largest |λ| =" in out and "model " in out
     assert "keep the model's decaying modes stable:" in out
+    # the choice auv-train --substeps auto makes for this dataset (the micro-AUV's file: 2), and the rule on the
+    # model's own modes
+    assert f"auv-train --substeps auto on {small_dataset}: 2 (" in out, out
+    assert "the auto rule (auv-train --substeps auto) on the model's own modes: " in out
     assert eigen.main([str(ckpt)]) == 2  # no dataset to linearise at
     assert "give the dataset to linearise at first" in capsys.readouterr().err

@@ -195,6 +195,11 @@ def model_modes(ckpt_path: str, ds: Dataset, dt_s: float, eps: float = 1e-4) -> 
     print(f"fewest RK4 sub-steps per dt = {dt_s:g} s that keep the model's decaying modes stable: "
           f"{fewest if fewest is not None else f'more than {MAX_SUBSTEPS}'} -> its {c.substeps} sub-step(s) are "
           f"{verdict}")  # fmt: skip
+    from tools.train import choose_substeps  # tools.train imports this module
+
+    auto = choose_substeps(lam, dt_s)
+    print(f"the auto rule (auv-train --substeps auto) on the model's own modes: "
+          f"{auto if auto is not None else 'more than the largest allowed'}; the checkpoint has {c.substeps}")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -234,6 +239,14 @@ def _run(args: argparse.Namespace) -> int:
     where = "at the cruise point and every recorded sample" if ds is not None else "at the cruise point"
     print(f"fewest RK4 sub-steps per dt = {args.dt:g} s that keep every mode stable {where}: "
           + (str(fewest) if fewest is not None else f"more than {MAX_SUBSTEPS}"))
+    if ds is not None:
+        from tools.train import SUBSTEP_TOLERANCE, auto_substeps  # tools.train imports this module
+
+        m, note = auto_substeps(ds)
+        lam_f = complex(*note["fastest_decaying_mode"])
+        print(f"auv-train --substeps auto on {args.data}: {m} (stable, and every decaying mode within "
+              f"{SUBSTEP_TOLERANCE} of e^(λ dt) over a step; fastest decaying λ = {lam_f.real:.3g}{lam_f.imag:+.3g}i "
+              f"1/s from {note['modes_from']})")  # fmt: skip
     if args.model:
         assert ds is not None
         model_modes(args.model, ds, args.dt)
