@@ -294,7 +294,7 @@ class ControllerSettings(_Section):
     SECTION: ClassVar[str] = "controller"
     kind: ControllerKind = _setting(ControllerKind.MPPI, _Choice(ControllerKind), "mppi or pid")
     samples: int = _setting(1000, _Int(2, 100_000), "MPPI samples K")
-    temperature: float = _setting(1.0, _Float(0.0, 1e6, lo_open=True), "MPPI lambda, cost units")
+    temperature: float = _setting(0.5, _Float(0.0, 1e6, lo_open=True), "MPPI lambda, cost units")
     seed: int = _setting(0, _Int(0, UINT32_MAX), "seed of MPPI's sampling noise")
     noise_thrust: float = _setting(0.0, _Float(0.0, 1e6), "sampling noise std of thrust, the vehicle's thrust unit")
     noise_elevator_deg: float | None = _setting(None, _Float(0.0, 90.0), "sampling noise std of the elevator, deg "
@@ -305,7 +305,8 @@ class ControllerSettings(_Section):
                                       "horizon, 0 (white) to 0.99")  # fmt: skip
     noise_scales: tuple[float, ...] = _setting((1.0,), _Scales(), "multipliers of the noise std given to the "
                                                "samples in turn, e.g. [1.0, 0.25]")  # fmt: skip
-    antithetic: bool = _setting(False, _Bool(), "sampling noise in pairs +e, -e (their mean is zero)")
+    antithetic: bool = _setting(True, _Bool(), "sampling noise in pairs +e, -e (their mean is zero); false: "
+                                                   "independent draws")
     q_s: tuple[float, ...] | None = _setting(None, _Floats((N_ATT_STATE, N_STATE)),
                                              "state-error weights, 6 (attitude) or 12 (6dof); unset: the variant's",
                                              optional=True)  # fmt: skip

@@ -460,13 +460,14 @@ def build_parser() -> OneLineParser:
                              "its largest thrust: 14 N on the micro-AUV)")  # fmt: skip
     parser.add_argument("--samples", type=int_arg(2, 100_000), help="MPPI samples K (default 1000)")
     parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True),
-                        help="MPPI λ in cost units (default 1)")
+                        help="MPPI λ in cost units (default 0.5)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), help="seed of MPPI's sampling noise (default 0)")
     parser.add_argument("--noise-scales", type=floats_arg(0.0, 10.0, lo_open=True),
                         help="multipliers of MPPI's noise σ given to the samples in turn, comma-separated (default "
                              "1: every sample at σ; e.g. 1,0.25)")  # fmt: skip
-    parser.add_argument("--antithetic", action="store_const", const=True,
-                        help="MPPI's sampling noise in pairs ε, −ε, whose mean is zero (default: independent draws)")
+    parser.add_argument("--sampling", choices=("antithetic", "plain"),
+                        help="MPPI's sampling noise: pairs ε, −ε, whose mean is zero, or independent draws (default "
+                             "antithetic)")  # fmt: skip
     parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99),
                         help="time correlation β of MPPI's sampling noise over the horizon, 0..0.99 (default 0: "
                              "white)")  # fmt: skip
@@ -499,7 +500,8 @@ def settings_of(args: argparse.Namespace) -> RuntimeConfig:
         "model.shards": args.shards, "model.variant": args.variant, "model.dt_s": args.dt,
         "controller.kind": args.controller, "controller.samples": args.samples,
         "controller.temperature": args.temperature, "controller.seed": args.seed,
-        "controller.noise_smoothing": args.noise_smoothing, "controller.antithetic": args.antithetic,
+        "controller.noise_smoothing": args.noise_smoothing,
+        "controller.antithetic": None if args.sampling is None else args.sampling == "antithetic",
         "controller.noise_scales": args.noise_scales,
         "mission.name": args.mission,
         "mission.seed": args.mission_seed, "mission.duration_s": args.duration, "mission.thrust": args.thrust,

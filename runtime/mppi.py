@@ -58,11 +58,11 @@ class MppiConfig:
     """
 
     samples: int = 1000
-    temperature: float = 1.0
+    temperature: float = 0.5
     noise_std: tuple[float, float, float] = (4.0, math.radians(6.0), math.radians(6.0))
     noise_smoothing: float = 0.0
     noise_scales: tuple[float, ...] = (1.0,)
-    antithetic: bool = False
+    antithetic: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:

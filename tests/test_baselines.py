@@ -149,8 +149,8 @@ def test_bench_mppi_sweeps_k_in_lockstep_and_writes_its_table_and_plot(tmp_path:
     rows = [line for line in run.stdout.splitlines() if line.startswith("| pid") or line.startswith("| pinn-mppi")]
     assert len(rows) == 2 * 5, run.stdout  # pid, then 2 samplings x 2 K, each printed as it ends and in the table
     table = (out / "mppi_k.md").read_text()
-    assert "hold_heading_true_deg" in table and "| pinn-mppi | antithetic | 1 | 0 | 40 | 1 |" in table, table
+    assert "hold_heading_true_deg" in table and "| pinn-mppi | antithetic | 0.5 | 0 | 40 | 1 |" in table, table
     assert (out / "mppi_k.png").stat().st_size > 10_000
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
-        "pid-s0", "pinn-mppi-antithetic-l1-b0-k20-s0", "pinn-mppi-antithetic-l1-b0-k40-s0",
-        "pinn-mppi-plain-l1-b0-k20-s0", "pinn-mppi-plain-l1-b0-k40-s0"]  # fmt: skip
+        "pid-s0", "pinn-mppi-antithetic-l0.5-b0-k20-s0", "pinn-mppi-antithetic-l0.5-b0-k40-s0",
+        "pinn-mppi-plain-l0.5-b0-k20-s0", "pinn-mppi-plain-l0.5-b0-k40-s0"]  # fmt: skip

@@ -110,7 +110,7 @@ def test_overrides_win_and_are_validated() -> None:
                                   "gcs.on_gcs_lost": "end", "mission.thrust": None})  # fmt: skip
     assert (cfg.controller.samples, cfg.link.port, cfg.vehicle) == (500, "/dev/ttyS1", "remus100")
     assert cfg.gcs.on_gcs_lost is GcsLostAction.END and cfg.mission.thrust is None  # None: not given, unchanged
-    assert cfg.controller.temperature == 1.0  # the rest of the section stays
+    assert cfg.controller.temperature == 0.5 and cfg.controller.antithetic  # the rest of the section stays
     with pytest.raises(ConfigFileError, match=r"^controller\.samples=0: expected an integer in \[2, 100000\]$"):
         cfg.merged({"controller.samples": 0})
     for key in ("controller.sample", "nosection.x", "nokey"):

@@ -123,13 +123,13 @@ def test_warm_start_shifts_by_the_elapsed_steps_and_slew_counts_from_the_applied
 
 def test_smoothed_noise_keeps_sigma_and_correlates_steps() -> None:
     """noise_smoothing β: every step's perturbation has the configured σ and neighbouring steps correlate by β;
-    β = 0 is the white noise drawn before the option existed (same seed, same draws)."""
+    β = 0 with independent draws is plain white noise (the seed's standard normals times σ)."""
     w = WEIGHTS
     sigma = np.array(MppiConfig().noise_std)
-    white = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3)).sample_noise(20000, H)
+    white = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3, antithetic=False)).sample_noise(20000, H)
     np.testing.assert_array_equal(white, np.random.default_rng(3).standard_normal((20000, H, 3)) * sigma)
     for beta in (0.5, 0.9):
-        m = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3, noise_smoothing=beta))
+        m = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3, noise_smoothing=beta, antithetic=False))
         e = m.sample_noise(20000, H) / sigma
         np.testing.assert_allclose(e.std(axis=0), 1.0, atol=0.03)
         lag1 = np.mean(e[:, 1:] * e[:, :-1], axis=(0, 1))
@@ -164,7 +164,7 @@ def test_noise_scales_are_given_to_the_samples_in_turn() -> None:
     scale); bad scales are refused."""
     sigma = np.array(MppiConfig().noise_std)
     e = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS,
-             MppiConfig(seed=4, noise_scales=(1.0, 0.25))).sample_noise(20000, H) / sigma  # fmt: skip
+             MppiConfig(seed=4, noise_scales=(1.0, 0.25), antithetic=False)).sample_noise(20000, H) / sigma  # fmt: skip
     np.testing.assert_allclose(e[0::2].std(axis=(0, 1)), 1.0, atol=0.03)
     np.testing.assert_allclose(e[1::2].std(axis=(0, 1)), 0.25, atol=0.01)
     a = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS,

@@ -44,13 +44,13 @@ def build_parser() -> OneLineParser:
                         help="the values of K")
     parser.add_argument("--noise-smoothing", nargs="+", type=float_arg(0.0, 0.99), default=[0.0],
                         help="the values of β (time correlation of the sampling noise)")
-    parser.add_argument("--sampling", nargs="+", choices=("plain", "antithetic"), default=["plain"],
-                        help="MPPI's sampling noise: independent draws, or pairs ε, −ε (auv-runtime --antithetic)")
+    parser.add_argument("--sampling", nargs="+", choices=("antithetic", "plain"), default=["antithetic"],
+                        help="MPPI's sampling noise: pairs ε, −ε, or independent draws (auv-runtime --sampling)")
     parser.add_argument("--no-pid", action="store_true", help="leave out the PID reference run")
     parser.add_argument("--mission", choices=closed_loop.MISSIONS, default="zigzag", help="the mission flown")
     parser.add_argument("--duration", type=float_arg(0.0, 86400.0, lo_open=True), default=120.0,
                         help="board seconds of mission per run")
-    parser.add_argument("--temperature", nargs="+", type=float_arg(0.0, 1e6, lo_open=True), default=[1.0],
+    parser.add_argument("--temperature", nargs="+", type=float_arg(0.0, 1e6, lo_open=True), default=[0.5],
                         help="the values of MPPI's λ")
     parser.add_argument("--seeds", type=int_arg(1, 100), default=1,
                         help="runs per setting, seeds 0, 1, … of MPPI and of the board's noise; the table gives "
@@ -152,8 +152,8 @@ def run(args: argparse.Namespace) -> int:
                 name = "pid" if controller == "pid" else f"{controller}-{sampling}-l{lam:g}-b{beta:g}-k{k}"
                 cl = loop.parse_args([args.model, "--controller", controller, "--mission", args.mission,
                                       "--duration", str(args.duration), "--samples", str(max(k, 2)),
-                                      "--temperature", str(lam or 1.0), "--noise-smoothing", str(beta), "--seed",
-                                      str(seed), *(["--antithetic"] if sampling == "antithetic" else []),
+                                      "--temperature", str(lam or 0.5), "--noise-smoothing", str(beta), "--seed",
+                                      str(seed), "--sampling", sampling or "antithetic",
                                       f"--runtime-args={extra if controller != 'pid' else ''}"])  # fmt: skip
                 flight = closed_loop._flight(cl, controller)
                 cl.thrust = default_thrust(flight.vehicle.actuators)

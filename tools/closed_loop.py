@@ -240,9 +240,9 @@ def build_parser() -> OneLineParser:
     parser.add_argument("--vehicle", help="the board's vehicle (file or built-in name; default: the model's, from "
                                           "its metadata; needed without a model)")  # fmt: skip
     parser.add_argument("--samples", type=int_arg(1, 100_000), default=1000, help="MPPI samples K")
-    parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True), default=1.0, help="MPPI λ")
-    parser.add_argument("--antithetic", action="store_true",
-                        help="MPPI's sampling noise in pairs ε, −ε (auv-runtime --antithetic)")
+    parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True), default=0.5, help="MPPI λ")
+    parser.add_argument("--sampling", choices=("antithetic", "plain"), default="antithetic",
+                        help="MPPI's sampling noise: pairs ε, −ε or independent draws (auv-runtime --sampling)")
     parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99), default=0.0,
                         help="time correlation β of MPPI's sampling noise over the horizon (auv-runtime)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of MPPI and of the board's noise")
@@ -434,7 +434,7 @@ def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, e
               "--thrust", str(args.thrust), "--seed", str(args.seed), "--log", str(log), *signing,
               *(["--max-overruns", "1"] if lockstep else [])]  # in lockstep the board waits: no overruns  # fmt: skip
     mppi = ["--samples", str(args.samples), "--temperature", str(args.temperature), "--noise-smoothing",
-            str(args.noise_smoothing), *(["--antithetic"] if args.antithetic else [])]  # fmt: skip
+            str(args.noise_smoothing), "--sampling", args.sampling]  # fmt: skip
     if flight.controller == "pinn-mppi":
         assert flight.model is not None
         daemon_cmd = [sys.executable, "-m", "runtime.daemon", str(Path(flight.model).resolve()), *common, *mppi,
