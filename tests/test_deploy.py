@@ -3,6 +3,7 @@ configuration."""
 
 from __future__ import annotations
 
+import math
 import re
 import shutil
 import subprocess
@@ -90,3 +91,12 @@ def test_the_example_configuration_is_what_the_unit_reads() -> None:
     assert cfg.link.port == "/dev/auv-board"  # the udev rule's name
     assert cfg.logs.tlog is not None and cfg.logs.tlog.startswith("/var/log/auv-runtime/")  # the unit's LogsDirectory
     assert cfg.logs.step_csv is not None and cfg.logs.step_csv.startswith("/var/log/auv-runtime/")
+
+
+def test_the_k100_configuration_loads_as_documented() -> None:
+    """deploy/runtime.k100.toml: the tenth-of-the-compute MPPI settings of docs/closed_loop.md."""
+    c = load_config(DEPLOY / "runtime.k100.toml").controller
+    assert (c.samples, c.temperature, c.antithetic, c.noise_elevator_deg, c.noise_rudder_deg) == (100, 0.5, True,
+                                                                                                  3.0, 3.0)  # fmt: skip
+    cfg = c.mppi_config()
+    assert cfg.samples == 100 and cfg.noise_std[1:] == pytest.approx((math.radians(3.0), math.radians(3.0)))

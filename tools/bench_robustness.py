@@ -11,7 +11,7 @@ envelope, the RK4 sub-steps chosen, the spike rollbacks, the largest pre-clip gr
 and the training time.
 
 `--ablation` trains instead each guard turned off in turn (6dof only), on the same vehicles and seeds.
-The defaults are a quick look (1 seed, 30 epochs, 1 plant variant); `--full` is the issue's budget (3 seeds,
+The defaults are a quick look (1 seed, 30 epochs, 1 plant variant); `--full` is the targets' budget (3 seeds,
 300 epochs, 3 plant variants): 30 trainings of the default 300 epochs, hours on a CPU.
 """
 
@@ -78,7 +78,7 @@ def vehicles(names: list[str], n_variants: int) -> list[Vehicle]:
 
 
 def datasets(vehicle: Vehicle, seed: int) -> dict[str, Dataset]:
-    """The 6dof (simulation profile: 20 runs of 200 s, 10 train / 10 test, no val split, as the issue's data) and
+    """The 6dof (simulation profile: 20 runs of 200 s, 10 train / 10 test, no val split, a layout teams bring) and
     attitude (field profile, auv-datagen's default) datasets of a vehicle."""
     sim = GeneratorConfig(n_trajectories=20, n_train=10, n_val=0, seed=seed)
     field = dataclasses.replace(GeneratorConfig.default("field"), seed=seed)
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int_arg(1, 100), default=1, help="training seeds per cell (0, 1, …)")
     parser.add_argument("--epochs", type=int_arg(1, 1_000_000), default=30, help="epochs per training")
     parser.add_argument("--full", action="store_true",
-                        help="the issue's budget: 3 seeds, 300 epochs, 3 plant variants (overrides the three)")
+                        help="the targets' budget: 3 seeds, 300 epochs, 3 plant variants (overrides the three)")
     parser.add_argument("--ablation", nargs="*", choices=sorted(ABLATION),
                         help="train these rows instead (6dof only; none named: all): each guard off in turn, "
                              "no-guards all four off, warmup a horizon warm-up over a third of the epochs")
