@@ -93,6 +93,7 @@ def test_metrics_of_a_known_step_log(tmp_path: Path) -> None:
     assert math.isclose(m["rms_heading_deg"], expected_rms, rel_tol=1e-9)
     assert math.isclose(m["hold_heading_deg"], 0.5, rel_tol=1e-9)
     assert math.isclose(m["overshoot_heading_deg"], 4.0, rel_tol=1e-9)
+    assert m["settle_heading_s"] == 5.0  # within max(10 % of the 20° step, 1°) from t = 35 s on
     assert math.isclose(m["rms_rudder_rate_deg_s"], 2.0, rel_tol=1e-9) and m["rms_pitch_deg"] == 0.0
     assert m["step_ms_median"] == 2.0 and "hold_heading_true_deg" not in m
     # the board's truth log: the true heading 0.2° nearer the reference than the measured one during the hold,

@@ -17,8 +17,10 @@ from tools.datagen import GeneratorConfig, generate
 
 def test_one_worker_runs_in_order_in_this_process() -> None:
     lines: list[str] = []
-    out = tasks.run_tasks(json.loads, [{"s": "1"}, {"s": "[2]"}, {"s": '"x"'}], workers=1, announce=lines.append)
-    assert out == [1, [2], "x"] and lines == []
+    ended: list[tuple[int, object]] = []
+    out = tasks.run_tasks(json.loads, [{"s": "1"}, {"s": "[2]"}, {"s": '"x"'}], workers=1, announce=lines.append,
+                          on_result=lambda i, r: ended.append((i, r)))  # fmt: skip
+    assert out == [1, [2], "x"] and lines == [] and ended == [(0, 1), (1, [2]), (2, "x")]
 
 
 def test_without_ray_it_says_so_and_runs_sequentially(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -54,5 +56,9 @@ def test_ray_ensemble_equals_the_sequential_one(tmp_path: Path, capsys: pytest.C
         for k in a:
             assert torch.equal(a[k], b[k]), f"member {i}: {k} differs between the Ray and the sequential run"
     assert not torch.equal(*(_member_weights(tmp_path / f"ray.member{i}.pt")["net.0.weight"] for i in range(2)))
+    ended: list[tuple[int, object]] = []
+    out = tasks.run_tasks(json.loads, [{"s": "[1]"}, {"s": "2"}, {"s": "3"}], workers=2, announce=lambda _: None,
+                          on_result=lambda i, r: ended.append((i, r)))  # fmt: skip
+    assert out == [[1], 2, 3] and sorted(ended, key=lambda e: e[0]) == [(0, [1]), (1, 2), (2, 3)]
     with pytest.raises(json.JSONDecodeError):
         tasks.run_tasks(json.loads, [{"s": "1"}, {"s": "{"}], workers=2, announce=lambda _: None)

@@ -178,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
                     calls.append({"ds": data[variant], "variant": variant, "seed": seed, "epochs": epochs,
                                   "overrides": over})  # fmt: skip
                     labels.append({"vehicle": vehicle.name, "variant": variant, "guards": label, "seed": seed})
-    results = run_tasks(train_cell, calls, workers=args.workers, ray_address=args.ray_address, what="cells")
+    results = run_tasks(train_cell, calls, workers=args.workers, ray_address=args.ray_address, what="cells",
+                        on_result=lambda i, r: print(table([{**r, **labels[i]}]).splitlines()[-1], flush=True))
     rows: list[dict[str, Any]] = [{**r, **lab} for r, lab in zip(results, labels, strict=True)]
     text = table(rows)
     print(f"\n{len(rows)} trainings of {epochs} epochs in {time.perf_counter() - t0:.0f} s:\n{text}")

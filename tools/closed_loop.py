@@ -93,25 +93,35 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+SETTLE_BAND = (1.0 * DEG, 0.1)  # settled: within max(10 % of the step, 1°) — or max(10 %, 0.1 m) of depth
+
+
 def _channel(t: np.ndarray, ref: np.ndarray, y: np.ndarray, angle: bool) -> dict[str, float]:
     """RMS error, hold error (RMS over HOLD_WINDOW_S after each reference step, before the next), mean overshoot
-    past each step's new reference (0 when it never passes it), and the number of steps; units of y."""
+    past each step's new reference (0 when it never passes it), mean settling time (from the step until the error
+    stays within max(10 % of the step, 1° or 0.1 m) up to the next step; a step that never settles counts to the
+    next step), and the number of steps; units of y (settling in s)."""
     err = _wrap(ref - y) if angle else ref - y
     ok = np.isfinite(err)
     d_ref = np.diff(ref)
     d_ref = _wrap(d_ref) if angle else d_ref
     steps = [i + 1 for i in np.flatnonzero(np.abs(np.nan_to_num(d_ref)) > (STEP_MIN_RAD if angle else 0.05))]
     hold = np.zeros_like(t, dtype=bool)
-    overshoot = []
+    overshoot, settle = [], []
     for j, i in enumerate(steps):
         end = steps[j + 1] if j + 1 < len(steps) else len(t)
         seg = slice(i, end)
         hold[seg] |= (t[seg] >= t[i] + HOLD_WINDOW_S[0]) & (t[seg] < t[i] + HOLD_WINDOW_S[1])
         overshoot.append(max(0.0, float(np.nanmax(-np.sign(d_ref[i - 1]) * err[seg]))))
+        band = max(0.1 * abs(float(d_ref[i - 1])), SETTLE_BAND[0] if angle else SETTLE_BAND[1])
+        outside = np.flatnonzero(~(np.abs(err[seg]) <= band))  # NaN counts as outside
+        settled_at = t[i + outside[-1] + 1] if outside.size and i + outside[-1] + 1 < end else t[end - 1]
+        settle.append(float(settled_at - t[i]) if outside.size else 0.0)
     held = hold & ok
     return {"rms": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else float("nan"),
             "hold": float(np.sqrt(np.mean(err[held] ** 2))) if held.any() else float("nan"),
-            "overshoot": float(np.mean(overshoot)) if overshoot else float("nan"), "steps": len(steps)}  # fmt: skip
+            "overshoot": float(np.mean(overshoot)) if overshoot else float("nan"),
+            "settle": float(np.mean(settle)) if settle else float("nan"), "steps": len(steps)}  # fmt: skip
 
 
 def _read_csv(path: Path) -> dict[str, np.ndarray]:
@@ -154,8 +164,9 @@ def metrics(log: Path, variant: str, dt_s: float, truth: Path | None = None) -> 
     rate = {f: float(np.sqrt(np.mean((np.diff(d[f"{f}_rad"]) / dt_s) ** 2)) / DEG) if len(t) > 1 else float("nan")
             for f in ("rudder", "elevator")}  # fmt: skip
     out = {"steps": len(t), "rms_heading_deg": head["rms"] / DEG, "hold_heading_deg": head["hold"] / DEG,
-           "overshoot_heading_deg": head["overshoot"] / DEG, f"rms_{name}_{unit}": sec["rms"] * k,
-           f"hold_{name}_{unit}": sec["hold"] * k}  # fmt: skip
+           "overshoot_heading_deg": head["overshoot"] / DEG, "settle_heading_s": head["settle"],
+           f"rms_{name}_{unit}": sec["rms"] * k, f"hold_{name}_{unit}": sec["hold"] * k,
+           f"overshoot_{name}_{unit}": sec["overshoot"] * k, f"settle_{name}_s": sec["settle"]}  # fmt: skip
     if truth is not None:
         true = true_states(d, truth)
         head_t = _channel(t, d["heading_ref_rad"], true["heading_rad"], angle=True)
@@ -347,8 +358,9 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
 
 TABLE_COLUMNS = ("controller", "samples", "rms_heading_deg", "hold_heading_deg", "hold_heading_true_deg",
-                 "overshoot_heading_deg", "rms_pitch_deg", "hold_pitch_deg", "hold_pitch_true_deg", "rms_depth_m",
-                 "hold_depth_m", "hold_depth_true_m", "rms_rudder_rate_deg_s", "rms_elevator_rate_deg_s",
+                 "overshoot_heading_deg", "settle_heading_s", "rms_pitch_deg", "hold_pitch_deg",
+                 "hold_pitch_true_deg", "settle_pitch_s", "rms_depth_m", "hold_depth_m", "hold_depth_true_m",
+                 "overshoot_depth_m", "settle_depth_s", "rms_rudder_rate_deg_s", "rms_elevator_rate_deg_s",
                  "step_ms_median", "deadline_misses", "valid")  # fmt: skip
 
 

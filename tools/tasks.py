@@ -55,12 +55,15 @@ def _call(fn: Callable[..., Any], torch_threads: int, kwargs: dict[str, Any]) ->
 
 def run_tasks(fn: Callable[..., Any], calls: Sequence[dict[str, Any]], *, workers: int = 0,
               ray_address: str | None = None, torch_threads: int = 1, what: str = "trainings",
-              announce: Callable[[str], None] | None = None) -> list[Any]:  # fmt: skip
+              announce: Callable[[str], None] | None = None,
+              on_result: Callable[[int, Any], None] | None = None) -> list[Any]:  # fmt: skip
     """fn(**kwargs) for each of `calls`, in their order: sequentially or as Ray tasks (see the module's text).
 
     fn must be a module-level function (a Ray task is sent by reference) and its arguments picklable.
+    on_result(i, result) is called as each task ends (in the order they end), e.g. to print a table row.
     A task's exception is raised here, as the sequential run would raise it.
     """
+    done = on_result or (lambda i, r: None)
     say = announce or (lambda line: print(line, file=sys.stderr, flush=True))
     n = len(calls)
     if ray_address and not ray_available():
@@ -69,7 +72,11 @@ def run_tasks(fn: Callable[..., Any], calls: Sequence[dict[str, Any]], *, worker
     if not parallel:
         if n > 1 and workers != 1:
             say(f"Ray is not installed (the `scale` extra): running {n} {what} one after another")
-        return [_call(fn, torch_threads, c) for c in calls]
+        out = []
+        for i, c in enumerate(calls):
+            out.append(_call(fn, torch_threads, c))
+            done(i, out[-1])
+        return out
     import ray
 
     started = not ray.is_initialized()
@@ -87,8 +94,16 @@ def run_tasks(fn: Callable[..., Any], calls: Sequence[dict[str, Any]], *, worker
     try:
         task = ray.remote(num_cpus=torch_threads)(_call)
         refs = [task.remote(fn, torch_threads, c) for c in calls]
+        index = {ref: i for i, ref in enumerate(refs)}
+        results: dict[int, Any] = {}
+        pending = list(refs)
         try:
-            return list(ray.get(refs))
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                i = index[ready[0]]
+                results[i] = ray.get(ready[0])
+                done(i, results[i])
+            return [results[i] for i in range(n)]
         except ray.exceptions.RayTaskError as exc:
             cause = exc.as_instanceof_cause()
             raise cause.cause if getattr(cause, "cause", None) is not None else cause from None
