@@ -128,6 +128,24 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
     true = true_states(steps, tmp_path / "cl" / "truth.csv")
     diff = np.degrees((steps["heading_rad"] - true["heading_rad"] + np.pi) % (2 * np.pi) - np.pi)
     assert np.isfinite(diff).all() and 0.3 < float(np.std(diff)) < 0.8, diff
+    # auv-horizon-error: a model's forecast error over the horizon along this run, from the true state
+    import torch
+
+    from export.checkpoint import save_checkpoint
+    from export.model import Pinn, PinnConfig
+    from tools import horizon_error
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8)),
+                           dataset={}, train_config={}, epoch=0)  # fmt: skip
+    out = tmp_path / "h.json"
+    assert horizon_error.main([str(tmp_path / "cl"), str(ckpt), "--horizon", "3", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["horizon"] == 3 and res["starts"] == len(steps["t_s"]) - 3 and res["hold_starts"] == 0
+    head = res["channels"]["heading"]
+    assert len(head["rms"]) == 3 and all(np.isfinite(head["rms"])) and head["rms_hold"] == [None] * 3
+    (tmp_path / "cl" / "truth.csv").unlink()
+    assert horizon_error.main([str(tmp_path / "cl"), str(ckpt)]) == 2
     run = _closed_loop(tmp_path, "--controller", "oracle-mppi", "--variant", "attitude", "--vehicle", "micro_auv",
                        "--duration", "4", "--samples", "20")  # fmt: skip
     assert run.returncode == 0, run.stderr

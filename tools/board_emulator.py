@@ -315,8 +315,8 @@ def _open_log(path: str, option: str = "--log") -> TextIO:
         raise OutputError(f"{option} {path}: cannot open ({exc.strerror or exc})") from None
 
 
-TRUTH_COLUMNS = ("board_time_s", "roll_rad", "pitch_rad", "yaw_rad", "depth_m", "u_m_s", "v_m_s", "w_m_s",
-                 "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")  # fmt: skip
+TRUTH_COLUMNS = ("board_time_s", "north_m", "east_m", "depth_m", "roll_rad", "pitch_rad", "yaw_rad", "u_m_s", "v_m_s",
+                 "w_m_s", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")  # fmt: skip
 
 
 class TruthLoggingPlant:
