@@ -127,8 +127,10 @@ def test_bad_input_is_one_line_and_exit_2(tool: str, argv: list[str], needle: st
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", *TINY, "--epochs", "3"], "export.training.Trainer.window_loss"),
     ("auv-eval", ["{ckpt}", "{sim}", "--out", "{tmp}/s.json"], "tools.evaluate.evaluate_model"),
     ("auv-export", ["{ckpt}", "--out-dir", "{tmp}", "--horizon", "2"], "export.export_model.verify_graph"),
-    ("auv-ablation", ["{sim}", "--out-dir", "{tmp}/abl", "--epochs", "1"], "export.training.Trainer.run"),
-    ("auv-sweep", ["{sim}", "--out-dir", "{tmp}/sw", "--epochs", "1"], "export.training.Trainer.run"),
+    # in this process (--workers 1), where the patched Trainer.run is the one called
+    ("auv-ablation", ["{sim}", "--out-dir", "{tmp}/abl", "--epochs", "1", "--workers", "1"],
+     "export.training.Trainer.run"),
+    ("auv-sweep", ["{sim}", "--out-dir", "{tmp}/sw", "--epochs", "1", "--workers", "1"], "export.training.Trainer.run"),
 ])  # fmt: skip
 def test_ctrl_c_is_one_line_and_exit_130(tool: str, argv: list[str], target: str, files: dict[str, Path],
                                          tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -285,14 +287,14 @@ def test_ablation_and_sweep_failures_leave_their_folders(files: dict[str, Path],
     (sw / "sweep.png").write_bytes(b"good plot")
     good = listing(tmp_path)
 
-    def row_then_fail(rows: object, ds: object, out_dir: Path) -> list[object]:
+    def row_then_fail(rows: object, ds: object, out_dir: Path, *scale: object) -> list[object]:
         (out_dir / "row0.pt").write_bytes(b"a new row, then a failure")
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(ablation, "run", row_then_fail)
     assert ablation.main([str(files["sim"]), "--out-dir", str(abl), "--epochs", "1"]) == 2
     one = {"value": 1, "train_loss": 1.0, "test_mse": 1.0, "test_r2": 0.0, "test_r2_median": 0.0, "wall_s": 0.0}
-    monkeypatch.setattr(sweep, "sweep", lambda *args: [one])
+    monkeypatch.setattr(sweep, "sweep", lambda *args: {"width": [one]})
 
     def plot_fails(*args: object) -> Path:
         raise OSError(28, "No space left on device")
