@@ -99,8 +99,8 @@ SETTLE_BAND = (1.0 * DEG, 0.1)  # settled: within max(10 % of the step, 1°) —
 def _channel(t: np.ndarray, ref: np.ndarray, y: np.ndarray, angle: bool) -> dict[str, float]:
     """RMS error, hold error (RMS over HOLD_WINDOW_S after each reference step, before the next), mean overshoot
     past each step's new reference (0 when it never passes it), mean settling time (from the step until the error
-    stays within max(10 % of the step, 1° or 0.1 m) up to the next step; a step that never settles counts to the
-    next step), and the number of steps; units of y (settling in s)."""
+    stays within max(10 % of the step, 1° or 0.1 m) up to the end of the hold window or the next step; one that
+    never settles counts to that end), and the number of steps; units of y (settling in s)."""
     err = _wrap(ref - y) if angle else ref - y
     ok = np.isfinite(err)
     d_ref = np.diff(ref)
@@ -114,8 +114,10 @@ def _channel(t: np.ndarray, ref: np.ndarray, y: np.ndarray, angle: bool) -> dict
         hold[seg] |= (t[seg] >= t[i] + HOLD_WINDOW_S[0]) & (t[seg] < t[i] + HOLD_WINDOW_S[1])
         overshoot.append(max(0.0, float(np.nanmax(-np.sign(d_ref[i - 1]) * err[seg]))))
         band = max(0.1 * abs(float(d_ref[i - 1])), SETTLE_BAND[0] if angle else SETTLE_BAND[1])
-        outside = np.flatnonzero(~(np.abs(err[seg]) <= band))  # NaN counts as outside
-        settled_at = t[i + outside[-1] + 1] if outside.size and i + outside[-1] + 1 < end else t[end - 1]
+        # up to the end of the hold window: past it MPPI's horizon may already be turning for the next step
+        stop = min(end, i + int(np.searchsorted(t[i:end], t[i] + HOLD_WINDOW_S[1])))
+        outside = np.flatnonzero(~(np.abs(err[i:stop]) <= band))  # NaN counts as outside
+        settled_at = t[i + outside[-1] + 1] if outside.size and i + outside[-1] + 1 < stop else t[stop - 1]
         settle.append(float(settled_at - t[i]) if outside.size else 0.0)
     held = hold & ok
     return {"rms": float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else float("nan"),
