@@ -17,7 +17,7 @@ from runtime.daemon import STEP_LOG_FIELDS, default_weights
 from runtime.mppi import Mppi, MppiConfig
 from runtime.vehicle import load_vehicle
 from tests.board_fixtures import ROOT
-from tools.closed_loop import _read_csv, metrics, true_states
+from tools.closed_loop import metrics, read_csv_columns, true_states
 from tools.oracle_runtime import OracleScore
 from tools.sim.simulator import Simulator
 
@@ -124,7 +124,7 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
     # 0.5° heading noise
     m = json.loads(next(line for line in run.stdout.splitlines() if line.startswith("metrics: "))[9:])
     assert m["rms_heading_true_deg"] > 0 and m["rms_pitch_true_deg"] > 0
-    steps = _read_csv(tmp_path / "cl" / "steps.csv")
+    steps = read_csv_columns(tmp_path / "cl" / "steps.csv")
     true = true_states(steps, tmp_path / "cl" / "truth.csv")
     diff = np.degrees((steps["heading_rad"] - true["heading_rad"] + np.pi) % (2 * np.pi) - np.pi)
     assert np.isfinite(diff).all() and 0.3 < float(np.std(diff)) < 0.8, diff

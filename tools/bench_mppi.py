@@ -155,12 +155,12 @@ def run(args: argparse.Namespace) -> int:
                                       "--temperature", str(lam or 0.5), "--noise-smoothing", str(beta), "--seed",
                                       str(seed), "--sampling", sampling or "antithetic",
                                       f"--runtime-args={extra if controller != 'pid' else ''}"])  # fmt: skip
-                flight = closed_loop._flight(cl, controller)
+                flight = closed_loop.flight_of(cl, controller)
                 cl.thrust = default_thrust(flight.vehicle.actuators)
                 folder = stage.path / "runs" / f"{name}-s{seed}"
                 folder.parent.mkdir(parents=True, exist_ok=True)
                 with contextlib.redirect_stdout(io.StringIO()):  # the closed loop's own lines; the row says it all
-                    code, row = closed_loop._fly_checked("auv-bench-mppi", cl, flight, folder, [],
+                    code, row = closed_loop.fly_checked("auv-bench-mppi", cl, flight, folder, [],
                                                          shlex.split(cl.runtime_args))  # fmt: skip
                 status = max(status, code)
                 runs.append((code, row or {}))
@@ -171,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
             rows.append(r)
             print(table([r]).splitlines()[-1], flush=True)
         text = table(rows)
-        meta = closed_loop._read_metadata(args.model, None)
+        meta = closed_loop.read_rollout_metadata(args.model, None)
         title = (f"{meta.variant} {args.mission} on {meta.vehicle.name}, lockstep, {args.duration:g} board s per run, "
                  f"mean of {args.seeds} seed(s)")  # fmt: skip
         (stage.path / "mppi_k.md").write_text(f"{title}\n\n{text}\n")

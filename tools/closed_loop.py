@@ -126,7 +126,7 @@ def _channel(t: np.ndarray, ref: np.ndarray, y: np.ndarray, angle: bool) -> dict
             "settle": float(np.mean(settle)) if settle else float("nan"), "steps": len(steps)}  # fmt: skip
 
 
-def _read_csv(path: Path) -> dict[str, np.ndarray]:
+def read_csv_columns(path: Path) -> dict[str, np.ndarray]:
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
@@ -138,7 +138,7 @@ TRUE_CHANNELS = {"heading_rad": "yaw_rad", "pitch_rad": "pitch_rad", "depth_m": 
 def true_states(log: dict[str, np.ndarray], truth: Path) -> dict[str, np.ndarray]:
     """The plant's true heading, pitch and depth at the board time of each step's state (auv-board --truth-log;
     NaN where the truth log has no sample of that time)."""
-    tr = _read_csv(truth)
+    tr = read_csv_columns(truth)
     if not tr:
         return {k: np.full(len(log["t_s"]), np.nan) for k in TRUE_CHANNELS}
     ms = np.round(tr["board_time_s"] * 1000).astype(np.int64)
@@ -155,7 +155,7 @@ def metrics(log: Path, variant: str, dt_s: float, truth: Path | None = None) -> 
     overshoot against the state the controller was given (the sensors', noise included); with the board's truth log,
     the RMS and hold error of the true state too (`_true`: what the vehicle did); RMS fin rates (°/s, command change
     per control step over dt); the median and p99 step time (ms)."""
-    d = _read_csv(log)
+    d = read_csv_columns(log)
     second = "pitch_rad" if variant == "attitude" else "depth_m"
     t = d["t_s"]
     head = _channel(t, d["heading_ref_rad"], d["heading_rad"], angle=True)
@@ -270,7 +270,7 @@ def build_parser() -> OneLineParser:
     return parser
 
 
-def _read_metadata(path: str, want: str | None) -> ModelMetadata:
+def read_rollout_metadata(path: str, want: str | None) -> ModelMetadata:
     _, props = read_metadata(path)
     meta = ModelMetadata.decode(props, path)
     meta.check(Expectation("rollout", want), path)
@@ -301,9 +301,9 @@ class Flight:
     horizon: int
 
 
-def _flight(args: argparse.Namespace, controller: str) -> Flight:
+def flight_of(args: argparse.Namespace, controller: str) -> Flight:
     """The run's variant, vehicle, dt and horizon: from the model where there is one, else from the options."""
-    meta = _read_metadata(args.model, args.variant) if args.model else None
+    meta = read_rollout_metadata(args.model, args.variant) if args.model else None
     if meta is None:
         if controller == "pinn-mppi":
             raise ValueError("no model: pinn-mppi flies the exported rollout model (<name>.rollout.onnx); "
@@ -331,7 +331,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ValueError(f"--board-args / --runtime-args: {exc}") from None
     controllers = [c for c in CONTROLLERS if c != "pinn-mppi" or args.model] if args.compare else [args.controller]
-    flights = [_flight(args, c) for c in controllers]
+    flights = [flight_of(args, c) for c in controllers]
     limits = flights[0].vehicle.actuators
     if args.thrust is None:
         args.thrust = default_thrust(limits)
@@ -344,7 +344,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     rows, logs, status = [], {}, 0
     for flight in flights:
         folder = out / flight.controller if args.compare else out
-        code, row = _fly_checked(parser.prog, args, flight, check_output_dir(folder), extra_board, extra_runtime)
+        code, row = fly_checked(parser.prog, args, flight, check_output_dir(folder), extra_board, extra_runtime)
         status = max(status, code)
         if row is not None:
             rows.append({**row, "valid": code == 0})
@@ -378,7 +378,7 @@ def table(rows: list[dict[str, object]]) -> str:
     return "\n".join(lines)
 
 
-def _fly_checked(prog: str, args: argparse.Namespace, flight: Flight, out: Path, extra_board: list[str],
+def fly_checked(prog: str, args: argparse.Namespace, flight: Flight, out: Path, extra_board: list[str],
                  extra_runtime: list[str]) -> tuple[int, dict[str, object] | None]:  # fmt: skip
     """One run staged into `out`: its figures printed and its files committed when valid; (exit status, row)."""
     profile = "field" if flight.variant == "attitude" else "simulation"

@@ -24,7 +24,7 @@ import torch
 
 from export.checkpoint import load_checkpoint
 from runtime.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, int_arg, run_main
-from tools.closed_loop import HOLD_WINDOW_S, STEP_MIN_RAD, _read_csv
+from tools.closed_loop import HOLD_WINDOW_S, STEP_MIN_RAD, read_csv_columns
 
 TRUTH = {"attitude": ("roll_rad", "pitch_rad", "yaw_rad", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")}
 CHANNELS = {"attitude": {"heading": 2, "pitch": 1}, "6dof": {"heading": 5, "pitch": 4, "depth": 2}}
@@ -36,7 +36,7 @@ def _truth_states(run: Path, variant: str) -> tuple[dict[str, np.ndarray], np.nd
     for f in (steps, truth):
         if not f.is_file():
             raise ValueError(f"{run}: no {f.name} (a folder auv-closed-loop wrote)")
-    d, tr = _read_csv(steps), _read_csv(truth)
+    d, tr = read_csv_columns(steps), read_csv_columns(truth)
     if not d or not tr:
         raise ValueError(f"{run}: steps.csv or truth.csv is empty")
     index = {int(round(t * 1000)): i for i, t in enumerate(tr["board_time_s"])}
