@@ -46,10 +46,11 @@ class MppiConfig:
         noise_smoothing: β in [0, 1) of the perturbation's correlation in time, an AR(1) over the horizon:
             ε_i ← β ε_{i−1} + √(1 − β²) ε_i, the same σ at every step; 0: white noise, each step drawn on its own.
             Correlated samples are smoother sequences (a turn held over several steps rather than a new
-            direction each step), so fewer of them cover the moves the cost prefers.
+            direction each step); measured in closed loop, they help K = 1000 and hurt K = 100
+            (docs/closed_loop.md).
         noise_scales: multipliers of σ, given to the samples in turn (1, 2, … of K, the pairs of antithetic
-            sampling sharing one): (1, 0.25) draws every second sample at σ/4, so that a hold, which needs
-            corrections far smaller than a turn does, finds them among few samples; (1,) draws every sample at σ.
+            sampling sharing one): (1, 0.25) draws every second sample at σ/4, corrections of the size a hold
+            needs (measured: no better hold at K = 100 than one σ); (1,) draws every sample at σ.
         antithetic: draw the perturbations in pairs, ε and −ε (the nominal sequence stays sample 0), so that
             their plain mean is exactly zero: where the weights are nearly even (a temperature λ large against the
             spread of the costs) the update then moves by the costs' preference only, not by the sampling error of
