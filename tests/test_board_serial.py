@@ -75,7 +75,8 @@ def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
     with running_board("--speed", str(SPEED), "--initial-speed", "1.0", "--initial-thrust", "15") as board:
         with _link(board.path) as link:
             first = wait_for(lambda: link.read_state(0.05), 10.0)
-            assert link.profile is SensorProfile.SIMULATION and first.has_velocity and first.u_m_s > 0.5
+            # the initial 1 m/s decays while the board, in STANDBY, drives neutral: positive, however late we read
+            assert link.profile is SensorProfile.SIMULATION and first.has_velocity and first.u_m_s > 0.0
             t0_wall, t0_board = time.monotonic(), first.board_time_s
             cmd = ActuatorCommand(15.0, math.radians(35.0), math.radians(-5.0))  # 3.5 board s of slewing to 35°
             link.send_actuators(cmd)
