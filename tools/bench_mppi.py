@@ -68,13 +68,7 @@ COLUMNS = ("controller", "sampling", "temperature", "noise_smoothing", "samples"
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    cols = [c for c in COLUMNS if any(c in r for r in rows)]
-
-    def cell(v: object) -> str:
-        return "" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v)
-
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    return "\n".join(lines + ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows])
+    return closed_loop.table(rows, COLUMNS)
 
 
 def mean_row(runs: list[tuple[int, dict[str, Any]]]) -> dict[str, Any]:

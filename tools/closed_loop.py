@@ -366,15 +366,16 @@ TABLE_COLUMNS = ("controller", "samples", "rms_heading_deg", "hold_heading_deg",
                  "step_ms_median", "deadline_misses", "valid")  # fmt: skip
 
 
-def table(rows: list[dict[str, object]]) -> str:
-    """A Markdown table of the runs' figures (the columns any run has)."""
-    cols = [c for c in TABLE_COLUMNS if any(c in r for r in rows)]
+def table(rows: list[dict[str, object]], columns: tuple[str, ...] = TABLE_COLUMNS) -> str:
+    """A Markdown table of the runs' figures (those of `columns` that any run has; a figure a run lacks, or None,
+    is an empty cell)."""
+    cols = [c for c in columns if any(c in r for r in rows)]
 
     def cell(v: object) -> str:
-        return f"{v:.3g}" if isinstance(v, float) else str(v)
+        return "" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v)
 
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(cell(r.get(c, "")) for c in cols) + " |" for r in rows]
+    lines += ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows]
     return "\n".join(lines)
 
 

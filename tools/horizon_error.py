@@ -26,7 +26,10 @@ from export.checkpoint import load_checkpoint
 from runtime.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, int_arg, run_main
 from tools.closed_loop import HOLD_WINDOW_S, STEP_MIN_RAD, read_csv_columns
 
-TRUTH = {"attitude": ("roll_rad", "pitch_rad", "yaw_rad", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")}
+# truth.csv's columns in the order of each variant's state ([φ θ ψ p q r]; [η, ν])
+TRUTH = {"attitude": ("roll_rad", "pitch_rad", "yaw_rad", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s"),
+         "6dof": ("north_m", "east_m", "depth_m", "roll_rad", "pitch_rad", "yaw_rad", "u_m_s", "v_m_s", "w_m_s",
+                  "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")}  # fmt: skip
 CHANNELS = {"attitude": {"heading": 2, "pitch": 1}, "6dof": {"heading": 5, "pitch": 4, "depth": 2}}
 
 
@@ -43,15 +46,10 @@ def _truth_states(run: Path, variant: str) -> tuple[dict[str, np.ndarray], np.nd
     rows = [index.get(int(round(t * 1000))) for t in d["board_time_s"]]
     if any(r is None for r in rows):
         raise ValueError(f"{run}: truth.csv has no sample at some step's board time")
-    if variant == "attitude":
-        cols = TRUTH["attitude"]
-    else:
-        needed = ("north_m", "east_m", "depth_m", "roll_rad", "pitch_rad", "yaw_rad", "u_m_s", "v_m_s", "w_m_s",
-                  "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")  # fmt: skip
-        missing = [c for c in needed if c not in tr]
-        if missing:
-            raise ValueError(f"{run}: truth.csv lacks {', '.join(missing)}, which a 6dof model needs")
-        cols = needed
+    cols = TRUTH[variant]
+    missing = [c for c in cols if c not in tr]
+    if missing:
+        raise ValueError(f"{run}: truth.csv lacks {', '.join(missing)}, which a {variant} model needs")
     x = np.stack([tr[c][np.asarray(rows)] for c in cols], 1)
     return d, x
 

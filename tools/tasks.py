@@ -104,9 +104,8 @@ def run_tasks(fn: Callable[..., Any], calls: Sequence[dict[str, Any]], *, worker
                 results[i] = ray.get(ready[0])
                 done(i, results[i])
             return [results[i] for i in range(n)]
-        except ray.exceptions.RayTaskError as exc:
-            cause = exc.as_instanceof_cause()
-            raise cause.cause if getattr(cause, "cause", None) is not None else cause from None
+        except ray.exceptions.RayTaskError as exc:  # the task's own exception, as the sequential run raises it
+            raise (exc.cause if isinstance(exc.cause, BaseException) else exc) from None
     finally:
         if started:
             ray.shutdown()
