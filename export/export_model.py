@@ -1,6 +1,6 @@
 """Export a PINN checkpoint as two self-describing ONNX files, verified against torch on onnxruntime.
 
-    auv-export CHECKPOINT --out-dir DIR [--layout channels|batch] [--horizon 10] [--dataset PATH] [--no-verify]
+    auv-export CHECKPOINT --out-dir DIR [--layout auto|channels|batch] [--horizon 10] [--dataset PATH] [--no-verify]
 
 writes DIR/<name>.dynamics.onnx (F_PINN, eq 11) and DIR/<name>.rollout.onnx (the fused MPPI rollout-cost graph, eq
 23-24). Graph inputs and outputs (float32, SI units; `K` and `B` are the dynamic axes, everything else is fixed):
@@ -555,8 +555,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--name", help="file stem: NAME.dynamics.onnx, NAME.rollout.onnx (default: the checkpoint's "
                         "stem)")  # fmt: skip
     parser.add_argument("--variant", choices=("6dof", "attitude"), help="refuse a checkpoint of another variant")
-    parser.add_argument("--layout", choices=LAYOUTS, default="channels",
-                        help="rollout network layout: channels (CPU) or batch")
+    parser.add_argument("--layout", choices=("auto", *LAYOUTS), default="auto",
+                        help="rollout network layout: channels (CPU; mlp models only), batch, or auto: channels for an "
+                             "mlp model, batch for a fossen one")
     parser.add_argument("--horizon", type=int_arg(1, 1000), default=10,
                         help="H of the rollout graph, 1..1000 steps of the model's dt, fixed in the file")
     parser.add_argument("--opset", type=int_arg(17, 21), default=17, help="ONNX opset, 17..21")
@@ -576,12 +577,18 @@ def main(argv: list[str] | None = None) -> int:
 
 def export(args: argparse.Namespace) -> int:
     """auv-export's work once the command line is parsed: the checkpoint and dataset checked before any tracing."""
-    cfg = ExportConfig(horizon=args.horizon, layout=args.layout, opset=args.opset, exporter=args.exporter,
-                       with_states=not args.no_states, verify=not args.no_verify)  # fmt: skip
     name = args.name if args.name is not None else Path(args.checkpoint).stem
     if not name or Path(name).name != name or name in (".", ".."):
         raise ExportError(f"--name {name!r}: expected a file stem, without a folder")
     ckpt = load_checkpoint(args.checkpoint, variant=args.variant)
+    layout = args.layout
+    if layout == "auto":
+        layout = "channels" if ckpt.model.config.model == "mlp" else "batch"
+    elif layout == "channels" and ckpt.model.config.model != "mlp":
+        raise ExportError(f"--layout channels: folds an MLP; {args.checkpoint} holds a {ckpt.model.config.model!r} "
+                          "model (use --layout batch or auto)")  # fmt: skip
+    cfg = ExportConfig(horizon=args.horizon, layout=layout, opset=args.opset, exporter=args.exporter,
+                       with_states=not args.no_states, verify=not args.no_verify)  # fmt: skip
     recorded = recorded_samples(args.dataset, ckpt.model.config.variant) if args.dataset else None
     out_dir = check_output_dir(args.out_dir)
     provenance = Provenance(dataset=ckpt.dataset, train_config=ckpt.train_config, checkpoint=str(args.checkpoint))

@@ -15,6 +15,13 @@ Options beyond the paper's input (its exact input is `attitude_inputs=False, fin
                      through eq (8)-(9) with the known m and I (the residual of eq 12-18 is then zero by
                      construction). False is the paper's form: ν̇ and τ are both free outputs.
 
+Two models (`model`):
+    mlp     the paper's: the MLP's outputs are ν̇ and τ (scaled).
+    fossen  the structured vector field of `export.fossen`: M ν̇ + C(ν) ν + D ν + g(η) = τ with the rigid body and
+            g(η) exact from the vehicle file, added mass, damping and control forces learned and passive (with zero
+            command the energy cannot grow); the same network (8 x 64 tanh) outputs D's and τ's factors. Outputs
+            as mlp's: ν̇ and the rigid-body force of eq (8)-(9). Needs attitude_inputs (g depends on φ, θ).
+
 The module takes and returns physical units: the input/output scaling fitted on the training set (§3.1.2, every
 data component given equal weight) is held in buffers.
 
@@ -31,6 +38,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from export.fossen import FossenField
 from runtime.integrators import rk4_step
 from runtime.kinematics import attitude_rate, eta_rate
 from runtime.state import ACTION_NAMES, NU_NAMES, TAU_NAMES
@@ -39,6 +47,7 @@ from runtime.vehicle import Vehicle, builtin
 VARIANTS = ("6dof", "attitude")
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU, "silu": nn.SiLU, "softplus": nn.Softplus}
 FIN_INPUTS = ("held", "held+previous")
+MODELS = ("mlp", "fossen")
 
 
 class ConfigError(ValueError):
@@ -51,6 +60,7 @@ class PinnConfig:
 
     Attributes:
         variant: "6dof" or "attitude".
+        model: "mlp" (the paper's network) or "fossen" (the structured, passive vector field; module docstring).
         hidden_layers, width, activation: the MLP (§3.3: 8 x 64, tanh; output layer linear).
         attitude_inputs: add sin φ, cos φ, sin θ, cos θ to the input.
         fin_inputs: "held" or "held+previous" (see the module docstring).
@@ -60,6 +70,7 @@ class PinnConfig:
     """
 
     variant: str = "6dof"
+    model: str = "mlp"
     hidden_layers: int = 8
     width: int = 64
     activation: str = "tanh"
@@ -72,6 +83,13 @@ class PinnConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant={self.variant!r}: expected one of {VARIANTS}")
+        if self.model not in MODELS:
+            raise ConfigError(f"model={self.model!r}: expected one of {MODELS}")
+        if self.model == "fossen" and not self.attitude_inputs:
+            raise ConfigError("model='fossen' needs attitude_inputs=True: the restoring forces g(η) depend on φ, θ")
+        if self.model == "fossen" and self.nu_dot_from_tau:
+            raise ConfigError("model='fossen' computes ν̇ from its own equations of motion: nu_dot_from_tau must be "
+                              "False")  # fmt: skip
         if not (isinstance(self.hidden_layers, int) and 1 <= self.hidden_layers <= 32):
             raise ConfigError(f"hidden_layers={self.hidden_layers!r}: expected an integer in 1..32")
         if not (isinstance(self.width, int) and 1 <= self.width <= 4096):
@@ -144,8 +162,10 @@ class Pinn(nn.Module):
         config: the architecture.
         in_mean, in_std: (n_in,) feature scaling; out_mean, out_std: (n_out,) output scaling (default 0 / 1).
         vehicle: the vehicle it models (its file's content travels with the checkpoint and the ONNX metadata);
-            its m and I enter eq (8)-(9) (when config.nu_dot_from_tau) and the physics loss. Default: the built-in
-            micro-AUV.
+            its m and I enter eq (8)-(9) (when config.nu_dot_from_tau) and the physics loss, and its rigid body
+            and restoring forces the fossen model. Default: the built-in micro-AUV.
+        prior: the fossen model's initial hydrodynamics (`export.fossen.FossenField`), e.g. the vehicle file's;
+            ignored by the mlp model.
     """
 
     def __init__(
@@ -156,19 +176,27 @@ class Pinn(nn.Module):
         out_mean: Tensor | None = None,
         out_std: Tensor | None = None,
         vehicle: Vehicle | None = None,
+        prior: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.config = config
         self.vehicle = vehicle or builtin("micro_auv")
         self.body = self.vehicle.body
         c = config
-        layers: list[nn.Module] = []
-        n = c.n_in
-        for _ in range(c.hidden_layers):
-            layers += [nn.Linear(n, c.width), ACTIVATIONS[c.activation]()]
-            n = c.width
-        layers.append(nn.Linear(n, c.n_out))
-        self.net = nn.Sequential(*layers)
+        self.net: nn.Sequential | None = None
+        self.field: FossenField | None = None
+        if c.model == "fossen":
+            n_act = 6 if c.fin_inputs == "held+previous" else 3
+            self.field = FossenField(len(c.nu_names), n_act, c.n_in, self.body, c.hidden_layers, c.width,
+                                     ACTIVATIONS[c.activation], c.dt_s / c.substeps, prior)  # fmt: skip
+        else:
+            layers: list[nn.Module] = []
+            n = c.n_in
+            for _ in range(c.hidden_layers):
+                layers += [nn.Linear(n, c.width), ACTIVATIONS[c.activation]()]
+                n = c.width
+            layers.append(nn.Linear(n, c.n_out))
+            self.net = nn.Sequential(*layers)
 
         def buf(v: Tensor | None, size: int, fill: float) -> Tensor:
             t = torch.full((size,), fill) if v is None else torch.as_tensor(v, dtype=torch.float32).clone()
@@ -182,11 +210,21 @@ class Pinn(nn.Module):
         self.register_buffer("out_std", buf(out_std, c.n_out, 1.0))
         mass = [self.body.mass_kg] * 3 + list(self.body.inertia_kg_m2)
         self._mass = mass if c.variant == "6dof" else mass[3:]
+        n_nu = len(c.nu_names)
+        self._action_index = list(range(n_nu, n_nu + 3)) + (list(range(n_nu + 7, n_nu + 10))
+                                                              if c.fin_inputs == "held+previous" else [])
+        if self.field is not None:
+            self.field.init_scales(self.in_std[:n_nu], self.out_std[n_nu:])
 
     # -- the network ---------------------------------------------------------------------------------------------
     def forward(self, features: Tensor) -> Tensor:
         """(B, n_in) physical features -> (B, n_out) physical (ν̇ block, τ block), ordered as config.output_names."""
-        y = self.net((features - self.in_mean) / self.in_std) * self.out_std + self.out_mean
+        z = (features - self.in_mean) / self.in_std
+        if self.field is not None:
+            n_nu = len(self.config.nu_names)
+            return self.field(features, z, self.in_std[:n_nu], self.out_std[n_nu:], self.in_std[self._action_index])
+        assert self.net is not None
+        y = self.net(z) * self.out_std + self.out_mean
         if not self.config.nu_dot_from_tau:
             return y
         n_nu = len(self.config.nu_names)

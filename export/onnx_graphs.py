@@ -67,6 +67,8 @@ class FoldedNet(nn.Module):
     def __init__(self, pinn: Pinn, order: list[int]) -> None:
         super().__init__()
         c = pinn.config
+        if pinn.net is None:
+            raise LayoutError(f"the channels layout folds an MLP; a {c.model!r} model exports with layout 'batch'")
         if c.nu_dot_from_tau:
             raise LayoutError("the channels layout needs a network that predicts nu_dot (nu_dot_from_tau=False); "
                               "export this model with layout 'batch'")  # fmt: skip

@@ -21,10 +21,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from runtime.vehicle import MICRO_AUV, VehicleConstants
+from runtime.vehicle import VehicleConstants
 
 
-def residual(nu: Tensor, nu_dot: Tensor, tau: Tensor, vehicle: VehicleConstants = MICRO_AUV) -> Tensor:
+def residual(nu: Tensor, nu_dot: Tensor, tau: Tensor, vehicle: VehicleConstants) -> Tensor:
     """Eq (13)-(18) in physical units: (B, 6) ν, ν̇, τ -> (B, 6) residual (N, N m); or (B, 3) rotational only."""
     i_xx, i_yy, i_zz = vehicle.inertia_kg_m2
     if nu.shape[-1] == 6:
@@ -49,19 +49,19 @@ def residual(nu: Tensor, nu_dot: Tensor, tau: Tensor, vehicle: VehicleConstants 
     return torch.stack(trans + rot, -1)
 
 
-def residual_scale(n_dof: int, vehicle: VehicleConstants = MICRO_AUV) -> Tensor:
+def residual_scale(n_dof: int, vehicle: VehicleConstants) -> Tensor:
     """(n_dof,) eq (22) scales: ½ρL²V² (N) for forces, ½ρL³V² (N m) for moments."""
     half_rho_v2 = 0.5 * vehicle.rho_kg_m3 * vehicle.speed_ref_m_s**2
     force, moment = half_rho_v2 * vehicle.length_m**2, half_rho_v2 * vehicle.length_m**3
     return torch.tensor(([force] * 3 if n_dof == 6 else []) + [moment] * 3)
 
 
-def physics_loss(nu: Tensor, nu_dot: Tensor, tau: Tensor, vehicle: VehicleConstants = MICRO_AUV) -> Tensor:
+def physics_loss(nu: Tensor, nu_dot: Tensor, tau: Tensor, vehicle: VehicleConstants) -> Tensor:
     """Eq (12) on the eq (22)-normalised residual: mean over the batch of the sum over the DOFs of f̃_j²."""
     f = residual(nu, nu_dot, tau, vehicle) / residual_scale(nu.shape[-1], vehicle).to(nu.dtype)
     return (f**2).sum(-1).mean()
 
 
-def implied_tau(nu: Tensor, nu_dot: Tensor, vehicle: VehicleConstants = MICRO_AUV) -> Tensor:
+def implied_tau(nu: Tensor, nu_dot: Tensor, vehicle: VehicleConstants) -> Tensor:
     """τ that makes eq (8)-(9) hold for ν, ν̇: their left-hand sides, the residual with τ = 0 ((B, 6) or (B, 3))."""
     return residual(nu, nu_dot, torch.zeros_like(nu), vehicle)

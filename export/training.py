@@ -21,13 +21,15 @@ Guards, on by default (each a `TrainConfig` field, recorded in the checkpoint; d
   the history;
 - an epoch whose mean loss is non-finite or more than `spike_factor` times the best epoch so far (at the same
   horizon) is undone: the weights and Adam's state go back to the last good epoch and the step size is multiplied
-  by `spike_lr_factor` for the rest of the run (at most `max_rollbacks` times);
+  by `spike_lr_factor` for the rest of the run (at most `max_rollbacks` times; past that, training stops there
+  and ends with the best weights so far, saying why: a guard never turns a training into no model);
 - a dataset without a validation split gets one carved from its train trajectories (`val_fraction`, by trajectory,
   drawn with `split_seed`), whose forecast selects the weights kept;
 - the state loss's scale of each component is bounded from below (`state_floor`): by a fraction of the largest
   scale among the components of the same kind (angles, velocities, rates) and by the component's sensor noise, so
   that a channel that barely moves (a roll angle changing 0.001 rad per step) does not swamp the loss;
-- the horizon can be warmed up from 1 to N over `warmup_epochs` epochs (off by default: not shown to help yet).
+- the horizon can be warmed up from 1 to N over `warmup_epochs` epochs (off by default: not shown to help yet);
+- training stops early when the validation forecast has not improved over `patience` monitored epochs.
 
 References:
     [paper] §2.2 eq (19)-(23), Algorithm 1, §3.2-3.3.
@@ -53,6 +55,7 @@ from export.model import Pinn, PinnConfig
 from export.physics import implied_tau, physics_loss
 from runtime.cli import Progress
 from runtime.dataset import Dataset
+from runtime.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +92,9 @@ class TrainConfig:
     no val split, drawn with split_seed (fixed apart from seed, so that seeds compare on the same split);
     state_floor, the fraction of the largest state-loss scale of a kind below which no component's scale goes
     (nor below its sensor noise σ; 0 turns both floors off);
-    warmup_epochs, the epochs over which the horizon rises from 1 to N.
+    warmup_epochs, the epochs over which the horizon rises from 1 to N;
+    patience, the monitored epochs in a row without a better validation score after which training stops (0: runs
+    to `epochs`).
     """
 
     steps: int = 7
@@ -112,6 +117,7 @@ class TrainConfig:
     split_seed: int = 0
     state_floor: float = 0.05
     warmup_epochs: int = 0
+    patience: int = 0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.steps, int) and 1 <= self.steps <= 100):
@@ -141,7 +147,7 @@ class TrainConfig:
                 raise TrainConfigError(f"{name}={v!r}: expected a finite value in [{lo:g}, {hi:g}]")
         if 0 < self.spike_factor <= 1:
             raise TrainConfigError(f"spike_factor={self.spike_factor!r}: expected 0 (off) or a value > 1")
-        for name in ("max_rollbacks", "split_seed", "warmup_epochs"):
+        for name in ("max_rollbacks", "split_seed", "warmup_epochs", "patience"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise TrainConfigError(f"{name}={v!r}: expected an integer >= 0")
@@ -229,13 +235,13 @@ def wrap(d: Tensor) -> Tensor:
     return torch.atan2(torch.sin(d), torch.cos(d))
 
 
-def fit_scaling(config: PinnConfig, tr: Trajectories) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def fit_scaling(config: PinnConfig, tr: Trajectories, vehicle: Vehicle) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Input and output mean/std on the training set (§3.1.2: each component equal weight).
 
-    τ has no label: its scale is that of the τ which eq (8)-(9) implies for the labels (what m, I, the measured
-    rates and their derivatives give), so the fit uses nothing the vehicle could not know.
+    τ has no label: its scale is that of the τ which eq (8)-(9) implies for the labels (what the vehicle's m, I,
+    the measured rates and their derivatives give), so the fit uses nothing the vehicle could not know.
     """
-    probe = Pinn(config)
+    probe = Pinn(config, vehicle=vehicle)
     n_state = config.n_state
     x = torch.as_tensor(tr.x.reshape(-1, n_state), dtype=torch.float32)
     a = torch.as_tensor(tr.a.reshape(-1, 3), dtype=torch.float32)
@@ -243,7 +249,7 @@ def fit_scaling(config: PinnConfig, tr: Trajectories) -> tuple[Tensor, Tensor, T
     feats = probe.features(x, a, ap)
     nu = x[:, 6:12] if config.variant == "6dof" else x[:, 3:6]
     nu_dot = torch.as_tensor(tr.nu_dot.reshape(-1, nu.shape[1]), dtype=torch.float32)
-    out = torch.cat([nu_dot, implied_tau(nu, nu_dot)], -1)
+    out = torch.cat([nu_dot, implied_tau(nu, nu_dot, vehicle.body)], -1)
 
     def std(v: Tensor) -> Tensor:
         return torch.clamp(v.std(0), min=1e-3)
@@ -297,7 +303,8 @@ def carve_validation(ds: Dataset, fraction: float, seed: int) -> tuple[Dataset, 
 
 @dataclass(frozen=True)
 class TrainResult:
-    """What a training run returns: the model, per-epoch history, wall time and the monitor's record."""
+    """What a training run returns: the model, per-epoch history, wall time and the monitor's record; `stopped`
+    says why it ended before its last epoch ("" when it ran to the end)."""
 
     model: Pinn
     history: list[dict[str, float]]
@@ -307,6 +314,7 @@ class TrainResult:
     epoch_to_target: int | None
     selection: dict[str, Any] = field(default_factory=dict)
     rollbacks: list[dict[str, float]] = field(default_factory=list)
+    stopped: str = ""
 
 
 # A monitor forecasts held-out trajectories: (metrics for the history, targets reached, selection score or None).
@@ -341,10 +349,12 @@ class Trainer:
         resume: a checkpoint to continue from (same dataset content and variant).
         notes: what the caller chose before training (e.g. how the RK4 sub-steps were picked), kept in the
             checkpoint's train_config under "notes".
+        prior: the fossen model's initial hydrodynamics (`export.fossen.FossenField`); ignored by the mlp model.
     """
 
     def __init__(self, model_config: PinnConfig, train_config: TrainConfig, dataset: Dataset,
-                 resume: Checkpoint | None = None, notes: dict[str, Any] | None = None) -> None:  # fmt: skip
+                 resume: Checkpoint | None = None, notes: dict[str, Any] | None = None,
+                 prior: dict[str, Any] | None = None) -> None:  # fmt: skip
         self.tc = train_config
         self.notes = dict(notes or {})
         dataset, self.val_carved = carve_validation(dataset, train_config.val_fraction, train_config.split_seed)
@@ -378,7 +388,8 @@ class Trainer:
             self.model = resume.model
             self.model.train()
         else:
-            self.model = Pinn(model_config, *fit_scaling(model_config, self.tr), vehicle=dataset.vehicle)
+            scaling = fit_scaling(model_config, self.tr, dataset.vehicle)
+            self.model = Pinn(model_config, *scaling, vehicle=dataset.vehicle, prior=prior)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=train_config.lr_at(0))
         self.epoch = 0
         self.history: list[dict[str, float]] = []
@@ -443,7 +454,7 @@ class Trainer:
             rate0, out = m.rate_and_output(x, a, ap)
             nu_dot, tau = out[:, :n_nu], out[:, n_nu:]
             terms["data"] = terms["data"] + (((nu_dot - self.nu_dot[traj, k0 + j]) / out_std_nu) ** 2).sum(-1).mean()
-            if tc.w_phys > 0:
+            if tc.w_phys > 0 and m.config.model == "mlp":  # zero by construction in the fossen model
                 terms["phys"] = terms["phys"] + physics_loss(x[:, nu_slice], nu_dot, tau, m.body)
             x = m.step(x, a, ap, rate0)
             if tc.w_state > 0:
@@ -477,10 +488,15 @@ class Trainer:
         if monitor is None and self.val_carved:
             monitor = self.validation_monitor
         self.model.train()
+        stopped = ""
+        since_best = 0
         try:
             while self.epoch < tc.epochs:
                 rec = self._epoch(t0)
                 if self._spike(rec):
+                    if len(self.rollbacks) >= tc.max_rollbacks:
+                        stopped = self._give_up(rec, completed)
+                        break
                     self._roll_back(rec, completed)
                     continue
                 score = None
@@ -494,6 +510,9 @@ class Trainer:
                                                                        or score > self.selection["score"]):  # fmt: skip
                         self.selection = {"split": "val", "epoch": self.epoch, "score": score, "wall_s": self.wall_s}
                         self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+                        since_best = 0
+                    elif score is not None:
+                        since_best += 1
                     if reached and time_to_target is None:
                         time_to_target, epoch_to_target = self.wall_s, self.epoch
                         log.info("target reached at epoch %d after %.1f s", self.epoch, self.wall_s)
@@ -510,6 +529,12 @@ class Trainer:
                 completed = self._snapshot()
                 if tc.time_budget_s > 0 and self.wall_s >= tc.time_budget_s:
                     log.info("time budget of %.0f s spent after %d epochs", tc.time_budget_s, self.epoch)
+                    stopped = f"time budget of {tc.time_budget_s:g} s spent"
+                    break
+                if tc.patience and since_best >= tc.patience:
+                    stopped = (f"the validation forecast did not improve over {since_best} monitored epochs "
+                               f"(patience {tc.patience})")  # fmt: skip
+                    log.info("early stop after epoch %d: %s", self.epoch, stopped)
                     break
         except KeyboardInterrupt:
             bar.close()
@@ -530,7 +555,7 @@ class Trainer:
             last.unlink(missing_ok=True)  # a periodic one, older than the final checkpoint, which resumes as well
         self.model.eval()
         return TrainResult(self.model, self.history, self.wall_s, self.epoch, time_to_target, epoch_to_target,
-                           dict(self.selection), list(self.rollbacks))  # fmt: skip
+                           dict(self.selection), list(self.rollbacks), stopped)  # fmt: skip
 
     def _epoch(self, t0: float) -> dict[str, float]:
         """One pass over the shuffled windows (one Adam step per batch, the gradient's norm clipped to grad_clip);
@@ -582,13 +607,8 @@ class Trainer:
         return bool(same) and rec["loss"] > self.tc.spike_factor * min(same)
 
     def _roll_back(self, rec: dict[str, float], good: dict[str, Any]) -> None:
-        """Undo the epoch just run (back to the snapshot `good`) and lower the step size; raise TrainingDataError
-        when max_rollbacks are spent."""
+        """Undo the epoch just run (back to the snapshot `good`) and lower the step size."""
         tc = self.tc
-        if len(self.rollbacks) >= tc.max_rollbacks:
-            raise TrainingDataError(f"epoch {self.epoch}: the loss became {rec['loss']:.4g}"
-                                    f"{' (diverged)' if not math.isfinite(rec['loss']) else ' (a spike)'}; "
-                                    f"{len(self.rollbacks)} rollbacks with a lower step size did not help")  # fmt: skip
         wall_s = self.wall_s
         self.model.load_state_dict(good["model"])
         self.opt.load_state_dict(copy.deepcopy(good["opt"]))  # the optimizer keeps the tensors it is given
@@ -598,6 +618,21 @@ class Trainer:
         self.rollbacks.append({"epoch": float(self.epoch + 1), "loss": rec["loss"], "lr_scale": self.lr_scale})
         log.warning("epoch %d: loss %.4g is a spike: back to epoch %d's weights, step size x%g from here",
                     self.epoch + 1, rec["loss"], self.epoch, self.lr_scale)  # fmt: skip
+
+    def _give_up(self, rec: dict[str, float], good: dict[str, Any]) -> str:
+        """max_rollbacks are spent: undo the epoch just run and stop there (the best validated weights, or the last
+        good epoch's, are what the run ends with); the reason, for the log and TrainResult.stopped."""
+        why = (f"epoch {self.epoch}: the loss became {rec['loss']:.4g}"
+               f"{' (diverged)' if not math.isfinite(rec['loss']) else ' (a spike)'} after {len(self.rollbacks)} "
+               f"rollbacks with a lower step size; stopped with the weights of epoch "
+               f"{self.selection.get('epoch', good['epoch'])}")  # fmt: skip
+        wall_s = self.wall_s
+        self.model.load_state_dict(good["model"])
+        self.opt.load_state_dict(copy.deepcopy(good["opt"]))
+        self.epoch, self.history = good["epoch"], list(good["history"])
+        self.wall_s = wall_s
+        log.warning("%s", why)
+        return why
 
     def _snapshot(self) -> dict[str, Any]:
         """The state at the end of an epoch, to go back to when the next one is interrupted half-way."""

@@ -215,7 +215,8 @@ def test_channel_layout_is_as_precise_as_torch_with_trained_like_scaling(dataset
 
     torch.manual_seed(3)
     config = PinnConfig(variant="6dof", hidden_layers=3, width=32)
-    in_mean, in_std, out_mean, out_std = fit_scaling(config, trajectories(load_dataset(dataset_path), "train", "6dof"))
+    ds = load_dataset(dataset_path)
+    in_mean, in_std, out_mean, out_std = fit_scaling(config, trajectories(ds, "train", "6dof"), ds.vehicle)
     for name in ("cos_phi", "cos_theta"):  # σ at fit_scaling's floor, as a longer run of small roll and pitch gives
         i = config.input_names.index(name)
         in_mean[i], in_std[i] = 0.9995, 1e-3

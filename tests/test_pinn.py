@@ -11,10 +11,13 @@ import torch
 from export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from export.model import ConfigError, Pinn, PinnConfig
 from export.physics import implied_tau, physics_loss, residual, residual_scale
+from runtime.vehicle import builtin
 from tools.datagen import GeneratorConfig, generate
 from tools.sim.dynamics import control_forces, nu_dot, propeller_speed_for_thrust
 from tools.sim.params import MICRO_AUV_HYDRO
 from tools.sim.simulator import Simulator
+
+BODY = builtin("micro_auv").body
 
 
 @pytest.fixture(scope="module")
@@ -26,16 +29,16 @@ def test_residual_zero_on_simulator_samples_with_true_tau(sim_ds):
     nu = torch.as_tensor(sim_ds["nu"].reshape(-1, 6), dtype=torch.float64)
     nud = torch.as_tensor(sim_ds["nu_dot"].reshape(-1, 6), dtype=torch.float64)
     tau = torch.as_tensor(sim_ds["tau"].reshape(-1, 6), dtype=torch.float64)
-    f = residual(nu, nud, tau)
+    f = residual(nu, nud, tau, BODY)
     assert float(tau.abs().max()) > 1.0  # the forces are not trivially zero
     assert float(f.abs().max()) < 1e-9 * float(tau.abs().max())
     # The residual does see a wrong τ or a wrong ν̇, and the rotational-only form agrees with the full one.
-    assert float(residual(nu, nud, tau * 1.01).abs().max()) > 1e-3
-    assert float(residual(nu, nud * 1.01, tau).abs().max()) > 1e-4
-    assert torch.allclose(residual(nu[:, 3:], nud[:, 3:], tau[:, 3:]), f[:, 3:])
-    assert torch.allclose(implied_tau(nu, nud), tau, atol=1e-9)
-    assert float(physics_loss(nu, nud, tau)) < 1e-20
-    assert residual_scale(6).shape == (6,) and residual_scale(3).shape == (3,)
+    assert float(residual(nu, nud, tau * 1.01, BODY).abs().max()) > 1e-3
+    assert float(residual(nu, nud * 1.01, tau, BODY).abs().max()) > 1e-4
+    assert torch.allclose(residual(nu[:, 3:], nud[:, 3:], tau[:, 3:], BODY), f[:, 3:])
+    assert torch.allclose(implied_tau(nu, nud, BODY), tau, atol=1e-9)
+    assert float(physics_loss(nu, nud, tau, BODY)) < 1e-20
+    assert residual_scale(6, BODY).shape == (6,) and residual_scale(3, BODY).shape == (3,)
 
 
 class SimulatorFieldPinn(Pinn):
@@ -93,7 +96,7 @@ def test_nu_dot_from_tau_satisfies_eq_8_9_by_construction():
     a = torch.randn(16, 3)
     with torch.no_grad():
         out = m(m.features(x, a, a))
-    f = residual(x[:, 6:12], out[:, 0:6], out[:, 6:12])
+    f = residual(x[:, 6:12], out[:, 0:6], out[:, 6:12], BODY)
     assert float(f.abs().max()) < 1e-4 * float(out[:, 6:].abs().max())
 
 

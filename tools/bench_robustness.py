@@ -102,7 +102,7 @@ def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dic
         substeps, notes = substeps_over, {"substeps": substeps_over}
     mc = train_cli.model_config(args, ds.dt_s, substeps)
     tc = dataclasses.replace(TrainConfig(), epochs=epochs, seed=seed, **over)
-    res = train_cli.fit(mc, tc, ds, ds, out=None, progress=False, notes=notes)
+    res = train_cli.fit(mc, tc, ds, ds, out=None, progress=False, notes=notes, prior=args.prior)
     test = trajectories(ds, "test", variant)
     s, pred = evaluate(res.model, test, noise_levels(ds.header))
     names = ("u", "v", "w", "p", "q", "r") if variant == "6dof" else ("p", "q", "r")

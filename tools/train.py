@@ -35,7 +35,7 @@ import torch
 
 from export.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from export.evaluation import evaluate, noise_levels
-from export.model import ACTIVATIONS, Pinn, PinnConfig, PinnEnsemble
+from export.model import ACTIVATIONS, MODELS, Pinn, PinnConfig, PinnEnsemble
 from export.training import (
     TrainConfig,
     TrainConfigError,
@@ -139,6 +139,13 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model (PinnConfig)")
     g.add_argument("--variant", choices=("6dof", "attitude"), default="6dof",
                    help="6dof: [η, ν] from a simulation-profile dataset; attitude: [φ, θ, ψ, p, q, r] (no DVL)")
+    g.add_argument("--model", choices=MODELS, default="mlp",
+                   help="mlp: the paper's network (ν̇ and τ as outputs); fossen: Fossen's equations of motion with "
+                        "the rigid body and restoring forces from the vehicle file, added mass, damping and control "
+                        "forces learned and passive (cannot run away)")
+    g.add_argument("--prior", choices=("vehicle", "none"), default="vehicle",
+                   help="fossen: start the added mass and damping at the vehicle file's [hydrodynamics] (where it "
+                        "has them) or from the data's scales only")
     g.add_argument("--hidden-layers", type=int_arg(1, 32), default=8, help="hidden layers of the MLP, 1..32")
     g.add_argument("--width", type=int_arg(1, 4096), default=64, help="units per hidden layer, 1..4096")
     g.add_argument("--activation", choices=sorted(ACTIVATIONS), default="tanh", help="hidden-layer activation")
@@ -176,6 +183,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--w-phys", type=float_arg(0), help=f"weight of the physics loss, eq 12-18 (default {d.w_phys:g})")
     g.add_argument("--w-state", type=float_arg(0),
                    help=f"weight of the rolled-out state error (default {d.w_state:g}; 0: the paper's eq 20)")
+    g.add_argument("--patience", type=int_arg(0, 10**6),
+                   help=f"stop when the validation forecast has not improved over this many monitored epochs "
+                        f"(--monitor-every apart; default {d.patience}; 0: train to --epochs)")
     g.add_argument("--time-budget", type=float_arg(0), default=0.0,
                    help="stop after this many seconds of training (default 0: no limit)")
     g.add_argument("--seed", type=int_arg(0, 10**9), default=0,
@@ -187,7 +197,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
 def model_config(args: argparse.Namespace, dt_s: float, substeps: int | None = None) -> PinnConfig:
     """The model settings of the command line; `substeps` replaces --substeps (needed where it is "auto")."""
     paper = args.paper_inputs
-    return PinnConfig(variant=args.variant, hidden_layers=args.hidden_layers, width=args.width,
+    return PinnConfig(variant=args.variant, model=args.model, hidden_layers=args.hidden_layers, width=args.width,
                       activation=args.activation, attitude_inputs=not (paper or args.no_attitude_inputs),
                       fin_inputs="held" if paper else args.fin_inputs, nu_dot_from_tau=args.nu_dot_from_tau,
                       substeps=args.substeps if substeps is None else substeps, dt_s=dt_s)  # fmt: skip
@@ -198,7 +208,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     if args.short:
         base = dataclasses.replace(base, epochs=SHORT_EPOCHS[args.variant])
     over: dict[str, Any] = {}
-    for name in ("epochs", "steps", "batch_size", "lr", "schedule", "w_data", "w_phys", "w_state"):
+    for name in ("epochs", "steps", "batch_size", "lr", "schedule", "w_data", "w_phys", "w_state", "patience"):
         v = getattr(args, name)
         if v is not None:
             over[name] = v
@@ -213,16 +223,28 @@ def load_pair(data: str, test_data: str | None, variant: str) -> tuple[Dataset, 
     return ds, test_ds
 
 
+def hydro_prior(ds: Dataset) -> dict[str, Any] | None:
+    """The fossen model's prior from the dataset's vehicle file: its [hydrodynamics] added mass and diagonal
+    damping in SI units (`tools.sim.params`), or None where the file has none."""
+    if not ds.vehicle.hydrodynamics:
+        return None
+    hp = HydroParams.from_vehicle(ds.vehicle)
+    return {"added_mass": list(hp.added_mass), "linear_damping": list(hp.linear_damping),
+            "quadratic_damping": list(hp.quadratic_damping)}  # fmt: skip
+
+
 def fit(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, *, out: Path | None,
         resume: Checkpoint | None = None, monitor_every: int = 25, progress: bool = True,
-        select: str = "val", notes: dict[str, Any] | None = None) -> TrainResult:  # fmt: skip
+        select: str = "val", notes: dict[str, Any] | None = None, prior: str = "vehicle") -> TrainResult:  # fmt: skip
     """Train with a monitor: the validation forecast selects the weights kept (select="val", when ds has a val
-    split or the Trainer carves one), the test forecast records the time to reach the variant's targets."""
+    split or the Trainer carves one), the test forecast records the time to reach the variant's targets.
+    prior: "vehicle" starts a fossen model at the vehicle file's hydrodynamics (`hydro_prior`), "none" does not."""
     test = trajectories(test_ds, "test", mc.variant)
     noise = noise_levels(test_ds.header)
     if select == "last":
         tc = dataclasses.replace(tc, val_fraction=0.0)
-    trainer = Trainer(mc, tc, ds, resume=resume, notes=notes)
+    trainer = Trainer(mc, tc, ds, resume=resume, notes=notes,
+                      prior=hydro_prior(ds) if prior == "vehicle" and mc.model == "fossen" else None)
     ds = trainer.dataset
     val = trajectories(ds, "val", mc.variant) if select == "val" and ds.header["split"].get("val") else None
 
@@ -240,14 +262,14 @@ def fit(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, *, out: 
 
 
 def ensemble_member(mc: PinnConfig, tc: TrainConfig, ds: Dataset, test_ds: Dataset, monitor_every: int,
-                    select: str, notes: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+                    select: str, notes: dict[str, Any], prior: str = "vehicle") -> dict[str, Any]:  # fmt: skip
     """One ensemble member, trained and selected as a single model (a task of `tools.tasks.run_tasks`): its
     model, its checkpoint's bytes (written by the caller, so that a task on another machine writes nothing there),
     and what the summary line says."""
     with tempfile.TemporaryDirectory(prefix="auv-train-member-") as tmp:
         path = Path(tmp) / "member.pt"
         res = fit(mc, tc, ds, test_ds, out=path, monitor_every=monitor_every, progress=False, select=select,
-                  notes=notes)  # fmt: skip
+                  notes=notes, prior=prior)  # fmt: skip
         blob = path.read_bytes()
     return {"model": res.model, "checkpoint": blob, "epochs_done": res.epochs_done, "wall_s": res.wall_s,
             "epoch_kept": res.selection.get("epoch", res.epochs_done)}  # fmt: skip
@@ -260,7 +282,7 @@ def train_ensemble(args: argparse.Namespace, mc: PinnConfig, tc: TrainConfig, ds
     another), then one PinnEnsemble checkpoint at M whose output is their mean."""
     out = Path(args.out)
     calls = [{"mc": mc, "tc": dataclasses.replace(tc, seed=tc.seed + i), "ds": ds, "test_ds": test_ds,
-              "monitor_every": args.monitor_every, "select": args.select, "notes": notes}
+              "monitor_every": args.monitor_every, "select": args.select, "notes": notes, "prior": args.prior}
              for i in range(args.ensemble)]  # fmt: skip
     results = run_tasks(ensemble_member, calls, workers=args.workers, ray_address=args.ray_address,
                         torch_threads=args.torch_threads, what="ensemble members")  # fmt: skip
@@ -358,13 +380,16 @@ def train(args: argparse.Namespace) -> int:
     if args.ensemble > 1:
         return train_ensemble(args, mc, tc, ds, test_ds, t0, notes)
     res = fit(mc, tc, ds, test_ds, out=out, resume=resume, monitor_every=args.monitor_every,
-              progress=not args.no_progress, select=args.select, notes=notes)  # fmt: skip
+              progress=not args.no_progress, select=args.select, notes=notes, prior=args.prior)  # fmt: skip
     wall = time.perf_counter() - t0
     last = res.history[-1] if res.history else {}
     print(f"wrote {args.out}: {mc.variant}, {res.epochs_done} epochs, loss {last.get('loss', float('nan')):.4g} "
           f"(data {last.get('data', float('nan')):.4g}, phys {last.get('phys', float('nan')):.3g}, "
           f"state {last.get('state', float('nan')):.4g})")  # fmt: skip
-    print(f"training wall time {res.wall_s:.1f} s (this call {wall:.1f} s, {torch.get_num_threads()} thread(s))")
+    if res.stopped:
+        print(f"stopped after epoch {res.epochs_done}: {res.stopped}")
+    print(f"training wall time {res.wall_s:.1f} s (this call {wall:.1f} s, {torch.get_num_threads()} thread(s)), "
+          f"{res.wall_s / max(res.epochs_done - (resume.epoch if resume else 0), 1):.2f} s an epoch")
     if res.time_to_target_s is not None:
         print(f"time to reach the {mc.variant} R² targets: {res.time_to_target_s:.1f} s (epoch {res.epoch_to_target})")
     else:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from runtime.kinematics import eta_rate
+from runtime.restoring import restoring_rows
 from tools.sim.params import HydroParams
 
 # Plant state s (B, 15): η (6), ν (6), applied elevator δe and rudder δr (rad), propeller speed n (rev/s).
@@ -89,39 +90,16 @@ def submerged_fraction(depth_m: np.ndarray, hp: HydroParams) -> np.ndarray:
 
 
 def restoring(eta: np.ndarray, hp: HydroParams, submerged: np.ndarray | float = 1.0) -> np.ndarray:
-    """g(η), (B, 6), Fossen (4.6) with the origin at the CG (r_g = 0), r_b = cb − cg of the vehicle file, and
-    buoyancy f B (f: `submerged_fraction`, B the file's buoyancy, W = m g).
+    """g(η), (B, 6), Fossen (4.6) with the origin at the CG (`runtime.restoring`), buoyancy f B (f:
+    `submerged_fraction`).
 
     With W = B and the CB straight above the CG (the built-in vehicle) only the righting moments remain; a
     positively buoyant vehicle (B > W) rises; at the surface the lost buoyancy pulls the vehicle down and the
     righting moment shrinks with it.
     """
-    v = hp.vehicle
-    buoyancy = v.buoyancy * submerged
-    heavy = v.weight_n - buoyancy  # W − B
-    x_b, y_b, z_b = v.r_bg_m
-    wbg = buoyancy * -z_b  # z_g W − z_b B with z_g = 0
     phi, theta = eta[..., 3], eta[..., 4]
-    zero = np.zeros_like(phi)
-    # zero + …: where W = B the force rows are +0.0, never −0.0, so deep-water datasets keep their content hash.
-    k_row = wbg * np.cos(theta) * np.sin(phi)
-    m_row = wbg * np.sin(theta)
-    n_row = zero
-    if x_b or y_b:  # a CB off the CG's vertical (not on the built-in vehicle, whose rows stay bit for bit)
-        k_row = k_row + y_b * buoyancy * np.cos(theta) * np.cos(phi)
-        m_row = m_row - x_b * buoyancy * np.cos(theta) * np.cos(phi)
-        n_row = n_row + x_b * buoyancy * np.cos(theta) * np.sin(phi) + y_b * buoyancy * np.sin(theta)
-    return np.stack(
-        [
-            zero + heavy * np.sin(theta),
-            zero - heavy * np.cos(theta) * np.sin(phi),
-            zero - heavy * np.cos(theta) * np.cos(phi),
-            k_row,
-            m_row,
-            n_row,
-        ],
-        -1,
-    )
+    rows = restoring_rows(np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta), hp.vehicle, submerged)
+    return np.stack(rows, -1)
 
 
 def propeller(n_prop: np.ndarray, hp: HydroParams) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,197 @@
+"""The structured (fossen) model: passive by construction, for random states and random weights, not only trained."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from export.checkpoint import load_checkpoint, save_checkpoint
+from export.model import ConfigError, Pinn, PinnConfig
+from export.training import fit_scaling, trajectories
+from runtime.kinematics import attitude_rate, eta_rate
+from runtime.restoring import potential, restoring_rows
+from runtime.vehicle import builtin
+from tools.datagen import GeneratorConfig, generate
+from tools.sim.dynamics import restoring
+from tools.sim.params import HydroParams
+
+VARIANTS = ("6dof", "attitude")
+
+
+@pytest.fixture(scope="module")
+def sim_ds():
+    return generate(GeneratorConfig(n_trajectories=3, duration_s=60.0, n_train=2, seed=5))
+
+
+def random_model(variant: str, ds, seed: int, substeps: int = 2, gain: float = 1.0) -> Pinn:
+    """A fossen model with the data's scaling and random weights (the network's last layer scaled by `gain`)."""
+    torch.manual_seed(seed)
+    c = PinnConfig(variant=variant, model="fossen", substeps=substeps, dt_s=ds.dt_s)
+    m = Pinn(c, *fit_scaling(c, trajectories(ds, "train", variant), ds.vehicle), vehicle=ds.vehicle)
+    with torch.no_grad():
+        for net in (m.field.trunk, m.field.gain_net):
+            for p in net.parameters():
+                p.normal_(0.0, 0.5)
+            net[-1].weight.mul_(gain)
+        for name in ("added_mass_raw", "linear_damping_raw", "quadratic_damping_raw"):
+            getattr(m.field, name).normal_(0.0, 2.0)
+    return m.eval()
+
+
+def random_states(variant: str, ds, n: int, seed: int, spread: float = 3.0) -> torch.Tensor:
+    """States up to `spread` times the training envelope's velocities, any heading, roll and pitch within ±60°."""
+    g = torch.Generator().manual_seed(seed)
+    tr = trajectories(ds, "train", variant)
+    n_state = tr.x.shape[-1]
+    nu_std = torch.as_tensor(tr.x.reshape(-1, n_state).std(0), dtype=torch.float32)
+    x = torch.randn(n, n_state, generator=g) * nu_std * spread
+    att = slice(3, 6) if variant == "6dof" else slice(0, 3)
+    x[:, att] = (torch.rand(n, 3, generator=g) * 2 - 1) * torch.tensor([1.05, 1.05, 3.14])
+    return x
+
+
+def test_restoring_rows_are_the_simulators(sim_ds):
+    """One g(η): the simulator's plant and the model's known part are the same function, bit for bit."""
+    hp = HydroParams.from_vehicle(builtin("remus100"))
+    eta = np.random.default_rng(0).uniform(-1.2, 1.2, (50, 6))
+    rows = restoring_rows(np.sin(eta[:, 3]), np.cos(eta[:, 3]), np.sin(eta[:, 4]), np.cos(eta[:, 4]), hp.vehicle)
+    assert np.array_equal(np.stack(rows, -1), restoring(eta, hp))
+    # torch gives the same numbers (float64)
+    t = torch.as_tensor(eta)
+    rows_t = restoring_rows(torch.sin(t[:, 3]), torch.cos(t[:, 3]), torch.sin(t[:, 4]), torch.cos(t[:, 4]), hp.vehicle)
+    assert np.allclose(torch.stack(rows_t, -1).numpy(), restoring(eta, hp), atol=1e-12)
+
+
+@pytest.mark.parametrize("vehicle", ["micro_auv", "remus100"])
+def test_restoring_is_the_gradient_of_the_potential(vehicle):
+    """g(η) = J(η)ᵀ ∂V/∂η: the power of the restoring forces along any motion is −dV/dt (what passivity needs)."""
+    body = builtin(vehicle).body
+    g = torch.Generator().manual_seed(1)
+    eta = (torch.rand(64, 6, generator=g, dtype=torch.float64) * 2 - 1) * 1.2
+    nu = torch.randn(64, 6, generator=g, dtype=torch.float64)
+    eta.requires_grad_(True)
+    v = potential(eta, body)
+    (grad,) = torch.autograd.grad(v.sum(), eta)
+    dv_dt = (grad * eta_rate(eta, nu)).sum(-1)
+    s, c = torch.sin(eta[:, 3:5]), torch.cos(eta[:, 3:5])
+    g_eta = torch.stack(restoring_rows(s[:, 0], c[:, 0], s[:, 1], c[:, 1], body), -1)
+    assert torch.allclose(dv_dt, (g_eta * nu).sum(-1), atol=1e-9)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_energy_cannot_grow_without_input(variant, seed, sim_ds):
+    """dE/dt = νᵀτ − νᵀDν <= 0 with zero command, at random states, for random weights (continuous time)."""
+    m = random_model(variant, sim_ds, seed, gain=5.0)
+    x = random_states(variant, sim_ds, 512, seed).requires_grad_(True)
+    zero = torch.zeros(512, 3)
+    e = m.field.energy(x)
+    (grad,) = torch.autograd.grad(e.sum(), x)
+    de_dt = (grad * m.rate(x, zero, zero)).sum(-1).detach()
+    scale = e.detach().abs() + 1.0
+    assert float((de_dt / scale).max()) <= 1e-5
+    assert float((de_dt / scale).min()) < -1e-3  # it dissipates, it is not merely conservative
+    # the Coriolis terms do no work and the damping dissipates, for any ν
+    nu = x[:, -len(m.config.nu_names):].detach()
+    mass = m.field.mass()
+    assert torch.allclose((nu * m.field.coriolis(nu, mass)).sum(-1), torch.zeros(512), atol=1e-4)
+    assert bool((mass > m.field.m_rb).all())
+    c = m.field.coriolis_matrix(nu, mass)
+    assert torch.allclose(c, -c.transpose(1, 2))
+    assert torch.allclose((c @ nu[:, :, None])[:, :, 0], m.field.coriolis(nu, mass), atol=1e-5)
+    weight = torch.rsqrt(mass)[:, None] * torch.rsqrt(mass)[None, :]
+    assert torch.allclose(((c * weight) ** 2).sum((1, 2)), m.field.coriolis_norm2(nu, mass), rtol=1e-4)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_forecast_energy_falls_and_stays_bounded(variant, seed, sim_ds):
+    """Along RK4 forecasts (the model's own step): with zero command the energy never rises beyond rounding; under
+    any command inside the actuator ranges a 1000-step forecast stays finite and its velocities bounded."""
+    m = random_model(variant, sim_ds, seed, gain=5.0)
+    x = random_states(variant, sim_ds, 256, seed)
+    zero = torch.zeros(256, 3)
+    with torch.no_grad():
+        e0 = m.field.energy(x)
+        scale = e0.abs() + 1.0
+        xx = x
+        for _ in range(200):
+            xx = m.step(xx, zero, zero)
+            e1 = m.field.energy(xx)
+            assert float(((e1 - e0) / scale).max()) <= 1e-5
+            e0 = e1
+        act = sim_ds.vehicle.actuators
+        amax = torch.tensor([act.thrust.max, act.elevator.max, act.rudder.max])
+        g = torch.Generator().manual_seed(seed)
+        xx, prev = x, torch.zeros(256, 3)
+        peak = 0.0
+        for _ in range(1000):
+            a = (torch.rand(256, 3, generator=g) * 2 - 1) * amax
+            xx, prev = m.step(xx, a, prev), a
+            peak = max(peak, float(xx[:, -len(m.config.nu_names):].abs().max()))
+        assert np.isfinite(peak) and peak < 100.0
+
+
+def test_zero_command_gives_zero_control_force(sim_ds):
+    m = random_model("6dof", sim_ds, 0)
+    x = random_states("6dof", sim_ds, 32, 0)
+    zero = torch.zeros(32, 3)
+    f = m.features(x, zero, zero)
+    # with the command zero only C, D and g act: M ν̇ = −C ν − D ν − g
+    with torch.no_grad():
+        out = m(f)
+    assert torch.isfinite(out).all()
+    a = torch.full((32, 3), 0.1)
+    with torch.no_grad():
+        assert not torch.allclose(m(m.features(x, a, a)), out)
+
+
+def test_config_needs_attitude_inputs():
+    with pytest.raises(ConfigError, match="attitude_inputs"):
+        PinnConfig(model="fossen", attitude_inputs=False)
+    with pytest.raises(ConfigError, match="model="):
+        PinnConfig(model="gru")
+
+
+def test_checkpoint_round_trip(sim_ds, tmp_path):
+    m = random_model("attitude", sim_ds, 3)
+    path = save_checkpoint(tmp_path / "f.pt", m, dataset={}, train_config={}, epoch=1)
+    back = load_checkpoint(path).model
+    assert back.config.model == "fossen"
+    x = random_states("attitude", sim_ds, 16, 0)
+    a = torch.full((16, 3), 0.2)
+    with torch.no_grad():
+        assert torch.equal(back.step(x, a, a), m.step(x, a, a))
+
+
+def test_prior_sets_added_mass_and_damping(sim_ds):
+    hp = HydroParams.from_vehicle(sim_ds.vehicle)
+    prior = {"added_mass": list(hp.added_mass), "linear_damping": list(hp.linear_damping),
+             "quadratic_damping": list(hp.quadratic_damping)}  # fmt: skip
+    c = PinnConfig(variant="6dof", model="fossen", substeps=2, dt_s=sim_ds.dt_s)
+    m = Pinn(c, *fit_scaling(c, trajectories(sim_ds, "train", "6dof"), sim_ds.vehicle), vehicle=sim_ds.vehicle,
+             prior=prior)  # fmt: skip
+    d = m.field.describe()
+    floor = m.field.mass_floor.tolist()
+    for got, want, extra in zip(d["added_mass"], hp.added_mass, floor, strict=True):
+        assert got == pytest.approx(max(want, 1e-3 * 0.055) + extra, rel=1e-3)
+    assert d["quadratic_damping"] == pytest.approx(list(hp.quadratic_damping), rel=1e-3)
+    # the linear damping starts at the prior plus the floor (DAMPING_FLOOR of its unit)
+    unit = m.field.damping_unit.tolist()
+    for got, want, u in zip(d["linear_damping"], hp.linear_damping, unit, strict=True):
+        assert got == pytest.approx(want + 1e-3 * u, rel=1e-3)
+
+
+def test_state_rate_uses_the_kinematics(sim_ds):
+    """The fossen model's ẋ is eq (1)/(3) for η and its own ν̇ (the rollout is the mlp model's)."""
+    for variant in VARIANTS:
+        m = random_model(variant, sim_ds, 0)
+        x = random_states(variant, sim_ds, 8, 0)
+        a = torch.full((8, 3), 0.1)
+        with torch.no_grad():
+            r = m.rate(x, a, a)
+        if variant == "6dof":
+            assert torch.allclose(r[:, :6], eta_rate(x[:, :6], x[:, 6:]))
+        else:
+            assert torch.allclose(r[:, :3], attitude_rate(x[:, :3], x[:, 3:]))
