@@ -243,3 +243,39 @@ def test_fp32_arbiter_is_element_by_element_and_refuses_nan() -> None:
     wild = exact * (1 + 2 * ARBITER_CEILING)
     assert not within_fp32_rounding(wild, wild, exact, scale, 1e-5)  # torch itself too far: no allowance
     assert relative_error(np.array([1.0, np.nan]), np.array([1.0, 1.0])) == math.inf
+
+
+@pytest.mark.parametrize("variant", ["6dof", "attitude"])
+def test_fossen_model_exports_with_parity_and_runs_in_the_runtime(variant: str, dataset_path: Path,
+                                                                  tmp_path: Path) -> None:  # fmt: skip
+    """The structured model through the same two graphs: batch layout (auto), channels refused, parity with torch,
+    and the fused graph's costs against the numpy rollout of its dynamics graph."""
+    from export.training import fit_scaling, trajectories
+    from runtime.dataset import load_dataset
+
+    ds = load_dataset(dataset_path)
+    torch.manual_seed(4)
+    c = PinnConfig(variant=variant, model="fossen", substeps=2, hidden_layers=2, width=16)
+    pinn = Pinn(c, *fit_scaling(c, trajectories(ds, "train", variant), ds.vehicle), vehicle=ds.vehicle)
+    with torch.no_grad():  # away from the near-zero initial heads, so that the check compares a working model
+        for net in (pinn.field.trunk, pinn.field.gain_net):
+            net[-1].weight.normal_(0.0, 0.3)
+    pinn.eval()
+    with pytest.raises(LayoutError, match="batch"):
+        rollout_graph(pinn, "channels", H)
+    recorded = recorded_samples(dataset_path, variant)
+    dyn = export_graph(pinn, "dynamics", tmp_path / "f.dyn.onnx", ExportConfig(horizon=H), PROVENANCE)
+    roll = export_graph(pinn, "rollout", tmp_path / "f.roll.onnx", ExportConfig(horizon=H, layout="batch"), PROVENANCE)
+    for kind, path in (("dynamics", dyn), ("rollout", roll)):
+        errors = verify_graph(pinn, kind, path, ExportConfig(horizon=H, layout="batch"), recorded)  # raises beyond
+        assert max(v for k, v in errors.items() if kind == "dynamics" or k.endswith("costs")) <= 1e-5, errors
+    case = rollout_cases(pinn, H, 32, seed=2, recorded=None)[0].feeds
+    weights = CostWeights(tuple(case["q_s"].tolist()), tuple(case["q_a"].tolist()), tuple(case["q_v"].tolist()))
+    with open_model(roll, Expectation("rollout", variant, dt_s=1.0, layout="batch", horizon=H)) as rollout_model, \
+            open_model(dyn, Expectation("dynamics", variant, dt_s=1.0)) as dynamics:  # fmt: skip
+        assert rollout_model.metadata.fields["model_config"]["model"] == "fossen"
+        costs = rollout_model.score(case["x0"], case["actions"], case["reference"], case["a_prev"], weights)
+        m = dynamics.metadata
+        ref, _ = score(RolloutSpec(m.variant, m.feature_names, m.dt_s, m.substeps), dynamics.evaluate, case["x0"],
+                       case["actions"], case["reference"], case["a_prev"], *weights.arrays(np.float64))  # fmt: skip
+    assert relative_error(costs, ref) <= 1e-5 and np.ptp(costs) > 1e-3 * np.abs(costs).max()

@@ -62,11 +62,24 @@ def test_bench_prints_one_table(monkeypatch, capsys, tmp_path):
 
     monkeypatch.setattr(bench, "datasets", tiny)
     argv = ["--vehicles", "micro_auv", "--plant-variants", "1", "--model-variants", "6dof", "--epochs", "1",
-            "--out", str(tmp_path / "t.md")]  # fmt: skip
+            "--structures", "mlp", "--out", str(tmp_path / "t.md")]  # fmt: skip
     assert bench.main(argv) == 0
     out = capsys.readouterr().out
-    assert "| micro_auv | 6dof | default | 0 | 2 |" in out and "| micro_auv-p0 | 6dof |" in out
+    assert "| micro_auv | as generated | 6dof | mlp | default | 0 | 2 |" in out and "| micro_auv-p0 | as gen" in out
     assert "2 trainings of 1 epochs" in out and (tmp_path / "t.md").read_text().count("\n") == 4
     assert bench.main(["--ablation", "no-floor", "--vehicles", "micro_auv", "--plant-variants", "0",
-                       "--epochs", "1"]) == 0  # fmt: skip
-    assert "| micro_auv | 6dof | no-floor | 0 |" in capsys.readouterr().out
+                       "--epochs", "1", "--envelope"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    for split, structure in (("as generated", "mlp"), ("out of envelope", "fossen")):
+        assert f"| micro_auv | {split} | 6dof | {structure} | no-floor | 0 |" in out
+    assert "4 trainings of 1 epochs" in out
+
+
+def test_the_envelope_split_tests_on_the_faster_runs():
+    ds = generate(GeneratorConfig(n_trajectories=6, duration_s=10.0, n_train=3, n_val=1, seed=2))
+    out = bench.envelope_split(ds)
+    thrust = ds["action"][..., 0].mean(1)
+    split = out.header["split"]
+    assert sorted(split["train"] + split["test"]) == list(range(6)) and split["val"] == []
+    assert thrust[split["train"]].max() <= thrust[split["test"]].min()
+    assert ds.header["split"] != split and out.arrays is ds.arrays

@@ -10,6 +10,11 @@ ran-away forecasts (non-finite or out of bound, `export.evaluation`), the test t
 envelope, the RK4 sub-steps chosen, the spike rollbacks, the largest pre-clip gradient norm of the first 5 epochs
 and the training time.
 
+Each cell is trained with every `--structures` model (the paper's mlp, the structured fossen one). `--envelope`
+adds, per vehicle and variant, the out-of-envelope split: all runs sorted by their mean thrust command, the slower
+half trains (validation carved from it) and the faster half is the test split, so that every test forecast leaves
+the speeds the model was trained on.
+
 `--ablation` trains instead each guard turned off in turn (6dof only), on the same vehicles and seeds.
 The defaults are a quick look (1 seed, 30 epochs, 1 plant variant); `--full` is the targets' budget (3 seeds,
 300 epochs, 3 plant variants): 30 trainings of the default 300 epochs, hours on a CPU.
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import logging
 import sys
 import time
@@ -28,6 +34,7 @@ import numpy as np
 import torch
 
 from export.evaluation import compare_envelope, evaluate, noise_levels, score
+from export.model import MODELS
 from export.training import TrainConfig, trajectories
 from runtime.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
 from runtime.dataset import Dataset
@@ -85,13 +92,23 @@ def datasets(vehicle: Vehicle, seed: int) -> dict[str, Dataset]:
     return {"6dof": generate(sim, vehicle), "attitude": generate(field, vehicle)}
 
 
-def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dict[str, Any]) -> dict[str, Any]:
-    """auv-train's defaults (with `overrides` of TrainConfig fields, or "substeps") on ds, then the test forecast;
-    the table's row."""
+def envelope_split(ds: Dataset) -> Dataset:
+    """ds with its runs re-split by speed: the half with the lower mean thrust command trains, the faster half is
+    the test split (no val split: training carves one from the slow half)."""
+    order = np.argsort(ds["action"][..., 0].mean(1), kind="stable")
+    half = len(order) // 2
+    split = {"train": sorted(int(i) for i in order[:half]), "val": [], "test": sorted(int(i) for i in order[half:])}
+    return Dataset(header={**ds.header, "split": split}, arrays=ds.arrays)
+
+
+def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dict[str, Any],
+               structure: str = "mlp") -> dict[str, Any]:  # fmt: skip
+    """auv-train's defaults (with `overrides` of TrainConfig fields, or "substeps") for the `structure` model on ds,
+    then the test forecast; the table's row."""
     parser = argparse.ArgumentParser()
     train_cli.add_model_args(parser)
     train_cli.add_train_args(parser)
-    args = parser.parse_args(["--variant", variant])
+    args = parser.parse_args(["--variant", variant, "--structure", structure])
     over = dict(overrides)
     substeps_over = over.pop("substeps", None)
     if over.get("warmup_epochs", 0) < 0:
@@ -121,12 +138,14 @@ def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dic
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| vehicle | variant | guards | seed | RK4 sub-steps | pooled R² | per-traj median | per-traj mean | "
-             "pooled vs true rates | ran away | out of envelope | rollbacks | early grad norm | train time |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| vehicle | split | variant | model | guards | seed | RK4 sub-steps | pooled R² | per-traj median | "
+             "per-traj mean | pooled vs true rates | ran away | out of envelope | rollbacks | early grad norm | "
+             "train time |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         true = f"{r['pooled_true']:.3f}" if "pooled_true" in r else "—"
-        lines.append(f"| {r['vehicle']} | {r['variant']} | {r['guards']} | {r['seed']} | {r['substeps']} | "
+        lines.append(f"| {r['vehicle']} | {r['split']} | {r['variant']} | {r['structure']} | {r['guards']} | "
+                     f"{r['seed']} | {r['substeps']} | "
                      f"{r['pooled']:.3f} | {r['median']:.3f} | {r['mean']:.3f} | {true} | {r['ran_away']} of "
                      f"{r['n_test']} | {r['out_of_envelope']} | {r['rollbacks']} | {r['grad_norm']:.0f} | "
                      f"{r['train_s']:.0f} s |")  # fmt: skip
@@ -142,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="perturbed micro-AUV plants (±30 %% per coefficient), 0..16")
     parser.add_argument("--model-variants", nargs="+", choices=("6dof", "attitude"), default=["6dof", "attitude"],
                         help="model variants")  # fmt: skip
+    parser.add_argument("--structures", nargs="+", choices=MODELS, default=list(MODELS),
+                        help=f"models trained in every cell (default: {' '.join(MODELS)})")
+    parser.add_argument("--envelope", action="store_true",
+                        help="add the out-of-envelope split per vehicle and variant (slower half of the runs by "
+                             "thrust trains, faster half tests)")
     parser.add_argument("--seeds", type=int_arg(1, 100), default=1, help="training seeds per cell (0, 1, …)")
     parser.add_argument("--epochs", type=int_arg(1, 1_000_000), default=30, help="epochs per training")
     parser.add_argument("--full", action="store_true",
@@ -170,14 +194,17 @@ def run(args: argparse.Namespace) -> int:
     calls, labels = [], []
     for vehicle in vehicles(args.vehicles, n_plants):
         data = datasets(vehicle, args.data_seed)
-        for variant in variants:
+        splits = ("as generated", "out of envelope") if args.envelope else ("as generated",)
+        for split, variant, structure in itertools.product(splits, variants, args.structures):
+            ds = data[variant] if split == "as generated" else envelope_split(data[variant])
             for label, over in guards.items():
                 if args.time_per_cell > 0:
                     over = {**over, "time_budget_s": args.time_per_cell}
                 for seed in range(seeds):
-                    calls.append({"ds": data[variant], "variant": variant, "seed": seed, "epochs": epochs,
-                                  "overrides": over})  # fmt: skip
-                    labels.append({"vehicle": vehicle.name, "variant": variant, "guards": label, "seed": seed})
+                    calls.append({"ds": ds, "variant": variant, "seed": seed, "epochs": epochs, "overrides": over,
+                                  "structure": structure})  # fmt: skip
+                    labels.append({"vehicle": vehicle.name, "split": split, "variant": variant,
+                                   "structure": structure, "guards": label, "seed": seed})  # fmt: skip
     results = run_tasks(train_cell, calls, workers=args.workers, ray_address=args.ray_address, what="cells",
                         on_result=lambda i, r: print(table([{**r, **labels[i]}]).splitlines()[-1], flush=True))
     rows: list[dict[str, Any]] = [{**r, **lab} for r, lab in zip(results, labels, strict=True)]

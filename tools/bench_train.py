@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vehicle", default="micro_auv",
                         help=f"vehicle file or built-in name ({', '.join(builtin_vehicles())}) (default: micro_auv)")
     parser.add_argument("--variant", choices=("6dof", "attitude"), default="6dof", help="model variant (default: 6dof)")
-    parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS),
+    parser.add_argument("--structures", nargs="+", choices=MODELS, default=list(MODELS),
                         help=f"models to time (default: {' '.join(MODELS)})")
     parser.add_argument("--epochs", type=int_arg(1, 100), default=3, help="epochs timed per model (default: 3)")
     parser.add_argument("--batch-size", type=int_arg(1, 65536),
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{torch.get_num_threads()} thread(s)")  # fmt: skip
         print("| model | batches | sub-steps | evaluations / epoch | epoch (s) | floor (s) | epoch / floor |")
         print("|---|---|---|---|---|---|---|")
-        for model in args.models:
+        for model in args.structures:
             r = bench(model, args.variant, args.vehicle, args.epochs, args.batch_size)
             print(f"| {model} | {r['batches']:.0f} | {r['substeps']:.0f} | {r['evaluations']:,.0f} | "
                   f"{r['epoch_s']:.2f} | {r['floor_s']:.2f} | {r['ratio']:.1f}x |", flush=True)  # fmt: skip

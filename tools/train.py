@@ -139,7 +139,7 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model (PinnConfig)")
     g.add_argument("--variant", choices=("6dof", "attitude"), default="6dof",
                    help="6dof: [η, ν] from a simulation-profile dataset; attitude: [φ, θ, ψ, p, q, r] (no DVL)")
-    g.add_argument("--model", choices=MODELS, default="mlp",
+    g.add_argument("--structure", choices=MODELS, default="mlp",
                    help="mlp: the paper's network (ν̇ and τ as outputs); fossen: Fossen's equations of motion with "
                         "the rigid body and restoring forces from the vehicle file, added mass, damping and control "
                         "forces learned and passive (cannot run away)")
@@ -197,7 +197,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
 def model_config(args: argparse.Namespace, dt_s: float, substeps: int | None = None) -> PinnConfig:
     """The model settings of the command line; `substeps` replaces --substeps (needed where it is "auto")."""
     paper = args.paper_inputs
-    return PinnConfig(variant=args.variant, model=args.model, hidden_layers=args.hidden_layers, width=args.width,
+    return PinnConfig(variant=args.variant, model=args.structure, hidden_layers=args.hidden_layers, width=args.width,
                       activation=args.activation, attitude_inputs=not (paper or args.no_attitude_inputs),
                       fin_inputs="held" if paper else args.fin_inputs, nu_dot_from_tau=args.nu_dot_from_tau,
                       substeps=args.substeps if substeps is None else substeps, dt_s=dt_s)  # fmt: skip
