@@ -495,7 +495,7 @@ class Trainer:
                 rec = self._epoch(t0)
                 if self._spike(rec):
                     if len(self.rollbacks) >= tc.max_rollbacks:
-                        stopped = self._give_up(rec, completed)
+                        stopped = self._give_up(rec, completed, first)
                         break
                     self._roll_back(rec, completed)
                     continue
@@ -619,13 +619,16 @@ class Trainer:
         log.warning("epoch %d: loss %.4g is a spike: back to epoch %d's weights, step size x%g from here",
                     self.epoch + 1, rec["loss"], self.epoch, self.lr_scale)  # fmt: skip
 
-    def _give_up(self, rec: dict[str, float], good: dict[str, Any]) -> str:
+    def _give_up(self, rec: dict[str, float], good: dict[str, Any], first: int) -> str:
         """max_rollbacks are spent: undo the epoch just run and stop there (the best validated weights, or the last
-        good epoch's, are what the run ends with); the reason, for the log and TrainResult.stopped."""
-        why = (f"epoch {self.epoch}: the loss became {rec['loss']:.4g}"
-               f"{' (diverged)' if not math.isfinite(rec['loss']) else ' (a spike)'} after {len(self.rollbacks)} "
-               f"rollbacks with a lower step size; stopped with the weights of epoch "
-               f"{self.selection.get('epoch', good['epoch'])}")  # fmt: skip
+        good epoch's, are what the run ends with); the reason, for the log and TrainResult.stopped.
+        TrainingDataError when this run has no epoch of its own to end with (it failed in its first)."""
+        what = (f"epoch {self.epoch}: the loss became {rec['loss']:.4g}"
+                f"{' (diverged)' if not math.isfinite(rec['loss']) else ' (a spike)'} after {len(self.rollbacks)} "
+                f"rollbacks with a lower step size")  # fmt: skip
+        if good["epoch"] <= first and not self.selection:
+            raise TrainingDataError(f"{what}: no epoch trained to keep")
+        why = f"{what}; stopped with the weights of epoch {self.selection.get('epoch', good['epoch'])}"
         wall_s = self.wall_s
         self.model.load_state_dict(good["model"])
         self.opt.load_state_dict(copy.deepcopy(good["opt"]))

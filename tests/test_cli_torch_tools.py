@@ -186,7 +186,8 @@ def test_train_ctrl_c_keeps_the_last_completed_epoch_to_resume_from(files: dict[
 def test_train_failure_leaves_a_good_checkpoint(files: dict[str, Path], tmp_path: Path,
                                                 monkeypatch: pytest.MonkeyPatch,
                                                 capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
-    """A loss that diverges after a periodic checkpoint: M untouched (the periodic one went to M.last.pt)."""
+    """A loss that diverges in the run's first epoch: exit 2, M untouched. One that diverges later: the run ends
+    with the last good epoch's weights and says why (a guard never turns a training into no model)."""
     argv = [str(files["sim"]), "--out", str(tmp_path / "m.pt"), *TINY, "--no-progress"]
     assert train.main([*argv, "--epochs", "2"]) == 0
     good = listing(tmp_path)
@@ -197,17 +198,26 @@ def test_train_failure_leaves_a_good_checkpoint(files: dict[str, Path], tmp_path
     real_config, real_loss = train.train_config, Trainer.window_loss
     monkeypatch.setattr(train, "train_config", lambda args: TrainConfig(**{**real_config(args).as_dict(),
                                                                            "checkpoint_every": 1}))  # fmt: skip
+    diverge_from = {"epoch": 0}
 
     def diverge(self: Trainer, *args: object) -> tuple[torch.Tensor, dict[str, float]]:
         loss, parts = real_loss(self, *args)
-        return (loss * math.nan, parts) if self.epoch >= 2 else (loss, parts)
+        return (loss * math.nan, parts) if self.epoch >= diverge_from["epoch"] else (loss, parts)
 
     monkeypatch.setattr(Trainer, "window_loss", diverge)
+    capsys.readouterr()
     assert train.main([*argv, "--epochs", "4"]) == 2
-    assert "epoch 3: the loss became nan (diverged)" in capsys.readouterr().err
+    assert "epoch 1: the loss became nan (diverged) after 8 rollbacks" in capsys.readouterr().err
+    assert listing(tmp_path) == good
+    diverge_from["epoch"] = 2
+    assert train.main([*argv, "--epochs", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "stopped after epoch 2: epoch 3: the loss became nan (diverged)" in out
+    assert "stopped with the weights of epoch 2" in out
     after = listing(tmp_path)
-    assert after.pop("m.pt") == good["m.pt"]
-    assert list(after) == ["m.last.pt"] and load_checkpoint(tmp_path / "m.last.pt").epoch == 2
+    assert list(after) == ["m.pt"] and after["m.pt"] != good["m.pt"]
+    kept = load_checkpoint(tmp_path / "m.pt")
+    assert kept.epoch == 2 and all(torch.isfinite(p).all() for p in kept.model.parameters())
 
 
 def test_train_without_progress_bar_prints_a_line_per_monitored_epoch(files: dict[str, Path], tmp_path: Path,
