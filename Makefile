@@ -47,6 +47,7 @@ bench: $(STAMP)
 	$(VENV)/bin/auv-bench-datagen
 	$(VENV)/bin/auv-bench-link
 	$(VENV)/bin/auv-bench-inference
+	$(VENV)/bin/auv-bench-train
 
 # the flight-log chain on the second vehicle (docs/flight_logs.md): sysid flights on the board -> auv-import ->
 # auv-train --variant attitude -> auv-eval -> auv-export -> MPPI closed loop; settings in tools/flight_demo.sh

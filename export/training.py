@@ -216,6 +216,9 @@ def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
                 0, 1, 2)  # fmt: skip
     else:
         x, nu_dot, angles = np.concatenate([d["att"], d["rates"]], -1), d["rates_dot"], (0, 1, 2)
+    if x.shape[0] == 0:
+        sizes = ", ".join(f"{k} {len(v)}" for k, v in ds.header["split"].items())
+        raise TrainingDataError(f"the dataset has no {split} trajectories ({sizes})")
     x_true = np.concatenate([d["att"], d["rates_true"]], -1) if "rates_true" in d else None
     a = d["action"]
     for name, arr in (("state", x), ("action", a), ("derivative label", nu_dot)):

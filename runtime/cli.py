@@ -157,12 +157,16 @@ def run_main(prog: str, body: Callable[[], int], errors: tuple[type[BaseExceptio
         return fail(prog, exc)
 
 
-def check_output_file(path: str | os.PathLike[str], option: str = "--out") -> Path:
+def check_output_file(path: str | os.PathLike[str], option: str = "--out",
+                      inputs: Sequence[str | os.PathLike[str] | None] = ()) -> Path:  # fmt: skip
     """Refuse, before any work, an output file path that cannot be written: an existing folder, a parent that is
-    a file. Creates the parent folders."""
+    a file, or one of the tool's `inputs` (a successful run would destroy it). Creates the parent folders."""
     p = Path(path)
     if p.is_dir():
         raise OutputError(f"{option} {p}: is a folder; expected a file path")
+    for given in inputs:
+        if given is not None and _same_file(p, Path(given)):
+            raise OutputError(f"{option} {p}: is an input of this run ({given}); name another file")
     for parent in p.parents:
         if parent.exists() and not parent.is_dir():
             raise OutputError(f"{option} {p}: {parent} is not a folder")
@@ -173,6 +177,13 @@ def check_output_file(path: str | os.PathLike[str], option: str = "--out") -> Pa
     if not os.access(p.parent, os.W_OK):
         raise OutputError(f"{option} {p}: folder {p.parent} is not writable")
     return p
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
 
 
 def check_output_dir(path: str | os.PathLike[str], option: str = "--out-dir") -> Path:

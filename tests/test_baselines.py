@@ -144,6 +144,10 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
     assert res["horizon"] == 3 and res["starts"] == len(steps["t_s"]) - 3 and res["hold_starts"] == 0
     head = res["channels"]["heading"]
     assert len(head["rms"]) == 3 and all(np.isfinite(head["rms"])) and head["rms_hold"] == [None] * 3
+    kept, steps_csv = ckpt.read_bytes(), (tmp_path / "cl" / "steps.csv").read_bytes()
+    for given in (ckpt, tmp_path / "cl" / "steps.csv"):  # an input as the output: refused, kept
+        assert horizon_error.main([str(tmp_path / "cl"), str(ckpt), "--out", str(given)]) == 2
+    assert ckpt.read_bytes() == kept and (tmp_path / "cl" / "steps.csv").read_bytes() == steps_csv
     (tmp_path / "cl" / "truth.csv").unlink()
     assert horizon_error.main([str(tmp_path / "cl"), str(ckpt)]) == 2
     run = _closed_loop(tmp_path, "--controller", "oracle-mppi", "--variant", "attitude", "--vehicle", "micro_auv",

@@ -10,6 +10,7 @@ import pytest
 from runtime.cli import atomic_output, run_main
 from tools import closed_loop, datagen, eigen, plot_dataset, traps
 
+ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trajectories", "3", "--train", "1", "--val", "0", "--duration", "4", "--no-progress"]
 
 
@@ -68,6 +69,11 @@ def test_datagen_checks_the_output_path_before_any_work(tmp_path: Path, monkeypa
     (tmp_path / "file").write_text("x")
     assert datagen.main([*SMALL, "--out", str(tmp_path / "file" / "x.npz")]) == 2
     assert "is not a folder" in capsys.readouterr().err and not called
+    vehicle = tmp_path / "v.toml"  # the vehicle file given as the output
+    vehicle.write_bytes((ROOT / "runtime" / "vehicles" / "micro_auv.toml").read_bytes())
+    assert datagen.main([*SMALL, "--vehicle", str(vehicle), "--out", str(vehicle)]) == 2
+    assert "is an input of this run" in capsys.readouterr().err and not called
+    assert vehicle.read_bytes() == (ROOT / "runtime" / "vehicles" / "micro_auv.toml").read_bytes()
 
 
 def test_datagen_failure_or_ctrl_c_leaves_the_good_dataset(small_dataset: Path, tmp_path: Path, monkeypatch,

@@ -36,6 +36,8 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     header = {**field.header, "generator": {k: v for k, v in field.header["generator"].items()
                                             if k != "derivative_window_s"}}  # fmt: skip
     paths["no_window"] = save_dataset(Dataset(header=header, arrays=field.arrays), d / "no_window.npz")
+    no_test = {**sim.header, "split": {**sim.header["split"], "test": []}}
+    paths["no_test"] = save_dataset(Dataset(header=no_test, arrays=sim.arrays), d / "no_test.npz")
     torch.manual_seed(0)
     paths["ckpt"] = save_checkpoint(d / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8)),
                                     dataset={"sha256": sim.content_sha256}, train_config={}, epoch=3)  # fmt: skip
@@ -77,6 +79,8 @@ BAD_INPUTS = [
     ("auv-train", ["{text_npz}", "--out", "{tmp}/m.pt"], "text.npz"),
     ("auv-train", ["{trunc_npz}", "--out", "{tmp}/m.pt"], "trunc.npz"),
     ("auv-train", ["{field}", "--out", "{tmp}/m.pt"], "simulation"),
+    ("auv-train", ["{no_test}", "--out", "{tmp}/m.pt"], "no_test.npz: the dataset has no test trajectories (train 2, "),
+    ("auv-eval", ["{ckpt}", "{no_test}"], "no_test.npz: the dataset has no test trajectories"),
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--test-data", "{tmp}/missing.npz"], "missing.npz"),
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--lr", "nan"], "--lr nan"),
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--time-budget", "-1"], "--time-budget -1"),
@@ -218,6 +222,25 @@ def test_train_failure_leaves_a_good_checkpoint(files: dict[str, Path], tmp_path
     assert list(after) == ["m.pt"] and after["m.pt"] != good["m.pt"]
     kept = load_checkpoint(tmp_path / "m.pt")
     assert kept.epoch == 2 and all(torch.isfinite(p).all() for p in kept.model.parameters())
+
+
+def test_an_input_given_as_the_output_is_refused_and_kept(files: dict[str, Path], tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """A successful run would destroy it: auv-train's dataset, auv-eval's checkpoint or dataset as --out."""
+    for path in ("sim", "ckpt"):  # copies: the module's files stay as they are for the other tests
+        (tmp_path / files[path].name).write_bytes(files[path].read_bytes())
+    sim, ckpt = tmp_path / files["sim"].name, tmp_path / files["ckpt"].name
+    before = listing(tmp_path)
+    for tool, argv, given in (("auv-train", [str(sim), *TINY, "--epochs", "1", "--out", str(sim)], sim),
+                              ("auv-train", [str(sim), "--test-data", str(ckpt), "--out", str(ckpt)], ckpt),
+                              ("auv-eval", [str(ckpt), str(sim), "--out", str(ckpt)], ckpt),
+                              ("auv-eval", [str(ckpt), str(sim), "--out", str(tmp_path / "." / sim.name)], sim)):
+        capsys.readouterr()
+        assert run_tool(tool, argv) == 2, (tool, argv)
+        err = capsys.readouterr().err.strip()
+        assert f"{tool}: error: --out " in err and f"is an input of this run ({given})" in err
+        assert len(err.splitlines()) == 1
+        assert listing(tmp_path) == before, (tool, argv)
 
 
 def test_train_without_progress_bar_prints_a_line_per_monitored_epoch(files: dict[str, Path], tmp_path: Path,

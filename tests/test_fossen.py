@@ -104,14 +104,15 @@ def test_energy_cannot_grow_without_input(variant, seed, sim_ds):
     assert torch.allclose(((c * weight) ** 2).sum((1, 2)), m.field.coriolis_norm2(nu, mass), rtol=1e-4)
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize(("variant", "seed"), [("6dof", 0), ("attitude", 1)])
 def test_forecast_energy_falls_and_stays_bounded(variant, seed, sim_ds):
     """Along RK4 forecasts (the model's own step): with zero command the energy never rises beyond rounding; under
-    any command inside the actuator ranges a 1000-step forecast stays finite and its velocities bounded."""
+    any command inside the actuator ranges a 1000-step forecast stays finite and its velocities bounded. 512 random
+    states of one random model a call (the cost is the steps, not the batch)."""
+    n = 512
     m = random_model(variant, sim_ds, seed, gain=5.0)
-    x = random_states(variant, sim_ds, 256, seed)
-    zero = torch.zeros(256, 3)
+    x = random_states(variant, sim_ds, n, seed)
+    zero = torch.zeros(n, 3)
     with torch.no_grad():
         e0 = m.field.energy(x)
         scale = e0.abs() + 1.0
@@ -124,10 +125,10 @@ def test_forecast_energy_falls_and_stays_bounded(variant, seed, sim_ds):
         act = sim_ds.vehicle.actuators
         amax = torch.tensor([act.thrust.max, act.elevator.max, act.rudder.max])
         g = torch.Generator().manual_seed(seed)
-        xx, prev = x, torch.zeros(256, 3)
+        xx, prev = x, torch.zeros(n, 3)
         peak = 0.0
         for _ in range(1000):
-            a = (torch.rand(256, 3, generator=g) * 2 - 1) * amax
+            a = (torch.rand(n, 3, generator=g) * 2 - 1) * amax
             xx, prev = m.step(xx, a, prev), a
             peak = max(peak, float(xx[:, -len(m.config.nu_names):].abs().max()))
         assert np.isfinite(peak) and peak < 100.0

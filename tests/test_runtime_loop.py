@@ -57,7 +57,10 @@ def test_runtime_drives_the_board_over_a_pty(tmp_path: Path) -> None:
     sent = np.array([[float(r[k]) for k in ("thrust", "elevator_rad", "rudder_rad")]
                      for r in csv.DictReader(open(log))])  # fmt: skip
     applied = np.loadtxt(cmd_log, delimiter=",", ndmin=2)[:, 1:]
-    assert board_stats["commands_applied"] == summary["commands_sent"] and board_stats["failsafe_entries"] == 0
+    # none while the runtime flew (its verdict above); the board's command timeout (3 board s, 0.3 wall s at
+    # --speed 10) may fire once after the final neutral command, while the runtime exits and the test stops the board
+    assert board_stats["commands_applied"] == summary["commands_sent"] and summary["failsafe_entries"] == 0
+    assert board_stats["failsafe_entries"] <= 1
     # what the controller decided is what the board applied (float32 on the wire), the neutral command last
     np.testing.assert_allclose(applied[:-1], sent, atol=1e-6)
     np.testing.assert_allclose(applied[-1], 0.0, atol=1e-9)

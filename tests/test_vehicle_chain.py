@@ -74,4 +74,8 @@ def test_mppi_flies_the_second_vehicle_within_its_own_limits(remus_model: Path, 
     assert np.abs(fins).max() <= remus.fin_max_rad.max() + 1e-9  # ±13.6°, not the micro-AUV's ±40°
     assert np.abs(np.diff(fins, axis=0)).max() <= remus.fin_slew_rad_s.max() * 1.0 + 1e-9
     np.testing.assert_allclose(thrust, math.sqrt(14 / 30) * 1525.0)  # the default: 14/30 of the largest thrust
-    assert stats["commands_applied"] == len(rows) + 1 and stats["failsafe_entries"] == 0
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    # none while the runtime flew; the board's command timeout (0.3 wall s at --speed 10) may fire once after the
+    # final neutral command, while the runtime exits and the test stops the board
+    assert stats["commands_applied"] == len(rows) + 1 and summary["failsafe_entries"] == 0
+    assert stats["failsafe_entries"] <= 1 and run.stderr.splitlines()[-1].startswith("auv-runtime: verdict: valid run")

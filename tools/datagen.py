@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    out = check_output_file(args.out)
+    out = check_output_file(args.out, inputs=(args.vehicle,))  # a vehicle file given as --out
     vehicle = load_vehicle(args.vehicle)
     HydroParams.from_vehicle(vehicle)  # the simulator needs its coefficients: refuse a file without, before work
     base = GeneratorConfig.default(args.profile)

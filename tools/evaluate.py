@@ -195,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         test = trajectories(ds, "test", model.config.variant)
     except TrainingDataError as exc:
         raise TrainingDataError(f"{args.data}: {exc}") from exc
-    json_path = check_output_file(args.out) if args.out else None
+    json_path = check_output_file(args.out, inputs=(args.checkpoint, args.data)) if args.out else None
     plot_dir = check_output_dir(args.out_dir) if args.out_dir else None
     scores, pred = evaluate_model(model, test, ds.header)
     c = model.config

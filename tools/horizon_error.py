@@ -107,8 +107,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    out = check_output_file(args.out) if args.out else None
-    res = horizon_errors(Path(args.run), args.checkpoint, args.horizon)
+    run = Path(args.run)
+    inputs = (args.checkpoint, run / "steps.csv", run / "truth.csv")
+    out = check_output_file(args.out, inputs=inputs) if args.out else None
+    res = horizon_errors(run, args.checkpoint, args.horizon)
     print(f"{res['variant']} model {args.checkpoint} along {args.run}: {res['starts']} starts "
           f"({res['hold_starts']} in hold windows), from the true state with the commands sent")  # fmt: skip
     print("| channel | " + " | ".join(f"{h + 1}" for h in range(res["horizon"])) + " |")

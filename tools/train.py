@@ -40,6 +40,7 @@ from export.training import (
     TrainConfig,
     TrainConfigError,
     Trainer,
+    TrainingDataError,
     TrainingInterrupted,
     TrainResult,
     dataset_record,
@@ -218,8 +219,11 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 def load_pair(data: str, test_data: str | None, variant: str) -> tuple[Dataset, Dataset]:
     ds = load_dataset(data)
     test_ds = load_dataset(test_data) if test_data else ds
-    trajectories(ds, "train", variant)
-    trajectories(test_ds, "test", variant)
+    for path, d, split in ((data, ds, "train"), (test_data or data, test_ds, "test")):
+        try:
+            trajectories(d, split, variant)
+        except TrainingDataError as exc:
+            raise TrainingDataError(f"{path}: {exc}") from exc
     return ds, test_ds
 
 
@@ -356,7 +360,7 @@ def train(args: argparse.Namespace) -> int:
     """auv-train's work once the command line is parsed: every input checked before the first epoch."""
     if args.ensemble > 1 and args.resume:
         raise TrainConfigError("--resume continues one network; it cannot be combined with --ensemble")
-    out = check_output_file(args.out)
+    out = check_output_file(args.out, inputs=(args.data, args.test_data))
     resume = load_checkpoint(args.resume, variant=args.variant) if args.resume else None
     torch.set_num_threads(args.torch_threads)
     ds, test_ds = load_pair(args.data, args.test_data, args.variant)
