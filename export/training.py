@@ -565,6 +565,7 @@ class Trainer:
         the epoch's mean losses and pre-clip gradient norms (mean and largest). A non-finite batch loss ends the
         epoch there, with a non-finite mean (the spike guard undoes it, or it raises)."""
         tc = self.tc
+        start = time.perf_counter()
         lr = tc.lr_at(self.epoch) * self.lr_scale
         steps = tc.steps_at(self.epoch)
         for g in self.opt.param_groups:
@@ -593,7 +594,8 @@ class Trainer:
         self.epoch += 1
         self.wall_s = time.perf_counter() - t0
         rec = {k: v / n_batches for k, v in sums.items()}
-        rec.update(epoch=float(self.epoch), wall_s=self.wall_s, lr=lr, steps=float(steps),
+        rec.update(epoch=float(self.epoch), wall_s=self.wall_s, epoch_s=time.perf_counter() - start, lr=lr,
+                   steps=float(steps),
                    grad_norm=float(np.mean(norms)), grad_norm_max=float(np.max(norms)))  # fmt: skip
         if not math.isfinite(rec["loss"]) and tc.spike_factor == 0:
             raise TrainingDataError(f"epoch {self.epoch}: the loss became {rec['loss']} (diverged)")

@@ -5,6 +5,7 @@ temporary file beside it. The tools run in-process on tiny datasets and models."
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -160,7 +161,9 @@ def test_train_ctrl_c_keeps_the_last_completed_epoch_to_resume_from(files: dict[
     assert train.main([*argv, "--out", str(good)]) == 0
     before = good.read_bytes()
     assert train.main([*argv, "--out", str(tmp_path / "full.pt")]) == 0  # the same run, uninterrupted
-    capsys.readouterr()
+    out = capsys.readouterr().out  # where the time went: Adam steps, and the rest
+    assert re.search(r"s an epoch: [0-9.]+ s in 4 epochs of Adam steps \([0-9.]+ s each\), [0-9.]+ s in the "
+                     r"monitor", out)  # fmt: skip
     real = Trainer.window_loss
     calls = [0]
 

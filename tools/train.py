@@ -392,8 +392,13 @@ def train(args: argparse.Namespace) -> int:
           f"state {last.get('state', float('nan')):.4g})")  # fmt: skip
     if res.stopped:
         print(f"stopped after epoch {res.epochs_done}: {res.stopped}")
+    done = res.history[len(resume.history) if resume else 0:]
+    in_epochs = sum(h.get("epoch_s", 0.0) for h in done)
     print(f"training wall time {res.wall_s:.1f} s (this call {wall:.1f} s, {torch.get_num_threads()} thread(s)), "
-          f"{res.wall_s / max(res.epochs_done - (resume.epoch if resume else 0), 1):.2f} s an epoch")
+          f"{res.wall_s / max(res.epochs_done - (resume.epoch if resume else 0), 1):.2f} s an epoch: "
+          f"{in_epochs:.1f} s in {len(done)} epochs of Adam steps ({in_epochs / max(len(done), 1):.2f} s each), "
+          f"{res.wall_s - (resume.wall_s if resume else 0.0) - in_epochs:.1f} s in the monitor's forecasts and "
+          f"checkpoints")  # fmt: skip
     if res.time_to_target_s is not None:
         print(f"time to reach the {mc.variant} R² targets: {res.time_to_target_s:.1f} s (epoch {res.epoch_to_target})")
     else:
