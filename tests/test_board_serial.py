@@ -230,6 +230,23 @@ def test_bad_input_is_rejected_counted_and_never_applied(tmp_path) -> None:  # t
     assert any("non-finite" in t for t in texts) and any("rejected" in t for t in texts)
 
 
+def test_the_applied_command_log_survives_a_sigkill(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """--log is a black-box record: every applied command is on disk when the board is killed (no exit handler)."""
+    log = tmp_path / "applied.csv"
+    with running_board("--speed", str(SPEED), "--failsafe-timeout", "100", "--log", str(log)) as board:
+        with RawClient(board.path) as client:
+            client.heartbeat()
+            for k in range(20):
+                client.command(thrust_controls(0.01 * (k + 1)))
+                time.sleep(0.01)
+            seen = client.receive(0.5, {"SERVO_OUTPUT_RAW"})
+            assert seen
+            board.signal(signal.SIGKILL)
+            board.proc.wait(timeout=10)
+    rows = _command_log(log)
+    assert len(rows) == 20 and round(rows[-1][1], 4) == round(0.2 * 30, 4)
+
+
 def test_signing_rejects_unsigned_wrong_key_and_replayed_commands(tmp_path) -> None:  # type: ignore[no-untyped-def]
     key = bytes(range(32))
     key_file = tmp_path / "link.key"

@@ -231,7 +231,7 @@ def build_parser() -> OneLineParser:
                                        f"{', '.join(TRUTH_COLUMNS)} (what the sensors' noise hides; for scoring "
                                        "a closed loop)")  # fmt: skip
     p.add_argument("--log", help="append each applied command as CSV: board_time_s, thrust (in the vehicle's unit), "
-                                 "elevator_rad, rudder_rad")
+                                 "elevator_rad, rudder_rad; flushed at each row, so a crash loses none")
     p.add_argument("--exit-after", type=float_arg(0.0, 1e7, lo_open=True),
                    help="stop after this many wall seconds (default: run until SIGINT or SIGTERM)")  # fmt: skip
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
@@ -406,6 +406,7 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
         def log_command(t_s: float, c: ActuatorCommand) -> None:
             assert log_file is not None
             log_file.write(f"{t_s:.6f},{c.thrust!r},{c.elevator_rad!r},{c.rudder_rad!r}\n")
+            log_file.flush()  # a black-box record: kept through a crash (SIGKILL), as --tlog and --truth-log
 
         try:
             if args.port:
