@@ -87,6 +87,9 @@ logger = logging.getLogger(__name__)
 _SLIP_AFTER_S = 0.25  # wall seconds behind schedule after which the board stops catching up
 LOCKSTEP_RESEND_S = 0.5  # wall seconds between re-sends of the waiting tick's telemetry in lockstep
 SIGNING_SAVE_PERIOD_S = 1.0  # wall seconds between saves of a changed signing state
+# how much later than saved each signing stream resumes after a restart: what was accepted after the last save
+# before a crash (at most a save period, plus a late loop pass) is refused as a replay too
+SIGNING_RESTORE_MARGIN_S = 2.0 * SIGNING_SAVE_PERIOD_S
 
 
 class BoardConfigError(ValueError):
@@ -388,7 +391,8 @@ class Board:
                 self._save_signing_state()
                 self._next_signing_save = now + SIGNING_SAVE_PERIOD_S
             self._text_tokens = min(self.config.statustext_per_s, self._text_tokens)
-            deadline = min(next_tick, self._next_heartbeat, self._next_status, self._failsafe_wall())
+            deadline = min(next_tick, self._next_heartbeat, self._next_status, self._failsafe_wall(),
+                           self._next_signing_save if self._saved_signing is not None else math.inf)
             for msg in self.endpoint.receive(max(0.0, deadline - time.monotonic())):
                 self._handle(msg)
 

@@ -260,15 +260,21 @@ class MavEndpoint:
         """Our signing timestamp and the last accepted timestamp of each stream, to keep across restarts."""
         return SigningState(self.mav.signing.timestamp, dict(self.mav.signing.stream_timestamps))
 
-    def restore_signing_state(self, state: SigningState) -> None:
+    def restore_signing_state(self, state: SigningState, margin_s: float = 0.0) -> None:
         """Continue from a saved signing state (the signing guide: start from the larger of the clock and the saved
-        timestamp): a frame at or before a stream's saved timestamp is then a replay, however recent."""
+        timestamp): a frame at or before a stream's saved timestamp is then a replay, however recent.
+
+        margin_s: how much later than saved each stream resumes. A state saved every P seconds misses what was
+        accepted in the last P seconds before a crash (SIGKILL, power loss); with margin_s >= P those frames are
+        refused too, at the cost of refusing the sender's own new frames for at most margin_s after a restart
+        quicker than that."""
         if self.signing_key is None:
             raise ValueError("restore_signing_state: this endpoint has no signing key")
         signing = self.mav.signing
         signing.timestamp = max(signing.timestamp, state.timestamp)
+        margin = round(margin_s * 100_000)  # signing timestamps count 10 µs
         for stream, timestamp in state.streams.items():
-            signing.stream_timestamps[stream] = max(signing.stream_timestamps.get(stream, -1), timestamp)
+            signing.stream_timestamps[stream] = max(signing.stream_timestamps.get(stream, -1), timestamp + margin)
 
     def send(self, msg: mavlink2.MAVLink_message) -> bool:
         """Frame, sign and write one message; False when the port dropped it. Raises PortError."""

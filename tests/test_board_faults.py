@@ -7,10 +7,12 @@ the plant-fault test runs the firmware in this process on a pty it opens, with a
 from __future__ import annotations
 
 import math
+import signal
 import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import serial
 from pymavlink.dialects.v20 import common as mavlink2
@@ -243,3 +245,45 @@ def test_a_signed_command_recorded_before_a_restart_is_refused_after_it(tmp_path
         second = board.stop()
     assert second["link"]["replayed"] == 2 and second["commands_applied"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["board.signing", "link.key"]  # no temporary left
+
+
+def test_a_signed_command_accepted_just_before_a_sigkill_is_refused_after_the_restart(tmp_path: Path) -> None:
+    """The state is saved about once a second, so the last frames before a SIGKILL are not in the file: the board
+    resumes each stream SIGNING_RESTORE_MARGIN_S later than saved, and their replay is refused. The key holder's
+    own new commands (timestamps from its clock) get through once its clock passes that margin."""
+    key = bytes(range(32))
+    key_file, applied = tmp_path / "link.key", tmp_path / "applied.csv"
+    key_file.write_text(key.hex() + "\n")
+
+    def thrust_pwm_seen(client: RawClient, pwm: int) -> bool:
+        return any(m.servo4_raw == pwm for m in client.receive(0.05, {"SERVO_OUTPUT_RAW"}))
+
+    def fresh(client: RawClient) -> None:  # sign from the wall clock, as the runtime's endpoint does
+        client.mav.signing.timestamp = max(client.mav.signing.timestamp, int((time.time() - 1420070400) * 100_000))
+
+    for trial in range(3):  # a state file each: a fresh board and stream
+        state = tmp_path / f"board{trial}.signing"
+        args = ("--speed", "10", "--failsafe-timeout", "100", "--signing-key", str(key_file), "--signing-state",
+                str(state))  # fmt: skip
+        with running_board(*args) as board:
+            with RawClient(board.path, component_id=192, key=key) as client:
+                client.heartbeat()
+                wait_for(lambda: (s := load_signing_state(state)) is not None
+                         and s.streams.get((0, 1, 192), -1) >= client.mav.signing.timestamp - 1, 5.0)  # fmt: skip
+                time.sleep(0.1 * trial)  # 0.0–0.2 s after a save: the next one is most of a second away
+                recorded = [client.heartbeat(), client.command(thrust_controls(0.15))]  # 4.5 N: PWM 1560
+                wait_for(lambda: thrust_pwm_seen(client, 1560), 5.0)
+                board.signal(signal.SIGKILL)  # accepted, then the crash: no save on exit
+                board.proc.wait(timeout=10)
+        applied.unlink(missing_ok=True)
+        with running_board(*args, "--log", str(applied)) as board:
+            with serial.Serial(board.path, 115200) as attacker:
+                for frame in recorded:
+                    attacker.write(frame)
+            time.sleep(0.3)
+            with RawClient(board.path, component_id=192, key=key) as client:  # the key holder, retrying
+                wait_for(lambda: thrust_pwm_seen(client, 1580), 10.0,
+                         step=lambda: (fresh(client), client.heartbeat(), client.command(thrust_controls(0.2))))
+            second = board.stop()
+        thrusts = [round(row[1], 3) for row in np.loadtxt(applied, delimiter=",", ndmin=2)]
+        assert second["link"]["replayed"] >= 2 and 4.5 not in thrusts and 6.0 in thrusts, (trial, second, thrusts)

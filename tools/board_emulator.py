@@ -34,7 +34,7 @@ from typing import TextIO
 
 import numpy as np
 
-from firmware_bridge.board import Board, BoardConfig, BoardConfigError, PlantError
+from firmware_bridge.board import SIGNING_RESTORE_MARGIN_S, Board, BoardConfig, BoardConfigError, PlantError
 from firmware_bridge.endpoint import (
     MavEndpoint,
     SigningKeyError,
@@ -419,7 +419,7 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
             endpoint = MavEndpoint(port, config.system_id, config.component_id, key)
             endpoint.tlog = tlog
             if signing_state is not None:
-                endpoint.restore_signing_state(signing_state)
+                endpoint.restore_signing_state(signing_state, margin_s=SIGNING_RESTORE_MARGIN_S)
             board = Board(config, driven, endpoint, log_command if log_file else None, save)
             signal.signal(signal.SIGTERM, lambda *_: flags.update(stop=True))
             signal.signal(signal.SIGINT, lambda *_: flags.update(stop=True))
