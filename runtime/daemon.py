@@ -576,16 +576,26 @@ def build(cfg: RuntimeConfig) -> Setup:
     return Setup(cfg, vehicle, variant, dt_s, controller, plan, thrust, model, link)
 
 
-def stop_on_signals() -> Callable[[], bool]:
-    """Install SIGINT and SIGTERM handlers that ask the loop to stop; returns the question the loop asks."""
-    stopping = {"now": False}
+class StopFlag:
+    """The question the loop asks each tick (`stop()`: was SIGINT or SIGTERM received?) and which signal it was."""
 
-    def on_signal(signum: int, frame: object) -> None:
-        stopping["now"] = True
+    def __init__(self) -> None:
+        self.signum: int | None = None
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    return lambda: stopping["now"]
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    def on_signal(self, signum: int, frame: object) -> None:
+        self.signum = signum
+
+
+def stop_on_signals() -> StopFlag:
+    """Install SIGINT and SIGTERM handlers that ask the loop to stop. SIGTERM (a service stop) ends the run as the
+    mission's end does; SIGINT (Ctrl-C) does too, and the run then exits 130 (interrupted), whatever its verdict."""
+    flag = StopFlag()
+    signal.signal(signal.SIGINT, flag.on_signal)
+    signal.signal(signal.SIGTERM, flag.on_signal)
+    return flag
 
 
 def step_log_of(cfg: RuntimeConfig, variant: str) -> StepLog | None:
@@ -656,6 +666,10 @@ def fly(setup: Setup, step_log: StepLog | None, tlog: TlogWriter | None, gcs: Gr
            "telemetry_records": ls.telemetry_records}  # fmt: skip
     print(json.dumps({k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}))
     why = stats.verdict(cfg.status.max_overrun_fraction)
+    if getattr(stop, "signum", None) == signal.SIGINT:
+        print(f"auv-runtime: interrupted (Ctrl-C) after {stats.steps} steps of the "
+              f"{cfg.mission.duration_s:g} s mission; neutral command sent", file=sys.stderr)  # fmt: skip
+        return 130
     if why:
         print(f"auv-runtime: verdict: INVALID run: {'; '.join(why)}", file=sys.stderr)
         return DAEMON_EXIT_RUN_FAILED

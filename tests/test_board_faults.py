@@ -268,7 +268,7 @@ def test_a_signed_command_accepted_just_before_a_sigkill_is_refused_after_the_re
         with running_board(*args) as board:
             with RawClient(board.path, component_id=192, key=key) as client:
                 client.heartbeat()
-                wait_for(lambda: (s := load_signing_state(state)) is not None
+                wait_for(lambda path=state: (s := load_signing_state(path)) is not None
                          and s.streams.get((0, 1, 192), -1) >= client.mav.signing.timestamp - 1, 5.0)  # fmt: skip
                 time.sleep(0.1 * trial)  # 0.0–0.2 s after a save: the next one is most of a second away
                 recorded = [client.heartbeat(), client.command(thrust_controls(0.15))]  # 4.5 N: PWM 1560

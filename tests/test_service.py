@@ -53,9 +53,9 @@ def test_config_file_print_and_override(tmp_path: Path) -> None:
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "controller.sampels" in bad.stderr, bad.stderr
 
 
-def test_sigterm_neutral_logs_closed_exit_0_and_sigkill_leaves_both_logs(tmp_path: Path) -> None:
+def test_sigterm_neutral_exit_0_sigint_neutral_exit_130_sigkill_leaves_both_logs(tmp_path: Path) -> None:
     model = attitude_model(tmp_path)
-    for sig in (signal.SIGTERM, signal.SIGKILL):
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGKILL):
         log, tlog, applied = tmp_path / f"{sig.name}.csv", tmp_path / f"{sig.name}.tlog", tmp_path / f"{sig.name}.a"
         with running_board("--profile", "field", "--speed", "10", "--initial-thrust", "14", "--log",
                            str(applied)) as board:  # fmt: skip
@@ -74,9 +74,13 @@ def test_sigterm_neutral_logs_closed_exit_0_and_sigkill_leaves_both_logs(tmp_pat
                               capture_output=True, text=True, timeout=60)  # fmt: skip
         assert dump.stdout.count("ATTITUDE {") > 20 and dump.stdout.count("SET_ACTUATOR_CONTROL_TARGET {") >= 5
         last = np.loadtxt(applied, delimiter=",", ndmin=2)[-1]
-        if sig is signal.SIGTERM:
+        if sig is signal.SIGTERM:  # a service stop: the run ends as at the mission's end
             assert daemon.returncode == 0 and "verdict: valid run" in err, err
             np.testing.assert_allclose(last[1:], 0.0)  # the neutral command was the last one applied
+        elif sig is signal.SIGINT:  # Ctrl-C: interrupted, exit 130, never "valid run"
+            assert daemon.returncode == 130 and "verdict" not in err, err
+            assert err.strip().splitlines()[-1].startswith("auv-runtime: interrupted (Ctrl-C) after "), err
+            np.testing.assert_allclose(last[1:], 0.0)
         else:
             assert daemon.returncode == -signal.SIGKILL
 
