@@ -97,6 +97,9 @@ def load_checkpoint(path: str | Path, variant: str | None = None) -> Checkpoint:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch.load raises many types on a damaged archive; re-raised with the file named
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if path.suffix == ".npz" or "archive/data.pkl" in first or "inline_container" in first:
+            raise CheckpointError(f"{path}: not a checkpoint written by auv-train (a zip archive of another kind: "
+                                  f"a dataset .npz? checkpoints are auv-train's .pt)") from exc  # fmt: skip
         raise CheckpointError(f"{path}: not a checkpoint written by auv-train (corrupt: {first})") from exc
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a checkpoint written by auv-train (no format {FORMAT!r} entry)")

@@ -92,6 +92,8 @@ BAD_INPUTS = [
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--activation", "sigmoid"], "sigmoid"),
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--width", "0"], "--width 0"),
     ("auv-eval", ["{text_pt}", "{sim}"], "not a checkpoint written by auv-train"),
+    ("auv-eval", ["{sim}", "{sim}"], "sim.npz: not a checkpoint written by auv-train (a zip archive of another kind: "
+                                    "a dataset .npz?"),
     ("auv-eval", ["{ckpt}", "{sim}", "--substeps", "1000000"], "--substeps 1000000"),
     ("auv-eval", ["{ckpt}", "{text_npz}"], "text.npz"),
     ("auv-eval", ["{ckpt}", "{field}"], "field.npz"),
@@ -188,6 +190,11 @@ def test_train_ctrl_c_keeps_the_last_completed_epoch_to_resume_from(files: dict[
     for k, v in full.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v)
     assert {p.name for p in tmp_path.iterdir()} == {"m.pt", "m.last.pt", "full.pt", "resumed.pt"}
+    calls[0] = 0  # interrupted on a new output: it says so, not "unchanged"
+    monkeypatch.setattr(Trainer, "window_loss", window_loss)
+    assert train.main([*argv, "--out", str(tmp_path / "new.pt")]) == 130
+    assert capsys.readouterr().err.strip().endswith(f"{tmp_path / 'new.pt'} was not written")
+    assert not (tmp_path / "new.pt").exists()
 
 
 def test_train_failure_leaves_a_good_checkpoint(files: dict[str, Path], tmp_path: Path,

@@ -447,7 +447,7 @@ def test_cli_refuses_in_one_line_before_any_work(tmp_path: Path, capsys: pytest.
         ([str(log), "--out", out, "--dt", "0"], "--dt 0: expected a finite number in [0.05, 10]"),
         ([str(log), "--out", out, "--min-segment", "1"], "--min-segment 1: expected at least two samples"),
         ([str(log), "--out", out, "--vehicle", "nosuch"], "no such vehicle file"),
-        ([str(tmp_path / "folder.npz"), "--out", out], "no such file"),
+        ([str(tmp_path / "folder.npz"), "--out", out], "folder.npz: a folder; give the log files in it"),
         ([str(log), "--out", out], "no segment of at least --min-segment 60 s"),
     ]
     for argv, message in cases:

@@ -324,7 +324,14 @@ def _run(args: argparse.Namespace) -> int:
     base = GeneratorConfig.default(args.profile)
     given = {"n_trajectories": args.trajectories, "duration_s": args.duration, "n_train": args.train,
              "n_val": args.val}  # fmt: skip
-    cfg = dataclasses.replace(base, seed=args.seed, **{k: v for k, v in given.items() if v is not None})
+    try:
+        cfg = dataclasses.replace(base, seed=args.seed, **{k: v for k, v in given.items() if v is not None})
+    except ValueError as exc:  # GeneratorConfig names its fields: name the options instead
+        text = str(exc)
+        for field, option in (("n_train", "--train"), ("n_val", "--val"), ("n_trajectories", "--trajectories"),
+                              ("duration_s", "--duration")):  # fmt: skip
+            text = text.replace(f"{field}=", f"{option} ")
+        raise ValueError(f"{text} (with --trajectories {given['n_trajectories'] or base.n_trajectories})") from None
     n_samples = cfg.n_trajectories * round(cfg.duration_s / cfg.dt_s) * round(cfg.dt_s / cfg.dt_plant_s)
     if n_samples > MAX_SAMPLES:
         raise ValueError(f"--trajectories {cfg.n_trajectories} x --duration {cfg.duration_s:g}: "

@@ -870,7 +870,8 @@ def _run(args: argparse.Namespace) -> int:
     paths = [Path(p) for p in args.logs]
     for p in paths:
         if not p.is_file():
-            raise FlightLogError(f"{p}: no such file")
+            what = "a folder; give the log files in it (e.g. DIR/*.tlog)" if p.is_dir() else "no such file"
+            raise FlightLogError(f"{p}: {what}")
         if p.resolve() == out.resolve():
             raise FlightLogError(f"--out {out}: is one of the logs")
         _format_of(p, cfg.format)

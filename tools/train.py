@@ -351,7 +351,8 @@ def main(argv: list[str] | None = None) -> int:
         if exc.checkpoint is None:
             return "no epoch had completed: nothing kept"
         tail = "" if args.ensemble > 1 else f" (--resume {exc.checkpoint})"
-        return f"the last completed epoch ({exc.epoch}) is kept in {exc.checkpoint}{tail}; {args.out} is unchanged"
+        kept = f"{args.out} is unchanged" if Path(args.out).exists() else f"{args.out} was not written"
+        return f"the last completed epoch ({exc.epoch}) is kept in {exc.checkpoint}{tail}; {kept}"
 
     return run_main(parser.prog, body, on_interrupt=on_interrupt)
 
