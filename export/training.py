@@ -205,7 +205,8 @@ def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
     """The `split` of ds as rollout arrays for `variant`; TrainingDataError for the wrong profile or bad values."""
     if variant == "6dof" and ds.profile != "simulation":
         raise TrainingDataError(
-            f"a '6dof' model needs a 'simulation'-profile dataset (u, v, w measured); this one is {ds.profile!r}"
+            f"a '6dof' model needs a 'simulation'-profile dataset (u, v, w measured); this one is {ds.profile!r}: "
+            "train the attitude variant on it (auv-train --variant attitude)"
         )
     d = ds.split(split)
     if ds.profile == "simulation":
