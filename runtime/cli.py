@@ -195,6 +195,8 @@ def check_output_dir(path: str | os.PathLike[str], option: str = "--out-dir") ->
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"{option} {p}: cannot create it ({exc.strerror or exc})") from None
+    if not os.access(p, os.W_OK):
+        raise OutputError(f"{option} {p}: is not writable")
     return p
 
 

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from firmware_bridge.board import ActuatorDrive
 from firmware_bridge.messages import ActuatorCommand
@@ -115,7 +116,8 @@ def _closed_loop(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]
                           capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
 
 
-def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path) -> None:
+def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
     run = _closed_loop(tmp_path, "--controller", "pid", "--variant", "attitude", "--vehicle", "micro_auv",
                        "--duration", "8")  # fmt: skip
     assert run.returncode == 0, run.stderr
@@ -148,6 +150,20 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
     for given in (ckpt, tmp_path / "cl" / "steps.csv"):  # an input as the output: refused, kept
         assert horizon_error.main([str(tmp_path / "cl"), str(ckpt), "--out", str(given)]) == 2
     assert ckpt.read_bytes() == kept and (tmp_path / "cl" / "steps.csv").read_bytes() == steps_csv
+    lines = steps_csv.decode().splitlines(keepends=True)
+    cut, text = tmp_path / "cut", tmp_path / "text"
+    for folder, body in ((cut, "".join(lines[:3]) + lines[3][: len(lines[3]) // 2]),
+                         (text, "".join(lines[:2]) + lines[2].replace(lines[2].split(",")[1], "abc", 1)
+                          + "".join(lines[3:]))):  # fmt: skip
+        folder.mkdir()
+        (folder / "steps.csv").write_text(body)
+        (folder / "truth.csv").write_bytes((tmp_path / "cl" / "truth.csv").read_bytes())
+    capsys.readouterr()
+    assert horizon_error.main([str(cut), str(ckpt)]) == 2
+    assert "steps.csv line 4: " in capsys.readouterr().err
+    assert horizon_error.main([str(text), str(ckpt)]) == 2
+    err = capsys.readouterr().err
+    assert "steps.csv line 3: column " in err and "'abc' is not a number" in err and err.count("\n") == 1
     (tmp_path / "cl" / "truth.csv").unlink()
     assert horizon_error.main([str(tmp_path / "cl"), str(ckpt)]) == 2
     run = _closed_loop(tmp_path, "--controller", "oracle-mppi", "--variant", "attitude", "--vehicle", "micro_auv",

@@ -151,3 +151,19 @@ def test_eigen_linearises_a_trained_model(small_dataset: Path, tmp_path: Path, c
     assert "the auto rule (auv-train --substeps auto) on the model's own modes: " in out
     assert eigen.main([str(ckpt)]) == 2  # no dataset to linearise at
     assert "give the dataset to linearise at first" in capsys.readouterr().err
+
+
+def test_an_output_folder_that_cannot_be_written_is_named(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A read-only folder (a read-only mount: as root, os.access is what sees it) is refused by name, before any
+    work, not through the temporary file written into it later."""
+    import os
+
+    from runtime import cli
+
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    real = os.access
+    monkeypatch.setattr(cli.os, "access", lambda p, mode: False if Path(p) == folder else real(p, mode))
+    with pytest.raises(cli.OutputError, match=f"--out-dir {folder}: is not writable"):
+        cli.check_output_dir(folder)
+    assert cli.check_output_dir(tmp_path / "rw") == tmp_path / "rw"

@@ -127,9 +127,23 @@ def _channel(t: np.ndarray, ref: np.ndarray, y: np.ndarray, angle: bool) -> dict
 
 
 def read_csv_columns(path: Path) -> dict[str, np.ndarray]:
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+    """The numeric columns of a CSV log with a header row ({} when it has no data row); ValueError naming the file,
+    the line and the column at a row cut short or a cell that is not a number."""
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        names = reader.fieldnames or []
+    columns: dict[str, list[float]] = {k: [] for k in names}
+    for line, row in enumerate(rows, 2):
+        if None in row or any(row[k] is None for k in names):
+            raise ValueError(f"{path} line {line}: {sum(v is not None for v in row.values())} of {len(names)} "
+                             f"fields (the row is cut short or too long)")  # fmt: skip
+        for k in names:
+            try:
+                columns[k].append(float(row[k]))
+            except ValueError:
+                raise ValueError(f"{path} line {line}: column {k}: {row[k]!r} is not a number") from None
+    return {k: np.array(v) for k, v in columns.items()} if rows else {}
 
 
 TRUE_CHANNELS = {"heading_rad": "yaw_rad", "pitch_rad": "pitch_rad", "depth_m": "depth_m"}
