@@ -88,10 +88,13 @@ class SigningState:
         timestamp: our signing timestamp (10 µs units since 2015-01-01 UTC; pymavlink raises it to every accepted
             frame's timestamp).
         streams: per stream (link id, system id, component id), the timestamp of the last frame accepted from it.
+        closed: written by a clean stop, after the last frame was accepted (the file is then exact); a state saved
+            while running may miss the frames accepted since, so it is restored with a margin.
     """
 
     timestamp: int = 0
     streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
+    closed: bool = False
 
 
 def load_signing_state(path: str | Path) -> SigningState | None:
@@ -103,7 +106,7 @@ def load_signing_state(path: str | Path) -> SigningState | None:
         data = json.loads(p.read_text(encoding="ascii"))
         streams = {(int(s["link_id"]), int(s["system"]), int(s["component"])): int(s["timestamp"])
                    for s in data["streams"]}  # fmt: skip
-        state = SigningState(int(data["timestamp"]), streams)
+        state = SigningState(int(data["timestamp"]), streams, data.get("closed", False) is True)
     except OSError as exc:
         raise SigningStateError(path, f"cannot read: {exc.strerror or exc}") from exc
     except (UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
@@ -124,7 +127,7 @@ def save_signing_state(path: str | Path, state: SigningState) -> None:
                for k, t in sorted(state.streams.items())]  # fmt: skip
     try:
         with open(tmp, "w", encoding="ascii") as f:
-            json.dump({"timestamp": state.timestamp, "streams": streams}, f)
+            json.dump({"timestamp": state.timestamp, "streams": streams, "closed": state.closed}, f)
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())

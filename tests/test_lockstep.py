@@ -28,7 +28,8 @@ def test_board_time_waits_for_each_ticks_command_and_counts_a_missed_deadline() 
             client.command(thrust_controls(0.2))
             seen = _board_times(client, 0.6)  # the plant runs to tick 1 as fast as it can, then stands again
             assert seen and max(seen) == 1.0 and seen == sorted(seen), seen
-            assert _board_times(client, 0.6) == [1.0]  # re-sent while it waits
+            seen = _board_times(client, 0.6)  # re-sent every 0.5 s while it waits: once or twice in 0.6 s
+            assert seen and set(seen) == {1.0}, seen
             client.heartbeat()
             client.command(thrust_controls(0.2))
             assert max(_board_times(client, 0.4)) == 2.0

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -418,8 +419,11 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
             current.append(port)
             endpoint = MavEndpoint(port, config.system_id, config.component_id, key)
             endpoint.tlog = tlog
-            if signing_state is not None:
-                endpoint.restore_signing_state(signing_state, margin_s=SIGNING_RESTORE_MARGIN_S)
+            if signing_state is not None:  # exact after a clean stop; after a crash it may miss the last second
+                endpoint.restore_signing_state(signing_state,
+                                               margin_s=0.0 if signing_state.closed else SIGNING_RESTORE_MARGIN_S)
+            if save is not None:  # running: from here on the file is not exact (a crash skips the save on exit)
+                save(endpoint.signing_state())
             board = Board(config, driven, endpoint, log_command if log_file else None, save)
             signal.signal(signal.SIGTERM, lambda *_: flags.update(stop=True))
             signal.signal(signal.SIGINT, lambda *_: flags.update(stop=True))
@@ -429,7 +433,7 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
             print(json.dumps(board.stats().as_dict()), file=out, flush=True)
         finally:
             if board is not None and save is not None:
-                save(board.endpoint.signing_state())
+                save(dataclasses.replace(board.endpoint.signing_state(), closed=True))
             pty_port = current[0] if current and isinstance(current[0], PtyPort) else None
             if pty_port and link and os.path.islink(link) and os.readlink(link) == pty_port.path:
                 Path(link).unlink()  # ours, not one a newer board put there
