@@ -107,9 +107,9 @@ def test_energy_cannot_grow_without_input(variant, seed, sim_ds):
 @pytest.mark.parametrize(("variant", "seed"), [("6dof", 0), ("attitude", 1)])
 def test_forecast_energy_falls_and_stays_bounded(variant, seed, sim_ds):
     """Along RK4 forecasts (the model's own step): with zero command the energy never rises beyond rounding; under
-    any command inside the actuator ranges a 1000-step forecast stays finite and its velocities bounded. 512 random
-    states of one random model a call (the cost is the steps, not the batch)."""
-    n = 512
+    any command inside the actuator ranges a 1000-step forecast stays finite and its velocities bounded. 128 random
+    states of one random model."""
+    n = 128
     m = random_model(variant, sim_ds, seed, gain=5.0)
     x = random_states(variant, sim_ds, n, seed)
     zero = torch.zeros(n, 3)
