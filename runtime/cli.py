@@ -24,7 +24,9 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import NoReturn, TextIO
+from typing import NoReturn, TextIO, TypeVar
+
+T = TypeVar("T")
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -184,6 +186,16 @@ def _same_file(a: Path, b: Path) -> bool:
         return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
     except OSError:
         return False
+
+
+def open_output(path: str | os.PathLike[str], option: str, opener: Callable[[Path], T]) -> T:
+    """opener(path) for an output file checked by `check_output_file`; an OSError becomes an OutputError naming the
+    option and the file (not a bare "[Errno 2] ...")."""
+    p = check_output_file(path, option)
+    try:
+        return opener(p)
+    except OSError as exc:
+        raise OutputError(f"{option} {p}: cannot open ({exc.strerror or exc})") from None
 
 
 def check_output_dir(path: str | os.PathLike[str], option: str = "--out-dir") -> Path:

@@ -42,7 +42,16 @@ from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, BoardState, TelemetryRecord, vehicle_uid
 from firmware_bridge.port import PortError, open_serial
 from firmware_bridge.tlog import TlogWriter, rotated_path
-from runtime.cli import OneLineParser, check_output_file, fail, first_paragraph, float_arg, floats_arg, int_arg
+from runtime.cli import (
+    OneLineParser,
+    check_output_file,
+    fail,
+    first_paragraph,
+    float_arg,
+    floats_arg,
+    int_arg,
+    open_output,
+)
 from runtime.config import ControllerKind, RuntimeConfig, load_config, to_toml
 from runtime.cost import CostWeights
 from runtime.gcs import GcsCommand, GroundStation, Targets
@@ -618,7 +627,9 @@ def main(argv: list[str] | None = None) -> int:
         setup = build(cfg)
         logs = cfg.logs
         step_log = step_log_of(cfg, setup.variant)
-        tlog = TlogWriter(check_output_file(logs.tlog, "--tlog"), logs.max_bytes, logs.keep) if logs.tlog else None
+        tlog = None
+        if logs.tlog:
+            tlog = open_output(logs.tlog, "--tlog", lambda p: TlogWriter(p, logs.max_bytes, logs.keep))
         gcs_key = load_signing_key(cfg.gcs.signing_key) if cfg.gcs.signing_key else None
         gcs = GroundStation(cfg.gcs.url, system_id=cfg.gcs.system_id, signing_key=gcs_key,
                             target_timeout_s=cfg.gcs.target_timeout_s,

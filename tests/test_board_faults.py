@@ -90,6 +90,7 @@ def test_bad_inputs_are_refused_naming_the_option_and_leave_nothing_behind(
          "--signing-state " + str(tmp_path / "state") + ": not a signing state file"),
         (["--signing-state", str(tmp_path / "new")], "needs --signing-key"),
         (["--port", "loop://", "--link", str(tmp_path / "x")], "--link"),
+        (["--tlog", "/proc/x.tlog"], "--tlog /proc/x.tlog: cannot open (No such file or directory)"),
     ]  # fmt: skip
     before = sorted(p.name for p in tmp_path.rglob("*"))
     for argv, needle in cases:

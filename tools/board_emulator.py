@@ -49,7 +49,7 @@ from firmware_bridge.messages import ActuatorCommand, SensorProfile, TelemetryRe
 from firmware_bridge.port import DEFAULT_BAUD, Port, PortError, SerialPort
 from firmware_bridge.sensors import NoiseConfig
 from firmware_bridge.tlog import TlogWriter
-from runtime.cli import OneLineParser, OutputError, check_output_file, float_arg, int_arg, run_main
+from runtime.cli import OneLineParser, OutputError, check_output_file, float_arg, int_arg, open_output, run_main
 from runtime.vehicle import Vehicle, VehicleFileError, load_vehicle
 from tools.sim.dynamics import S_ETA, S_NU
 from tools.sim.simulator import SimulationError, Simulator
@@ -200,8 +200,8 @@ def build_parser() -> OneLineParser:
                    help="the vehicle: its file (.toml, with [hydrodynamics] for the plant), a built-in name "
                         "(micro_auv, remus100), or an exported model (.onnx) whose metadata holds it")  # fmt: skip
     p.add_argument("--fin-slew", type=float_arg(0.0, 1000.0, lo_open=True),
-                   help="protective fin command slew limit, °/s (default: the vehicle file's; 10 on the micro-AUV, "
-                        "Table 4)")  # fmt: skip
+                   help="protective fin command slew limit, °/s, in (0, 1000] (default: the vehicle file's; 10 on "
+                        "the micro-AUV, Table 4)")  # fmt: skip
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (64 hex digits); unsigned link without")
     p.add_argument("--signing-state", help="with --signing-key: file keeping the signing timestamps across restarts "
                    "(read at start, written about once a second and on exit), so that frames recorded before a "
@@ -399,7 +399,7 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
 
     with contextlib.ExitStack() as stack:
         log_file = stack.enter_context(_open_log(args.log)) if args.log else None
-        tlog = stack.enter_context(TlogWriter(check_output_file(args.tlog, "--tlog"))) if args.tlog else None
+        tlog = stack.enter_context(open_output(args.tlog, "--tlog", TlogWriter)) if args.tlog else None
         driven: SimulatorPlant | TruthLoggingPlant = plant
         if args.truth_log:
             driven = TruthLoggingPlant(plant, stack.enter_context(_open_log(args.truth_log, "--truth-log")))
