@@ -46,6 +46,7 @@ CASES = [
     (closed_loop.main, ["m.onnx", "--duration", "1e9"], "--duration 1e9: expected a finite number in (0, 86400]"),
     (closed_loop.main, ["m.onnx", "--speed", "1e6"], "--speed 1e6"),
     (closed_loop.main, ["m.onnx", "--samples", "0"], "--samples 0"),
+    (closed_loop.main, ["m.onnx", "--samples", "1"], "--samples 1: expected an integer in [2, 100000]"),
     (closed_loop.main, ["m.onnx", "--board-args", "'unclosed"], "--board-args / --runtime-args"),
 ]
 

@@ -217,3 +217,8 @@ def test_closed_loop_writes_a_valid_run_and_keeps_it_through_an_invalid_one(tmp_
     assert run.returncode == 2 and "--seed -1" in run.stderr and run.stderr.count("\n") == 1, run.stderr
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    # a runtime that refuses its options, into a new folder: no empty folder left behind
+    new = [*cmd[:-1], "cl_new", "--runtime-args", "--samples 0"]
+    run = subprocess.run(new, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert run.returncode != 0 and "--samples 0" in run.stderr, run.stderr
+    assert not (tmp_path / "cl_new").exists()

@@ -266,7 +266,7 @@ def build_parser() -> OneLineParser:
                              "(default: auv-runtime's, 14/30 of the largest thrust)")
     parser.add_argument("--vehicle", help="the board's vehicle (file or built-in name; default: the model's, from "
                                           "its metadata; needed without a model)")  # fmt: skip
-    parser.add_argument("--samples", type=int_arg(1, 100_000), default=1000, help="MPPI samples K")
+    parser.add_argument("--samples", type=int_arg(2, 100_000), default=1000, help="MPPI samples K")
     parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True), default=0.5, help="MPPI λ")
     parser.add_argument("--sampling", choices=("antithetic", "plain"), default="antithetic",
                         help="MPPI's sampling noise: pairs ε, −ε or independent draws (auv-runtime --sampling)")
@@ -354,22 +354,29 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
                          f"{limits.thrust.unit}")  # fmt: skip
     if args.signing_key:
         load_signing_key(args.signing_key)  # both processes load it: refuse a bad key here, in one line
+    created = [p for p in [Path(args.out_dir)] + [Path(args.out_dir) / f.controller for f in flights]
+               if not p.exists()]  # fmt: skip
     out = check_output_dir(args.out_dir)
     rows, logs, status = [], {}, 0
-    for flight in flights:
-        folder = out / flight.controller if args.compare else out
-        code, row = fly_checked(parser.prog, args, flight, check_output_dir(folder), extra_board, extra_runtime)
-        status = max(status, code)
-        if row is not None:
-            rows.append({**row, "valid": code == 0})
-            if code == 0:
-                logs[flight.controller] = folder / "steps.csv"
-    if args.compare:
-        print(table(rows))
-        if logs:
-            f = flights[0]
-            plot_compare(logs, out / "tracking.png", f"{f.variant} {args.mission} on {f.vehicle.name}")
-            print(f"wrote {out / 'tracking.png'}")
+    try:
+        for flight in flights:
+            folder = out / flight.controller if args.compare else out
+            code, row = fly_checked(parser.prog, args, flight, check_output_dir(folder), extra_board, extra_runtime)
+            status = max(status, code)
+            if row is not None:
+                rows.append({**row, "valid": code == 0})
+                if code == 0:
+                    logs[flight.controller] = folder / "steps.csv"
+        if args.compare:
+            print(table(rows))
+            if logs:
+                f = flights[0]
+                plot_compare(logs, out / "tracking.png", f"{f.variant} {args.mission} on {f.vehicle.name}")
+                print(f"wrote {out / 'tracking.png'}")
+    finally:  # a failed run leaves its files in FOLDER.failed, never an empty folder this run made
+        for folder in sorted(created, key=lambda p: -len(p.parts)):
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
     return status
 
 
