@@ -168,3 +168,16 @@ def test_an_output_folder_that_cannot_be_written_is_named(tmp_path: Path, monkey
     with pytest.raises(cli.OutputError, match=f"--out-dir {folder}: is not writable"):
         cli.check_output_dir(folder)
     assert cli.check_output_dir(tmp_path / "rw") == tmp_path / "rw"
+
+
+def test_traps_names_the_profile_it_needs(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """auv-traps forecasts with the simulator's exact vector field: a field dataset is refused as such, not as
+    a model's."""
+    from runtime.dataset import save_dataset
+    from tools.datagen import GeneratorConfig, generate
+
+    field = save_dataset(generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=10.0, n_train=1,
+                                                  seed=1)), tmp_path / "field.npz")  # fmt: skip
+    assert traps.main([str(field)]) == 2
+    err = capsys.readouterr().err
+    assert "field.npz: profile 'field', expected 'simulation'" in err and "model" not in err

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     np.seterr(over="ignore", invalid="ignore")  # a diverging forecast overflows on purpose; it is reported
     try:
-        ds = load_dataset(args.data)
+        ds = load_dataset(args.data, profile="simulation")  # the exact vector field needs u, v, w
         test = trajectories(ds, "test", "6dof")
         hp = HydroParams.from_vehicle(ds.vehicle)
     except (DatasetError, TrainingDataError, ValueError, OSError) as exc:
