@@ -427,6 +427,15 @@ def check_board_vehicle(link: RuntimeLink, vehicle: Vehicle, timeout_s: float = 
     while link.board_vehicle_uid is None and time.monotonic() < deadline:
         link.poll(max_wait_s=0.05)
     uid = link.board_vehicle_uid
+    counters = link.stats().link
+    if uid is None and counters.unsigned_rejected and not counters.frames_received:
+        raise MissionError(f"signing: every frame from the board is unsigned ({counters.unsigned_rejected} "
+                           f"refused in {timeout_s:g} s) while this runtime signs (--signing-key): start the board "
+                           f"with the same --signing-key, or this runtime without; mission not started")  # fmt: skip
+    if uid is None and counters.bad_signature and not counters.frames_received:
+        raise MissionError(f"signing: every signed frame from the board fails the signature check "
+                           f"({counters.bad_signature} in {timeout_s:g} s): the board's --signing-key is another "
+                           f"key; mission not started")  # fmt: skip
     if uid is None or uid == 0:
         log.warning("the board does not say which vehicle it is set for; flying %s's model", vehicle.name)
     elif uid != vehicle_uid(vehicle.fingerprint()):

@@ -163,6 +163,13 @@ def test_runtime_signs_its_commands_when_the_board_requires_it(tmp_path: Path) -
         else:  # an unsigned runtime moves nothing on a signing board, and says its run is invalid
             assert stats["commands_applied"] == 0 and stats["link"]["unsigned_rejected"] >= sent
             assert run.returncode == 1 and "never reported applying a command" in run.stderr.splitlines()[-1]
+    # a signing runtime on an unsigned board: it says signing, not "the board does not say which vehicle"
+    with running_board("--profile", "field", "--speed", "10") as board:
+        run = subprocess.run([*daemon, "--port", board.path, "--signing-key", str(key)], capture_output=True,
+                             text=True, timeout=120, cwd=ROOT)  # fmt: skip
+        stats = board.stop()
+    assert run.returncode == 1 and stats["commands_applied"] <= 1, run.stderr  # the neutral command on exit only
+    assert "signing: every frame from the board is unsigned" in run.stderr and "which vehicle" not in run.stderr
 
 
 def test_the_step_log_survives_a_sigkill(tmp_path: Path) -> None:
