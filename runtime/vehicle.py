@@ -67,9 +67,31 @@ class VehicleConstants:
             value = getattr(self, name)
             if not (_number(value) and value > 0):
                 raise VehicleFileError(f"rigid_body.{name}={value!r}: expected a finite number > 0")
+        for name, (lo, hi) in PLAUSIBLE_RIGID_BODY.items():
+            value = getattr(self, name)
+            if not lo <= value <= hi:
+                raise VehicleFileError(f"rigid_body.{name}={value!r}: outside the plausible range [{lo:g}, {hi:g}] "
+                                       f"{_UNITS[name]}")  # fmt: skip
+        if self.diameter_m > self.length_m:
+            raise VehicleFileError(f"rigid_body.diameter_m={self.diameter_m!r}: more than length_m="
+                                   f"{self.length_m!r}")  # fmt: skip
+        displaced = self.rho_kg_m3 * math.pi * (self.diameter_m / 2) ** 2 * self.length_m
+        if not 0.2 * displaced <= self.mass_kg <= 5.0 * displaced:
+            raise VehicleFileError(f"rigid_body.mass_kg={self.mass_kg!r}: implausible for a hull of {self.length_m:g} "
+                                   f"x {self.diameter_m:g} m (a cylinder of it displaces {displaced:.3g} kg; "
+                                   f"expected 0.2 to 5 times that)")  # fmt: skip
         if len(self.inertia_kg_m2) != 3 or not all(_number(i) and i > 0 for i in self.inertia_kg_m2):
             raise VehicleFileError(f"rigid_body.inertia_kg_m2={list(self.inertia_kg_m2)!r}: "
                                    "expected three finite numbers > 0")  # fmt: skip
+        r2, l2 = (self.diameter_m / 2) ** 2, self.length_m**2  # a solid cylinder: I_xx = m r²/2, I_yy = m L²/12
+        for axis, value, ref, (lo, hi), what in (("x", self.inertia_kg_m2[0], r2, (0.01, 2.0), "m (d/2)²"),
+                                                 ("y", self.inertia_kg_m2[1], l2, (0.005, 0.5), "m L²"),
+                                                 ("z", self.inertia_kg_m2[2], l2, (0.005, 0.5), "m L²")):  # fmt: skip
+            bound = (lo * self.mass_kg * ref, hi * self.mass_kg * ref)
+            if not bound[0] <= value <= bound[1]:
+                raise VehicleFileError(f"rigid_body.inertia_kg_m2: I_{axis}{axis}={value!r} implausible for the mass "
+                                       f"and hull: expected {lo:g} to {hi:g} {what} = [{bound[0]:.3g}, {bound[1]:.3g}] "
+                                       "kg m²")  # fmt: skip
         for name in ("cg_m", "cb_m"):
             value = getattr(self, name)
             if len(value) != 3 or not all(_number(v) and abs(v) <= self.length_m for v in value):
@@ -138,6 +160,15 @@ class VehicleConstants:
             raise VehicleFileError(f"rigid_body.weight_n={w!r}: differs from m g = {body.weight_n:.2f} N by more "
                                    "than 0.5 %")  # fmt: skip
         return body
+
+
+# Physically plausible ranges of the rigid body's values (checked after "finite and > 0"): a vehicle file outside
+# them is a typo or a unit mistake, refused naming the key, the value and the range.
+PLAUSIBLE_RIGID_BODY = {"mass_kg": (0.1, 1e5), "length_m": (0.1, 100.0), "diameter_m": (0.01, 20.0),
+                        "rho_kg_m3": (950.0, 1100.0), "speed_ref_m_s": (0.01, 20.0),
+                        "gravity_m_s2": (9.7, 9.9)}  # fmt: skip
+_UNITS = {"mass_kg": "kg", "length_m": "m", "diameter_m": "m", "rho_kg_m3": "kg/m³", "speed_ref_m_s": "m/s",
+          "gravity_m_s2": "m/s²"}  # fmt: skip
 
 
 def _number(value: object) -> bool:

@@ -66,6 +66,12 @@ def test_pwm_follows_each_actuators_sign_and_range() -> None:
         (("X_udot = -0.000418\n", ""), "hydrodynamics.X_udot=None: expected a number"),
         (("[hydrodynamics]", "[hydrodynamics]\nfoo = 1"), "hydrodynamics.foo: unknown key"),
         (("mass_kg = 22.5", "mass_kg = [22.5"), "not a TOML vehicle file"),
+        (("mass_kg = 22.5", "mass_kg = 1e308"), "rigid_body.mass_kg=1e+308: outside the plausible range [0.1, 100000]"),
+        (("mass_kg = 22.5", "mass_kg = 300"), "rigid_body.mass_kg=300: implausible for a hull of 1.43 x 0.1398 m"),
+        (("rho_kg_m3 = 1025.0", "rho_kg_m3 = 1.2"), "rigid_body.rho_kg_m3=1.2: outside the plausible range [950, "),
+        (("diameter_m = 0.1398", "diameter_m = 2.0"), "rigid_body.diameter_m=2.0: more than length_m=1.43"),
+        (("inertia_kg_m2 = [0.055, 3.86, 3.86]", "inertia_kg_m2 = [0.055, 3860, 3.86]"),
+         "rigid_body.inertia_kg_m2: I_yy=3860 implausible for the mass and hull"),
     ],
 )
 def test_bad_vehicle_files_are_refused_naming_the_key(edit: tuple[str, str], message: str, tmp_path: Path) -> None:
