@@ -294,6 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     if not torch_threads or min(torch_threads) < 1:
         parser.error(f"--torch-threads {args.torch_threads!r}: expected thread counts >= 1")
     try:
+        what = args.checkpoint or "random 8 x 64, scaling from a small simulated dataset"
+        print(f"auv-bench-inference: the model ({what}), its ONNX graphs and {args.repeats} interleaved rounds: "
+              "about a minute", flush=True)  # fmt: skip
         pinn, recorded = bench_model(args.checkpoint)
         load0 = os.getloadavg()[0]
         results = run(pinn, recorded, args.samples, args.horizon, args.batch, args.repeats, torch_threads)

@@ -193,6 +193,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     calls, labels = [], []
     for vehicle in vehicles(args.vehicles, n_plants):
+        print(f"auv-bench-robustness: generating {vehicle.name}'s datasets (seed {args.data_seed})", flush=True)
         data = datasets(vehicle, args.data_seed)
         splits = ("as generated", "out of envelope") if args.envelope else ("as generated",)
         for split, variant, structure in itertools.product(splits, variants, args.structures):
