@@ -238,6 +238,14 @@ class Vehicle:
                                    f"{self.name!r} ({self.fingerprint()})")  # fmt: skip
 
 
+def check_pair(model_vehicle: Vehicle, model: str, data_vehicle: Vehicle, data: str) -> None:
+    """VehicleFileError (one line, both named) when a model and the data it is paired with are of two vehicles."""
+    if model_vehicle.name != data_vehicle.name or model_vehicle.fingerprint() != data_vehicle.fingerprint():
+        raise VehicleFileError(f"{data} is of vehicle {data_vehicle.name!r} ({data_vehicle.fingerprint()}), the model "
+                               f"{model} of {model_vehicle.name!r} ({model_vehicle.fingerprint()}): pair a model with "
+                               "its own vehicle's data")  # fmt: skip
+
+
 FILE_FORMAT = "auv-pinn-vehicle"
 FILE_VERSION = 1
 BUILTIN_DIR = Path(__file__).with_name("vehicles")

@@ -18,6 +18,7 @@ from export.export_model import VerificationError
 from export.model import Pinn, PinnConfig
 from export.training import TrainConfig, Trainer
 from runtime.dataset import Dataset, save_dataset
+from runtime.vehicle import builtin
 from tools import ablation, evaluate, sweep, train
 from tools.datagen import GeneratorConfig, generate
 
@@ -37,6 +38,9 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     header = {**field.header, "generator": {k: v for k, v in field.header["generator"].items()
                                             if k != "derivative_window_s"}}  # fmt: skip
     paths["no_window"] = save_dataset(Dataset(header=header, arrays=field.arrays), d / "no_window.npz")
+    remus = generate(GeneratorConfig(n_trajectories=3, duration_s=20.0, n_train=1, n_val=1, seed=4),
+                     builtin("remus100"))  # fmt: skip
+    paths["remus"] = save_dataset(remus, d / "remus.npz")
     no_test = {**sim.header, "split": {**sim.header["split"], "test": []}}
     paths["no_test"] = save_dataset(Dataset(header=no_test, arrays=sim.arrays), d / "no_test.npz")
     torch.manual_seed(0)
@@ -82,6 +86,8 @@ BAD_INPUTS = [
     ("auv-train", ["{field}", "--out", "{tmp}/m.pt"], "simulation"),
     ("auv-train", ["{no_test}", "--out", "{tmp}/m.pt"], "no_test.npz: the dataset has no test trajectories (train 2, "),
     ("auv-eval", ["{ckpt}", "{no_test}"], "no_test.npz: the dataset has no test trajectories"),
+    ("auv-eval", ["{ckpt}", "{remus}"], "remus.npz is of vehicle 'remus100'"),
+    ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--test-data", "{remus}"], "remus.npz is of vehicle 'remus100'"),
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--test-data", "{tmp}/missing.npz"], "missing.npz"),
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--lr", "nan"], "--lr nan"),
     ("auv-train", ["{sim}", "--out", "{tmp}/m.pt", "--time-budget", "-1"], "--time-budget -1"),

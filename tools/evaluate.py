@@ -37,6 +37,7 @@ from export.model import Pinn
 from export.training import TrainingDataError, Trajectories, trajectories
 from runtime.cli import OneLineParser, StagedDir, atomic_output, check_output_dir, check_output_file, int_arg, run_main
 from runtime.dataset import load_dataset
+from runtime.vehicle import check_pair
 
 log = logging.getLogger(__name__)
 
@@ -191,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
     if args.substeps is not None:
         model.config = dataclasses.replace(model.config, substeps=args.substeps)
     ds = load_dataset(args.data)
+    check_pair(model.vehicle, args.checkpoint, ds.vehicle, args.data)
     try:
         test = trajectories(ds, "test", model.config.variant)
     except TrainingDataError as exc:

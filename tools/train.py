@@ -49,6 +49,7 @@ from export.training import (
 )
 from runtime.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
 from runtime.dataset import Dataset, load_dataset
+from runtime.vehicle import check_pair
 from tools.eigen import analyse, jacobians, rk4_amplification
 from tools.sim.dynamics import N_PLANT, S_PROP, propeller_speed_for_thrust
 from tools.sim.params import HydroParams
@@ -219,6 +220,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 def load_pair(data: str, test_data: str | None, variant: str) -> tuple[Dataset, Dataset]:
     ds = load_dataset(data)
     test_ds = load_dataset(test_data) if test_data else ds
+    if test_data:
+        check_pair(ds.vehicle, f"trained on {data}", test_ds.vehicle, f"--test-data {test_data}")
     for path, d, split in ((data, ds, "train"), (test_data or data, test_ds, "test")):
         try:
             trajectories(d, split, variant)
