@@ -512,3 +512,6 @@ def test_a_recorded_board_flight_imports(tmp_path: Path) -> None:
     assert (action[:, 2] >= sent_rudder.min() - 1e-6).all() and (action[:, 2] <= sent_rudder.max() + 1e-6).all()
     assert (ds["fins"][:, 3:, 0] < 0).all()  # the elevator driven nose down within a couple of seconds
     assert np.isfinite(ds["rates"]).all() and (np.abs(ds["rates"]) < 0.5).all()
+    # the board announced its vehicle (AUTOPILOT_VERSION uid) in the log: another --vehicle is refused
+    with pytest.raises(FlightLogError, match="flown by a board set for another vehicle .* than --vehicle remus100"):
+        import_logs([path], builtin("remus100"), ImportConfig(min_segment_s=5.0, n_val=0, n_test=1))

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.messages import BoardState, depth_from_pressure_hpa
+from firmware_bridge.messages import BoardState, depth_from_pressure_hpa, vehicle_uid
 from runtime.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, float_arg, int_arg, run_main
 from runtime.dataset import SPLITS, SURFACE_TOLERANCE_M, Dataset, make_dataset, save_dataset
 from runtime.kinematics import wrap_pi
@@ -50,7 +50,7 @@ SPLIT_RULE = ("by segment: numpy default_rng(seed).permutation of the kept segme
 
 _WANTED = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in (
     "ATTITUDE", "HIGHRES_IMU", "SCALED_PRESSURE", "ODOMETRY", "SERVO_OUTPUT_RAW", "HEARTBEAT",
-    "SET_ACTUATOR_CONTROL_TARGET"))  # fmt: skip
+    "SET_ACTUATOR_CONTROL_TARGET", "AUTOPILOT_VERSION"))  # fmt: skip
 _PRESSURE_UPDATED = mavlink2.HIGHRES_IMU_UPDATED_ABS_PRESSURE
 _NOT_THE_VEHICLE = frozenset({mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER})
 
@@ -153,6 +153,16 @@ def line_fit(t: np.ndarray, y: np.ndarray, t_k: np.ndarray, half_window_s: float
 
 
 # reading a tlog
+
+
+def check_board_vehicle(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle) -> None:
+    """FlightLogError when the board that flew the log announced (AUTOPILOT_VERSION uid, as `auv-board` does)
+    another vehicle than --vehicle: its commands would be rescaled to the wrong ranges. Logs without it pass."""
+    ours = vehicle_uid(vehicle.fingerprint())
+    for _, m in msgs:
+        if m.get_type() == "AUTOPILOT_VERSION" and m.uid not in (0, ours):
+            raise FlightLogError(f"{path}: flown by a board set for another vehicle (fingerprint {m.uid:016x}) than "
+                                 f"--vehicle {vehicle.name} ({vehicle.fingerprint()})")  # fmt: skip
 
 
 def read_tlog(path: Path, report: SourceReport) -> list[tuple[float, Any]]:
@@ -727,7 +737,10 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
         report = SourceReport(path, fmt, _sha256(path))
         reports.append(report)
         if fmt == "tlog":
-            runs = _tlog_runs(read_tlog(path, report), path, vehicle, dt, report)
+            msgs = read_tlog(path, report)
+            check_board_vehicle(msgs, path, vehicle)
+            msgs = [(t, m) for t, m in msgs if m.get_type() != "AUTOPILOT_VERSION"]
+            runs = _tlog_runs(msgs, path, vehicle, dt, report)
         else:
             runs = read_csv(path, vehicle, dt, report)
         for r, run in enumerate(runs):
