@@ -649,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def fly(setup: Setup, step_log: StepLog | None, tlog: TlogWriter | None, gcs: GroundStation | None,
-        stop: Callable[[], bool]) -> int:  # fmt: skip
+        stop: StopFlag) -> int:  # fmt: skip
     """Run the loop with the logs and the ground station open; the statistics line and the verdict; exit status."""
     cfg = setup.cfg
 
@@ -686,7 +686,7 @@ def fly(setup: Setup, step_log: StepLog | None, tlog: TlogWriter | None, gcs: Gr
            "telemetry_records": ls.telemetry_records}  # fmt: skip
     print(json.dumps({k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}))
     why = stats.verdict(cfg.status.max_overrun_fraction)
-    if getattr(stop, "signum", None) == signal.SIGINT:
+    if stop.signum == signal.SIGINT:
         print(f"auv-runtime: interrupted (Ctrl-C) after {stats.steps} steps of the "
               f"{cfg.mission.duration_s:g} s mission; neutral command sent", file=sys.stderr)  # fmt: skip
         return 130

@@ -309,11 +309,7 @@ def _load_signing_state(path: str) -> SigningState | None:
 
 
 def _open_log(path: str, option: str = "--log") -> TextIO:
-    check_output_file(path, option)
-    try:
-        return open(path, "a", encoding="ascii")  # noqa: SIM115 (closed by the caller's ExitStack)
-    except OSError as exc:
-        raise OutputError(f"{option} {path}: cannot open ({exc.strerror or exc})") from None
+    return open_output(path, option, lambda p: open(p, "a", encoding="ascii"))  # closed by the caller's ExitStack
 
 
 TRUTH_COLUMNS = ("board_time_s", "north_m", "east_m", "depth_m", "roll_rad", "pitch_rad", "yaw_rad", "u_m_s", "v_m_s",
