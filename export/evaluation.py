@@ -308,3 +308,76 @@ def evaluate(model: Pinn, test: Trajectories,
     model.eval()
     pred = forecast(model.step, test.x[:, 0], test.a, test.a_prev)
     return score(model.config.variant, test.x, pred, test.angle_index, noise), pred
+
+
+@dataclass(frozen=True)
+class SpreadCalibration:
+    """Whether an ensemble's spread says where its forecast is wrong (auv-eval on an ensemble checkpoint).
+
+    spread: each member forecasts on its own; at every (trajectory, time) the std over the members of ν, each
+    component over its test-split std, averaged over the components. error: the ensemble forecast's |ν − truth|, in
+    the same units. Attributes: rank_correlation (Spearman's, spread against error, over every finite sample;
+    > 0: the spread grows where the error grows), bins (spread quintile edges' upper bound, mean spread, RMS error
+    per quintile), inside and outside (mean spread, RMS error of the trajectories inside and outside the training
+    envelope; None without such trajectories), members.
+    """
+
+    rank_correlation: float
+    bins: list[tuple[float, float, float]]
+    inside: tuple[float, float] | None
+    outside: tuple[float, float] | None
+    members: int
+
+    def describe(self) -> str:
+        lines = [f"ensemble spread against the forecast's error ({self.members} members, ν in units of its test std):",
+                 f"  rank correlation (Spearman) {self.rank_correlation:.3f} over every sample",
+                 "  spread quintile: mean spread -> RMS error  " + ", ".join(
+                     f"{s:.3g} -> {e:.3g}" for _, s, e in self.bins)]  # fmt: skip
+        for name, cell in (("inside", self.inside), ("outside", self.outside)):
+            if cell is not None:
+                lines.append(f"  trajectories {name} the training envelope: mean spread {cell[0]:.3g}, RMS error "
+                             f"{cell[1]:.3g}")  # fmt: skip
+        return "\n".join(lines)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"rank_correlation": self.rank_correlation, "members": self.members,
+                "bins": [{"spread_max": a, "spread_mean": s, "rms_error": e} for a, s, e in self.bins],
+                "inside": self.inside, "outside": self.outside}  # fmt: skip
+
+
+def _ranks(v: np.ndarray) -> np.ndarray:
+    order = np.argsort(v, kind="stable")
+    ranks = np.empty(len(v))
+    ranks[order] = np.arange(len(v))
+    return ranks
+
+
+def spread_calibration(members: list[Any], test: Trajectories, pred: np.ndarray,
+                       outside: np.ndarray | None = None) -> SpreadCalibration:  # fmt: skip
+    """SpreadCalibration of an ensemble (its member Pinns) whose forecast of `test` is pred (n, T, n_state);
+    outside: (n,) True for the trajectories outside the training envelope (`compare_envelope`)."""
+    n_nu = test.x.shape[-1] // 2
+    runs = np.stack([forecast(m.eval().step, test.x[:, 0], test.a, test.a_prev)[..., -n_nu:] for m in members])
+    scale = np.nanstd(test.x[..., -n_nu:].reshape(-1, n_nu), 0)
+    scale = np.where(scale > 0, scale, 1.0)
+    spread = (np.nanstd(runs, 0) / scale).mean(-1)  # (n, T)
+    error = (np.abs(pred[..., -n_nu:] - test.x[..., -n_nu:]) / scale).mean(-1)
+    spread[:, 0] = np.nan  # the start state: no forecast yet
+    ok = np.isfinite(spread) & np.isfinite(error)
+    s, e = spread[ok], error[ok]
+    rho = float(np.corrcoef(_ranks(s), _ranks(e))[0, 1]) if s.size > 2 and np.ptp(s) > 0 else float("nan")
+    edges = np.quantile(s, [0.2, 0.4, 0.6, 0.8, 1.0]) if s.size else np.zeros(0)
+    bins, lo = [], -np.inf
+    for hi in edges:
+        sel = (s > lo) & (s <= hi)
+        if sel.any():
+            bins.append((float(hi), float(s[sel].mean()), float(np.sqrt(np.mean(e[sel] ** 2)))))
+        lo = hi
+
+    def cell(rows: np.ndarray) -> tuple[float, float] | None:
+        m = ok & rows[:, None]
+        return (float(spread[m].mean()), float(np.sqrt(np.mean(error[m] ** 2)))) if m.any() else None
+
+    if outside is None:
+        return SpreadCalibration(rho, bins, None, None, len(members))
+    return SpreadCalibration(rho, bins, cell(~outside), cell(outside), len(members))

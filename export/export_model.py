@@ -6,8 +6,12 @@ writes DIR/<name>.dynamics.onnx (F_PINN, eq 11) and DIR/<name>.rollout.onnx (the
 23-24). Graph inputs and outputs (float32, SI units; `K` and `B` are the dynamic axes, everything else is fixed):
 
     dynamics  features (B, n_in) -> outputs (B, n_out)        ν̇ block then τ block, PinnConfig's names and order
-    rollout   x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), q_s (n,), q_a (3,), q_v (3,)
+    rollout   x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), q_s (n,), q_a (3,), q_v (3,),
+              disturbance (n_nu,), a_ref (3,)
               -> costs (K,) [, states (K, H, n)]              H fixed at export (`horizon` in the metadata)
+
+`disturbance` is added to ν̇ at every RK4 stage and held over the horizon (offset-free MPPI,
+`runtime.disturbance`; zero: the model alone), `a_ref` centres eq (24)'s action cost (zero: eq 24 as written).
 
 The metadata (ONNX metadata_props, strings; JSON where structured) describes the file, see `build_metadata`.
 Verification (on by default) runs each file on onnxruntime against the torch model on random inputs and, when a
@@ -55,10 +59,12 @@ from runtime.state import ACTION_NAMES, ACTION_UNITS, ETA_NAMES, ETA_UNITS, NU_D
 log = logging.getLogger(__name__)
 
 FORMAT = "auv-pinn-onnx"
-FORMAT_VERSION = 2  # 2: the vehicle file (Vehicle.as_dict) and its fingerprint in the metadata
+# 2: the vehicle file (Vehicle.as_dict) and its fingerprint in the metadata; 3: the rollout graph's disturbance and
+# a_ref inputs (offset-free MPPI). runtime.onnx_model reads 2 and 3.
+FORMAT_VERSION = 3
 EXPORTERS = ("torchscript", "dynamo")
 KINDS = ("dynamics", "rollout")
-ROLLOUT_INPUTS = ("x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v")
+ROLLOUT_INPUTS = ("x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v", "disturbance", "a_ref")
 
 
 class ExportError(RuntimeError):
@@ -162,6 +168,8 @@ def io_spec(pinn: Pinn, kind: str, horizon: int, with_states: bool) -> tuple[Spe
         _tensor("q_s", [n], [f"1/({u})^2" for u in units], list(names)),
         _tensor("q_a", [3], [f"1/({u})^2" for u in ACTION_UNITS], acts),
         _tensor("q_v", [3], [f"1/({u})^2" for u in ACTION_UNITS], acts),
+        _tensor("disturbance", [len(c.nu_names)], list(NU_DOT_UNITS[-len(c.nu_names):]), list(c.nu_names)),
+        _tensor("a_ref", [3], list(ACTION_UNITS), acts),
     ]
     outputs = [_tensor("costs", ["K"], "1", None)]
     if with_states:
@@ -248,7 +256,7 @@ def _trace_inputs(pinn: Pinn, kind: str, horizon: int) -> tuple[torch.Tensor, ..
         return (torch.zeros(4, c.n_in),)
     n = c.n_state
     return (torch.zeros(n), torch.zeros(4, horizon, 3), torch.zeros(horizon, n), torch.zeros(3), torch.ones(n),
-            torch.ones(3), torch.ones(3))  # fmt: skip
+            torch.ones(3), torch.ones(3), torch.zeros(len(c.nu_names)), torch.zeros(3))  # fmt: skip
 
 
 def export_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig, provenance: Provenance) -> Path:
@@ -377,13 +385,16 @@ def rollout_cases(pinn: Pinn, horizon: int, samples: int, seed: int,
                   recorded: dict[str, np.ndarray] | None) -> list[VerifyCase]:  # fmt: skip
     """Random start states, actions within the actuator ranges, references and weights; plus recorded windows."""
     g = np.random.default_rng(seed)
-    n = pinn.config.n_state
+    n, n_nu = pinn.config.n_state, len(pinn.config.nu_names)
     scale = pinn.vehicle.actuators.scale  # random verification inputs span the vehicle's own ranges
+    out_std = pinn.out_std.numpy()[:n_nu]
     f32 = np.float32
 
     def case(label: str, x0: np.ndarray, actions: np.ndarray, reference: np.ndarray, a_prev: np.ndarray) -> VerifyCase:
         weights = {"q_s": g.uniform(0.1, 2.0, n), "q_a": g.uniform(0, 1, 3) / scale**2,
-                   "q_v": g.uniform(0, 1, 3) / scale**2}  # fmt: skip
+                   "q_v": g.uniform(0, 1, 3) / scale**2,
+                   # a disturbance of a tenth of the training data's ν̇ spread, an action reference in range
+                   "disturbance": 0.1 * out_std * g.standard_normal(n_nu), "a_ref": g.uniform(-0.5, 0.5, 3) * scale}
         feeds = {"x0": x0, "actions": actions, "reference": reference, "a_prev": a_prev, **weights}
         return VerifyCase(label, {k: np.asarray(v, dtype=f32) for k, v in feeds.items()})
 

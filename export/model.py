@@ -263,21 +263,27 @@ class Pinn(nn.Module):
             parts.append(a_prev)
         return torch.cat(parts, -1)
 
-    def rate(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
-        """ẋ of the rollout state, (B, n_state): kinematics eq (1)/(3) and the network's ν̇. Pure and batched."""
-        return self.rate_and_output(x, a, a_prev)[0]
+    def rate(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None) -> Tensor:
+        """ẋ of the rollout state, (B, n_state): kinematics eq (1)/(3) and the network's ν̇ (plus the disturbance
+        estimate of offset-free control, (n_nu,), when given). Pure and batched."""
+        return self.rate_and_output(x, a, a_prev, disturbance)[0]
 
-    def rate_and_output(self, x: Tensor, a: Tensor, a_prev: Tensor) -> tuple[Tensor, Tensor]:
+    def rate_and_output(self, x: Tensor, a: Tensor, a_prev: Tensor,
+                        disturbance: Tensor | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
         """(ẋ, network output (B, n_out)) at x; training uses both from one network evaluation."""
         out = self.forward(self.features(x, a, a_prev))
+        n_nu = len(self.config.nu_names)
+        nu_dot = out[:, 0:n_nu] if disturbance is None else out[:, 0:n_nu] + disturbance
         if self.config.variant == "6dof":
-            return torch.cat([eta_rate(x[:, 0:6], x[:, 6:12]), out[:, 0:6]], -1), out
-        return torch.cat([attitude_rate(x[:, 0:3], x[:, 3:6]), out[:, 0:3]], -1), out
+            return torch.cat([eta_rate(x[:, 0:6], x[:, 6:12]), nu_dot], -1), out
+        return torch.cat([attitude_rate(x[:, 0:3], x[:, 3:6]), nu_dot], -1), out
 
-    def step(self, x: Tensor, a: Tensor, a_prev: Tensor, rate0: Tensor | None = None) -> Tensor:
+    def step(self, x: Tensor, a: Tensor, a_prev: Tensor, rate0: Tensor | None = None,
+             disturbance: Tensor | None = None) -> Tensor:  # fmt: skip
         """Eq (23): x after dt_s, RK4 with config.substeps sub-steps, the actions held over the step.
 
-        rate0, optional: ẋ at x when the caller has it already (saves one network evaluation).
+        rate0, optional: ẋ at x when the caller has it already (saves one network evaluation); disturbance,
+        optional: (n_nu,) added to ν̇ at every stage (offset-free control, `runtime.disturbance`).
         """
         h = self.config.dt_s / self.config.substeps
         both = torch.cat([a, a_prev], -1)
@@ -286,7 +292,7 @@ class Pinn(nn.Module):
         def f(xx: Tensor, aa: Tensor) -> Tensor:
             if cached:
                 return cached.pop()
-            return self.rate(xx, aa[:, 0:3], aa[:, 3:6])
+            return self.rate(xx, aa[:, 0:3], aa[:, 3:6], disturbance)
 
         for _ in range(self.config.substeps):
             x = rk4_step(f, x, both, h)

@@ -167,14 +167,15 @@ class ChannelRollout(nn.Module):
         self.register_buffer("m_step", m_step)
         self.register_buffer("mask", torch.as_tensor(angle_mask(c.n_state), dtype=torch.float32))
 
-    def _rate(self, z: Tensor, act: Tensor) -> Tensor:
-        """(1, n_z, 1, K) Z and (1, 3 or 6, 1, K) actions -> (1, n_z, 1, K) Ż: eq (3) for φ, θ and the network."""
+    def _rate(self, z: Tensor, act: Tensor, d: Tensor) -> Tensor:
+        """(1, n_z, 1, K) Z, (1, 3 or 6, 1, K) actions and (1, n_nu, 1, 1) disturbance -> (1, n_z, 1, K) Ż: eq (3)
+        for φ, θ and the network's ν̇ plus the disturbance."""
         trig_s, trig_c = torch.sin(z[:, 0:2]), torch.cos(z[:, 0:2])
         nu = z[:, 2:]
         parts = [nu, trig_s, trig_c, act] if self.attitude_inputs else [nu, act]
         z_in = torch.cat(parts, 1)
         out = self.nets[0](z_in) if len(self.nets) == 1 else torch.stack([n(z_in) for n in self.nets]).mean(0)
-        nu_dot = out[:, : self.n_nu]
+        nu_dot = out[:, : self.n_nu] + d
         s_phi, s_theta, c_phi, c_theta = trig_s[:, 0:1], trig_s[:, 1:2], trig_c[:, 0:1], trig_c[:, 1:2]
         p, q, r = nu[:, -3:-2], nu[:, -2:-1], nu[:, -1:]
         # eq (3): φ̇ = p + (sφ q + cφ r) tθ,  θ̇ = cφ q − sφ r
@@ -183,8 +184,9 @@ class ChannelRollout(nn.Module):
         return torch.cat([phi_dot, theta_dot, nu_dot], 1)
 
     def forward(self, x0: Tensor, actions: Tensor, reference: Tensor, a_prev: Tensor, q_s: Tensor, q_a: Tensor,
-                q_v: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+                q_v: Tensor, disturbance: Tensor, a_ref: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
         k, n_z = actions.shape[0], len(self.z_index)
+        d = disturbance.reshape(1, self.n_nu, 1, 1)
         a_rows = actions.permute(1, 2, 0)  # (H, 3, K)
         if self.prev:
             prev = torch.cat([a_prev.reshape(1, 3, 1).expand(1, 3, k), a_rows[:-1]], 0)
@@ -195,7 +197,7 @@ class ChannelRollout(nn.Module):
 
         def f(zz: Tensor, aa: Tensor) -> Tensor:
             stages.append(zz)
-            return self._rate(zz, aa)
+            return self._rate(zz, aa, d)
 
         ends = []
         for t in range(self.horizon):
@@ -228,16 +230,18 @@ class ChannelRollout(nn.Module):
         else:
             traj = torch.cat([z_end[:, 0:2], psi_end, z_end[:, 2:]], 1)
         traj = traj.permute(2, 0, 1)  # (H, n, K) -> (K, H, n)
-        costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask)
+        costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask, a_ref)
         return (costs, traj) if self.with_states else (costs,)
 
 
 class RolloutGraph(nn.Module):
     """MPPI rollout and eq (24) scoring of K action sequences over a horizon of H steps fixed at export.
 
-    forward(x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), q_s (n,), q_a (3,), q_v (3,))
-        -> costs (K,), states (K, H, n) [states only when built with_states].
-    Step i integrates eq (23) from S_i under A_i with A_{i-1} as the previous action (a_prev for i = 0).
+    forward(x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), q_s (n,), q_a (3,), q_v (3,),
+            disturbance (n_nu,), a_ref (3,)) -> costs (K,), states (K, H, n) [states only when built with_states].
+    Step i integrates eq (23) from S_i under A_i with A_{i-1} as the previous action (a_prev for i = 0), the
+    disturbance added to ν̇ at every stage and held over the horizon (offset-free control; zero: the model alone);
+    a_ref centres the action cost (`runtime.cost.rollout_cost`).
     """
 
     def __init__(self, model: Pinn, horizon: int, with_states: bool = True) -> None:
@@ -250,18 +254,18 @@ class RolloutGraph(nn.Module):
         self.register_buffer("mask", torch.as_tensor(angle_mask(model.config.n_state), dtype=torch.float32))
 
     def forward(self, x0: Tensor, actions: Tensor, reference: Tensor, a_prev: Tensor, q_s: Tensor, q_a: Tensor,
-                q_v: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+                q_v: Tensor, disturbance: Tensor, a_ref: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
         k = actions.shape[0]
         x = x0.unsqueeze(0).expand(k, -1)
         prev = a_prev.unsqueeze(0).expand(k, -1)
         states = []
         for t in range(self.horizon):
             a = actions[:, t]
-            x = self.model.step(x, a, prev)
+            x = self.model.step(x, a, prev, disturbance=disturbance)
             states.append(x)
             prev = a
         traj = torch.stack(states, 1)
-        costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask)
+        costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask, a_ref)
         return (costs, traj) if self.with_states else (costs,)
 
 

@@ -10,7 +10,10 @@ The file (deploy/runtime.example.toml shows every key with its default):
     [link]        port, baud, signing_key             the actuator board's serial link (firmware_bridge.link)
     [model]       path, providers, ort_threads, shards, variant, dt_s        the rollout model (runtime.onnx_model)
     [controller]  kind ("mppi" or "pid"), samples, temperature, seed, noise_thrust, noise_elevator_deg,
-                  noise_rudder_deg, q_s, q_a, q_v                            MPPI (runtime.mppi, runtime.cost)
+                  noise_rudder_deg, noise_smoothing, noise_scales, antithetic, q_s, q_a, q_v,
+                  disturbance ("off" or "observer"), disturbance_time_constant_s, disturbance_bound,
+                  action_reference ("zero" or "trim"), trim_time_constant_s
+                                              MPPI (runtime.mppi, runtime.cost), offset-free (runtime.disturbance)
     [mission]     name (zigzag, helix, steps, sysid or a .csv/.toml file), duration_s, thrust, seed, max_depth_m
     [logs]        step_csv, tlog, max_bytes, keep                 the step CSV, the .tlog, their rotation
     [gcs]         url, signing_key, system_id, target_timeout_s, on_gcs_lost      the ground station (runtime.gcs)
@@ -54,6 +57,8 @@ else:  # JetPack 6 ships Python 3.10
 BUILTIN_MISSIONS = ("zigzag", "helix", "steps", "sysid", "gcs")
 MISSION_FILE_SUFFIXES = (".csv", ".toml")
 VARIANTS = ("6dof", "attitude")
+DISTURBANCE_MODES = ("observer", "off")
+ACTION_REFERENCES = ("trim", "zero")
 UINT32_MAX = 2**32 - 1
 _GCS_URL = re.compile(r"^(udpin|udpout):([A-Za-z0-9._-]+):(\d{1,5})$")
 
@@ -314,6 +319,15 @@ class ControllerSettings(_Section):
                                              "0, 0.5, 0.5 per rad² scaled to the vehicle's fins", optional=True)
     q_v: tuple[float, ...] | None = _setting(None, _Floats((3,)), "action-change weights, per step; unset: 0, 2, 2 "
                                              "per rad² scaled to the vehicle's fins", optional=True)  # fmt: skip
+    disturbance: str = _setting("observer", _OneOf(DISTURBANCE_MODES), "offset-free MPPI: observer (estimate the "
+                                "model's error as a disturbance on nu_dot and carry it over the horizon) or off")
+    disturbance_time_constant_s: float = _setting(15.0, _Float(0.1, 3600.0), "the observer's shortest time "
+                                                  "constant, s (longer where the sensor noise asks for it)")
+    disturbance_bound: float = _setting(1.0, _Float(0.0, 10.0, lo_open=True), "largest disturbance, as a share of "
+                                        "the training data's nu_dot spread per component")  # fmt: skip
+    action_reference: str = _setting("trim", _OneOf(ACTION_REFERENCES), "centre of the action cost: trim (the "
+                                     "running mean of the applied commands) or zero (eq 24 as written)")
+    trim_time_constant_s: float = _setting(20.0, _Float(0.1, 3600.0), "time constant of the trim estimate, s")
 
     def noise_std(self, actuators: ActuatorLimits | None = None) -> tuple[float, float, float]:
         """σ of MppiConfig: (thrust in its unit, elevator rad, rudder rad); an unset fin σ is 15 % of the fin's range

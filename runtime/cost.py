@@ -1,9 +1,12 @@
 """The MPPI objective of eq (24), batched over K sampled rollouts; generic over numpy arrays and torch tensors.
 
-    J_k = ½ Σ_{i=1..H} S̃_iᵀ Q_s S̃_i + ½ Σ_{i=0..H-1} A_iᵀ Q_A A_i + ½ Σ_{i=0..H-1} V_iᵀ Q_V V_i
+    J_k = ½ Σ_{i=1..H} S̃_iᵀ Q_s S̃_i + ½ Σ_{i=0..H-1} Ãᵢᵀ Q_A Ãᵢ + ½ Σ_{i=0..H-1} V_iᵀ Q_V V_i
 
-with S̃_i = S_des,i − S_i (Euler-angle components wrapped to [−π, π)), A_i the action held over step i and
-V_i = A_i − A_{i−1} its change (A_{−1} = the action applied before the rollout starts). Eq (24) also sums the
+with S̃_i = S_des,i − S_i (Euler-angle components wrapped to [−π, π)), A_i the action held over step i,
+Ã_i = A_i − A_ref its distance from the action reference (zero in eq 24; the trim the vehicle needs to hold the
+reference in offset-free control, `runtime.disturbance.TrimEstimate`: a cost centred on zero fights the elevator
+a buoyant vehicle needs, and leaves a steady offset) and V_i = A_i − A_{i−1} its change (A_{−1} = the action
+applied before the rollout starts). Eq (24) also sums the
 i = 0 term, the current state's error: it is the same for every sample, so it changes no MPPI weight and is left out.
 
 The same function runs in the numpy reference rollout (`runtime.rollout`) and inside the exported ONNX rollout graph
@@ -83,7 +86,8 @@ def wrap_errors(err: Any, mask: Any) -> Any:
 
 
 def rollout_cost(
-    states: Any, actions: Any, reference: Any, a_prev: Any, q_s: Any, q_a: Any, q_v: Any, mask: Any
+    states: Any, actions: Any, reference: Any, a_prev: Any, q_s: Any, q_a: Any, q_v: Any, mask: Any,
+    a_ref: Any = None,
 ) -> Any:
     """Eq (24) for K rollouts.
 
@@ -94,6 +98,7 @@ def rollout_cost(
         a_prev: (3,) the action applied before the rollout (for V_0).
         q_s, q_a, q_v: (n,), (3,), (3,) diagonals of Q_s, Q_A, Q_V.
         mask: (n,) angle mask of `angle_mask` (1 where the error is wrapped).
+        a_ref: (3,) the action reference A_ref of the Q_A term (None: zero, as eq 24).
     Returns:
         (K,) costs.
     """
@@ -101,6 +106,7 @@ def rollout_cost(
     err = wrap_errors(reference - states, mask)
     prev = xp.concatenate([xp.broadcast_to(a_prev, actions[:, :1].shape), actions[:, :-1]], 1)
     dv = actions - prev
+    da = actions if a_ref is None else actions - a_ref
     # elementwise products and one sum rather than (K, H, n) @ (n,): a matrix-vector MatMul is slow in onnxruntime
-    per_step = (err * err * q_s).sum(-1) + (actions * actions * q_a + dv * dv * q_v).sum(-1)
+    per_step = (err * err * q_s).sum(-1) + (da * da * q_a + dv * dv * q_v).sum(-1)
     return 0.5 * per_step.sum(-1)

@@ -54,6 +54,7 @@ from runtime.cli import (
 )
 from runtime.config import ControllerKind, RuntimeConfig, load_config, to_toml
 from runtime.cost import CostWeights
+from runtime.disturbance import DisturbanceObserver, ObserverConfig, TrimEstimate
 from runtime.gcs import GcsCommand, GroundStation, Targets
 from runtime.kinematics import wrap_pi
 from runtime.missions import BUILTIN, SYSID, BuiltinPlan, MissionError, MissionPlan, Setpoints, resolve_mission
@@ -229,17 +230,27 @@ class LoopStats:
 
 STEP_LOG_FIELDS = ("t_s", "board_time_s", "heading_ref_rad", "heading_rad", "second_ref", "second", "thrust",
                    "elevator_rad", "rudder_rad", "cost_min", "effective_samples", "compute_ms", "ok")  # fmt: skip
+NU_NAMES = ("u", "v", "w", "p", "q", "r")
+
+
+def disturbance_fields(variant: str) -> tuple[str, ...]:
+    """The step log's disturbance columns: d_u … d_r (6dof, m/s² and rad/s²) or d_p, d_q, d_r (attitude), the
+    estimate each step's samples were scored with (0 with the observer off), then the action cost's centre."""
+    names = NU_NAMES if variant == "6dof" else NU_NAMES[3:]
+    return (*(f"d_{n}" for n in names), "elevator_ref_rad", "rudder_ref_rad")
 
 
 class StepLog:
     """The step CSV (`--log`), one row per control step, flushed as it is written so that a killed daemon's log
     holds every step but the one in flight; at `max_bytes` the file rotates (`steps.csv` → `steps.1.csv` …, `keep`
     older files), each file with its header. The second tracked channel's columns are named for the variant
-    (`pitch_rad`, `pitch_rad_ref` or `depth_m`, `depth_m_ref`)."""
+    (`pitch_rad`, `pitch_rad_ref` or `depth_m`, `depth_m_ref`), then the disturbance estimate and the action
+    reference (`disturbance_fields`)."""
 
     def __init__(self, path: str | Path, variant: str, max_bytes: int = 100_000_000, keep: int = 5) -> None:
         second = "pitch_rad" if variant == "attitude" else "depth_m"
-        self.fields = [{"second_ref": f"{second}_ref", "second": second}.get(f, f) for f in STEP_LOG_FIELDS]
+        self.keys = (*STEP_LOG_FIELDS, *disturbance_fields(variant))
+        self.fields = [{"second_ref": f"{second}_ref", "second": second}.get(f, f) for f in self.keys]
         self.path, self.max_bytes, self.keep = Path(path), max_bytes, keep
         self._open()
 
@@ -263,7 +274,7 @@ class StepLog:
                     os.replace(rotated_path(self.path, i), rotated_path(self.path, i + 1))
             rotated_path(self.path, self.keep + 1).unlink(missing_ok=True)
             self._open()
-        self._writer.writerow([f"{row[k]:.9g}" for k in STEP_LOG_FIELDS])
+        self._writer.writerow([f"{row[k]:.9g}" for k in self.keys])
         self._fh.flush()
 
     def close(self) -> None:
@@ -327,7 +338,10 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
         records = link.poll(max_wait_s=0.005)
         state_now = getattr(link, "board_state", None)
         if state_now is not board_state:
-            stats.failsafe_entries += int(state_now in (BoardState.FAILSAFE, BoardState.EMERGENCY))
+            if state_now in (BoardState.FAILSAFE, BoardState.EMERGENCY):
+                stats.failsafe_entries += 1
+                controller.reset(np.zeros(3))  # the board neutralised the actuators; the estimates start again
+                last_sent = controller.a_prev.copy()
             board_state = state_now
         stats.board_active |= state_now is BoardState.ACTIVE
         if records:
@@ -412,11 +426,18 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
         if gcs is not None:
             gcs.send_status(running=True, mppi_ms=ms, cost=step.cost_min if math.isfinite(step.cost_min) else None)
         if on_step is not None:
-            on_step({"t_s": t, "board_time_s": now, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
-                     "second_ref": ref_2nd, "second": float(x[i_2nd]), "thrust": command.thrust,
-                     "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,
-                     "cost_min": step.cost_min, "effective_samples": step.effective_samples,
-                     "compute_ms": ms, "ok": float(step.ok)})  # fmt: skip
+            n_d = len(disturbance_fields(variant)) - 2
+            d = getattr(step, "disturbance", None)
+            d = np.zeros(n_d) if d is None else d  # the PID, or MPPI with the observer off: the model alone
+            a_ref = getattr(step, "a_ref", None)
+            a_ref = np.zeros(3) if a_ref is None else a_ref
+            extra = dict(zip(disturbance_fields(variant), [*d, a_ref[1], a_ref[2]], strict=True))
+            row = {"t_s": t, "board_time_s": now, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
+                   "second_ref": ref_2nd, "second": float(x[i_2nd]), "thrust": command.thrust,
+                   "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,
+                   "cost_min": step.cost_min, "effective_samples": step.effective_samples,
+                   "compute_ms": ms, "ok": float(step.ok), **{k: float(v) for k, v in extra.items()}}  # fmt: skip
+            on_step(row)
     return stats
 
 
@@ -489,6 +510,14 @@ def build_parser() -> OneLineParser:
     parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99),
                         help="time correlation β of MPPI's sampling noise over the horizon, 0..0.99 (default 0: "
                              "white)")  # fmt: skip
+    parser.add_argument("--disturbance", choices=("observer", "off"),
+                        help="offset-free MPPI: estimate the model's error as a disturbance on nu_dot from each "
+                             "step's prediction error and carry it over the horizon, or off (default observer)")
+    parser.add_argument("--disturbance-tau", type=float_arg(0.1, 3600.0),
+                        help="the disturbance observer's shortest time constant, s (default 15)")
+    parser.add_argument("--action-reference", choices=("trim", "zero"),
+                        help="centre of the action cost: trim (the running mean of the applied commands) or zero "
+                             "(eq 24 as written) (default trim)")  # fmt: skip
     parser.add_argument("--providers",
                         help="onnxruntime providers in order, comma-separated (default CPUExecutionProvider; e.g. "
                              "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider)")  # fmt: skip
@@ -520,7 +549,9 @@ def settings_of(args: argparse.Namespace) -> RuntimeConfig:
         "controller.temperature": args.temperature, "controller.seed": args.seed,
         "controller.noise_smoothing": args.noise_smoothing,
         "controller.antithetic": None if args.sampling is None else args.sampling == "antithetic",
-        "controller.noise_scales": args.noise_scales,
+        "controller.noise_scales": args.noise_scales, "controller.disturbance": args.disturbance,
+        "controller.disturbance_time_constant_s": args.disturbance_tau,
+        "controller.action_reference": args.action_reference,
         "mission.name": args.mission,
         "mission.seed": args.mission_seed, "mission.duration_s": args.duration, "mission.thrust": args.thrust,
         "logs.step_csv": args.log, "logs.tlog": args.tlog, "gcs.url": args.gcs, "status.every_s": args.status_every,
@@ -571,7 +602,10 @@ def build(cfg: RuntimeConfig) -> Setup:
         assert horizon is not None
         mppi_cfg = c.mppi_config(limits)
         weights = c.weights(variant, limits) if c.q_s or c.q_a or c.q_v else default_weights(variant, limits)
-        controller = Mppi(model.score, horizon, weights, dt_s, limits, config=mppi_cfg)
+        check_offset_free(c, model)
+        observer, trim = offset_free_parts(c, model.metadata.fields, dt_s, model.predict)
+        controller = Mppi(model.score, horizon, weights, dt_s, limits, config=mppi_cfg, observer=observer,
+                          trim=trim)  # fmt: skip
     else:
         controller = PidController(limits, variant)
     name = cfg.mission.name
@@ -592,6 +626,32 @@ def build(cfg: RuntimeConfig) -> Setup:
         raise MissionError(f"--port {cfg.link.port}: cannot be opened ({exc})") from None
     link = LinkConfig(port=cfg.link.port, baud=cfg.link.baud, signing_key=key, limits=limits)
     return Setup(cfg, vehicle, variant, dt_s, controller, plan, thrust, model, link)
+
+
+def check_offset_free(c: Any, model: OnnxModel) -> None:
+    """MissionError when the rollout graph cannot take what [controller] asks for: the disturbance and a_ref
+    inputs (format version 3) and, for the observer's one-step prediction, the states output."""
+    wants = [k for k, on in (("disturbance", c.disturbance == "observer"),
+                             ("action_reference", c.action_reference == "trim")) if on]  # fmt: skip
+    if wants and not model.offset_free:
+        raise MissionError(f"controller.{wants[0]}: {model.path} has no disturbance and a_ref inputs (a graph of "
+                           f"format version 2): re-export it with auv-export, or set --disturbance off and "
+                           f"--action-reference zero")  # fmt: skip
+    if c.disturbance == "observer" and not any(o["name"] == "states" for o in model.metadata.fields["outputs"]):
+        raise MissionError(f"controller.disturbance: {model.path} was exported without its states output, which "
+                           "the observer's prediction needs: re-export it, or --disturbance off")
+
+
+def offset_free_parts(c: Any, fields: dict[str, Any], dt_s: float,
+                      predict: Any) -> tuple[DisturbanceObserver | None, TrimEstimate | None]:  # fmt: skip
+    """The disturbance observer and the trim estimate [controller] asks for (None where off), for a model of these
+    metadata fields (its bound and sensor noise) whose one-step prediction is `predict`."""
+    observer = None
+    if c.disturbance == "observer":
+        observer = DisturbanceObserver(predict, ObserverConfig.for_model(fields, c.disturbance_time_constant_s,
+                                                                         c.disturbance_bound))  # fmt: skip
+    trim = TrimEstimate(c.trim_time_constant_s, dt_s) if c.action_reference == "trim" else None
+    return observer, trim
 
 
 class StopFlag:

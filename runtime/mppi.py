@@ -11,6 +11,11 @@ A convex combination of feasible sequences is feasible, so the command keeps the
 second clip. A sample whose cost is not finite gets weight 0; if no sample is finite the step fails and the
 controller holds its last command (never NaN).
 
+Offset-free (`runtime.disturbance`): with an observer, each step first updates the disturbance estimate d from the
+last step's prediction error and scores the samples with d added to the model's ν̇ over the horizon; with a trim
+estimate, the action cost is centred on it (the graph's a_ref) instead of on zero. The score function then takes
+the keywords `disturbance` and `a_ref`.
+
 References:
     [paper] §2.3, eq (23)-(24); Williams et al., "Information theoretic MPC for model-based reinforcement
     learning", ICRA 2017 (the update rule).
@@ -26,8 +31,9 @@ import numpy as np
 
 from firmware_bridge.actuators import ActuatorLimits
 from runtime.cost import CostWeights
+from runtime.disturbance import DisturbanceObserver, TrimEstimate
 
-# (x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), weights) -> costs (K,)
+# (x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), weights[, disturbance=(n_nu,), a_ref=(3,)]) -> (K,)
 ScoreFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, CostWeights], np.ndarray]
 
 
@@ -90,6 +96,8 @@ class MppiStep:
     finite_samples: int
     effective_samples: float  # 1 / Σ w², w normalised: how many samples the update really averaged
     nominal: np.ndarray  # (H, 3) the updated sequence (its first row is `action`)
+    disturbance: np.ndarray | None = None  # (n_nu,) the estimate the samples were scored with (offset-free)
+    a_ref: np.ndarray | None = None  # (3,) the action cost's centre (the trim estimate)
 
 
 class Mppi:
@@ -102,10 +110,13 @@ class Mppi:
         dt_s: the control period (the model's dt), for the slew limit per step.
         limits: the vehicle's actuator ranges and slew limits (the model's metadata carries them).
         config: MppiConfig.
+        observer: the disturbance observer of offset-free control (None: the model alone).
+        trim: the action cost's centre (None: zero, eq 24).
     """
 
     def __init__(self, score: ScoreFn, horizon: int, weights: CostWeights, dt_s: float,
-                 limits: ActuatorLimits, config: MppiConfig | None = None) -> None:  # fmt: skip
+                 limits: ActuatorLimits, config: MppiConfig | None = None,
+                 observer: DisturbanceObserver | None = None, trim: TrimEstimate | None = None) -> None:  # fmt: skip
         if not (isinstance(horizon, int) and horizon >= 1):
             raise MppiError(f"horizon={horizon!r}: expected an integer >= 1")
         if not (math.isfinite(dt_s) and dt_s > 0):
@@ -119,13 +130,19 @@ class Mppi:
         self.max_step = np.minimum(limits.slew * dt_s, 2.0 * self.max)
         self.sigma = np.asarray(self.config.noise_std, dtype=float)
         self.rng = np.random.default_rng(self.config.seed)
+        self.observer, self.trim = observer, trim
         self.reset()
 
     def reset(self, a_prev: np.ndarray | None = None) -> None:
-        """Forget the warm start; the nominal sequence holds a_prev (default: neutral)."""
+        """Forget the warm start (the nominal sequence holds a_prev, default neutral), the disturbance estimate and
+        the trim (a_prev)."""
         a = np.zeros(3) if a_prev is None else self._checked(a_prev, (3,), "a_prev")
         self.a_prev = np.clip(a, -self.max, self.max)
         self.nominal = np.repeat(self.a_prev[None], self.horizon, 0)
+        if self.observer is not None:
+            self.observer.reset()
+        if self.trim is not None:
+            self.trim.reset(self.a_prev)
 
     def _checked(self, value: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
@@ -149,6 +166,8 @@ class Mppi:
         """Tell the controller which command the actuators actually hold (e.g. the last one sent, when the newest
         could not be): the next step's slew limit starts from it."""
         self.a_prev = np.clip(self._checked(action, (3,), "action"), -self.max, self.max)
+        if self.observer is not None:
+            self.observer.applied(self.a_prev)
 
     lead_steps = 1  # the reference starts one step ahead: S_1 … S_H
 
@@ -188,6 +207,12 @@ class Mppi:
         if not (isinstance(elapsed_steps, int) and elapsed_steps >= 1):
             raise MppiError(f"elapsed_steps={elapsed_steps!r}: expected an integer >= 1")
         k, h = self.config.samples, self.horizon
+        extra: dict[str, np.ndarray] = {}
+        if self.observer is not None:
+            extra["disturbance"] = self.observer.update(x0, elapsed_steps).astype(np.float32)
+        if self.trim is not None:
+            extra["a_ref"] = self.trim.update(self.a_prev).astype(np.float32)
+        a_before = self.a_prev.copy()
         # warm start: last solution shifted by the elapsed steps, its last action repeated
         shift = min(elapsed_steps, h)
         base = np.concatenate([self.nominal[shift:], np.repeat(self.nominal[-1:], shift, 0)], 0)
@@ -196,19 +221,24 @@ class Mppi:
         actions = self.feasible(base[None] + noise, self.a_prev)
         costs = np.asarray(
             self.score(x0.astype(np.float32), actions.astype(np.float32), reference.astype(np.float32),
-                       self.a_prev.astype(np.float32), self.weights),
+                       self.a_prev.astype(np.float32), self.weights, **extra),
             dtype=float,
         ).reshape(-1)  # fmt: skip
         if costs.shape != (k,):
             raise MppiError(f"the score function returned {costs.shape[0]} costs for {k} samples")
         finite = np.isfinite(costs)
+        d, a_ref = extra.get("disturbance"), extra.get("a_ref")
         if not finite.any():
             self.nominal = np.repeat(self.a_prev[None], h, 0)
-            return MppiStep(self.a_prev.copy(), False, math.inf, math.inf, 0, 0.0, self.nominal.copy())
+            if self.observer is not None:
+                self.observer.remember(x0, self.a_prev, a_before)
+            return MppiStep(self.a_prev.copy(), False, math.inf, math.inf, 0, 0.0, self.nominal.copy(), d, a_ref)
         j = np.where(finite, costs, np.inf)
         w = np.exp(-(j - j.min()) / self.config.temperature)
         w /= w.sum()
         self.nominal = np.tensordot(w, actions, axes=(0, 0))
         self.a_prev = self.nominal[0].copy()
+        if self.observer is not None:
+            self.observer.remember(x0, self.a_prev, a_before)
         return MppiStep(self.a_prev.copy(), True, float(j.min()), float(costs[0]), int(finite.sum()),
-                        float(1.0 / np.sum(w * w)), self.nominal.copy())  # fmt: skip
+                        float(1.0 / np.sum(w * w)), self.nominal.copy(), d, a_ref)  # fmt: skip

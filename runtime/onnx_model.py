@@ -39,7 +39,8 @@ from runtime.vehicle import Vehicle
 log = logging.getLogger(__name__)
 
 FORMAT = "auv-pinn-onnx"
-FORMAT_VERSION = 2  # 2: the vehicle file (Vehicle.as_dict) and its fingerprint in the metadata
+FORMAT_VERSION = 3  # 3: the rollout graph's disturbance and a_ref inputs (offset-free MPPI)
+READ_VERSIONS = (2, 3)  # 2: the vehicle file and its fingerprint; its rollout graphs run with d = 0, a_ref = 0
 KINDS = ("dynamics", "rollout")
 VARIANTS = ("6dof", "attitude")
 LAYOUTS = ("batch", "channels")
@@ -190,9 +191,9 @@ class ModelMetadata:
         if values.get("format") != FORMAT:
             raise ModelMetadataError(f"{where}: metadata 'format' is {values.get('format')!r}, expected {FORMAT!r} "
                                      "(not an exported auv-pinn model)")  # fmt: skip
-        if values.get("format_version") != FORMAT_VERSION:
+        if values.get("format_version") not in READ_VERSIONS:
             raise ModelMetadataError(f"{where}: format_version {values.get('format_version')!r} is not supported "
-                                     f"(this loader reads {FORMAT_VERSION})")  # fmt: skip
+                                     f"(this loader reads {', '.join(map(str, READ_VERSIONS))})")  # fmt: skip
         required = dict(REQUIRED_KEYS)
         if values.get("kind") == "rollout":
             required.update(ROLLOUT_KEYS)
@@ -308,26 +309,48 @@ class OnnxModel:
             raise ModelInputError(f"features have shape {f.shape}, expected (B, {n_in})")
         return self.run({"features": f})[0]
 
+    @property
+    def offset_free(self) -> bool:
+        """The rollout graph takes a disturbance and an action reference (format version 3)."""
+        return "disturbance" in self._inputs and "a_ref" in self._inputs
+
     def score(self, x0: np.ndarray, actions: np.ndarray, reference: np.ndarray, a_prev: np.ndarray,
-              weights: CostWeights, with_states: bool = False) -> Any:  # fmt: skip
+              weights: CostWeights, with_states: bool = False, disturbance: np.ndarray | None = None,
+              a_ref: np.ndarray | None = None) -> Any:  # fmt: skip
         """Rollout model: eq (24) costs of K action sequences, in one call per session (`shards`).
 
         Args:
             x0: (n,) current state; actions: (K, H, 3) sampled sequences (N, rad, rad); reference: (H, n) desired
-            states S_1..S_H; a_prev: (3,) the action applied last; weights: Q_s, Q_A, Q_V diagonals.
+            states S_1..S_H; a_prev: (3,) the action applied last; weights: Q_s, Q_A, Q_V diagonals;
+            disturbance: (n_nu,) added to ν̇ over the horizon, a_ref: (3,) the action cost's centre (None: zero;
+            a graph of format version 2 has neither and refuses a value that is not zero).
         Returns:
             (K,) float32 costs, or a tuple ((K,) costs, (K, H, n) predicted states) when with_states.
         """
         self._need("rollout")
+        if not self._sessions:
+            raise ModelInputError(f"{self.path}: the model is closed")
         n, h = len(self.metadata.state_names), self.metadata.horizon
+        n_nu = n // 2
         q_s, q_a, q_v = weights.arrays()
         feeds = {"x0": x0, "actions": actions, "reference": reference, "a_prev": a_prev, "q_s": q_s, "q_a": q_a,
                  "q_v": q_v}  # fmt: skip
+        extra = {"disturbance": (disturbance, n_nu), "a_ref": (a_ref, 3)}
+        for name, (value, size) in extra.items():
+            if self.offset_free:
+                feeds[name] = np.zeros(size) if value is None else value
+            elif value is not None and np.any(np.asarray(value) != 0):
+                raise ModelInputError(f"{self.path}: a graph of format version 2 has no {name} input: re-export "
+                                      "the model with auv-export for offset-free control")  # fmt: skip
         feeds = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in feeds.items()}
         want = {"x0": (n,), "reference": (h, n), "a_prev": (3,), "q_s": (n,), "q_a": (3,), "q_v": (3,)}
+        if self.offset_free:
+            want.update({"disturbance": (n_nu,), "a_ref": (3,)})
         for k, shape in want.items():
             if feeds[k].shape != shape:
                 raise ModelInputError(f"{k} has shape {feeds[k].shape}, expected {shape}")
+            if k in extra and not np.isfinite(feeds[k]).all():
+                raise ModelInputError(f"{k} holds a non-finite value")
         u = feeds["actions"]
         if u.ndim != 3 or u.shape[1:] != (h, 3) or u.shape[0] < 1:
             raise ModelInputError(f"actions have shape {u.shape}, expected (K, {h}, 3)")
@@ -343,6 +366,18 @@ class OnnxModel:
             parts = [f.result() for f in futures]
             out = [np.concatenate([p[j] for p in parts]) for j in range(len(names))]
         return (out[0], out[1]) if with_states else out[0]
+
+    def predict(self, x0: np.ndarray, action: np.ndarray, a_prev: np.ndarray,
+                disturbance: np.ndarray | None = None) -> np.ndarray:
+        """Rollout model: the (n,) state one step after x0 with `action` (3,) held, a_prev before it (the
+        disturbance observer's one-step prediction; the first state of a K = 1 rollout)."""
+        n, h = len(self.metadata.state_names), self.metadata.horizon
+        assert h is not None
+        actions = np.repeat(np.asarray(action, dtype=np.float32)[None, None], h, 1)
+        zero = CostWeights(q_s=(0.0,) * n, q_a=(0.0,) * 3, q_v=(0.0,) * 3)
+        _, states = self.score(x0, actions, np.zeros((h, n)), a_prev, zero, with_states=True,
+                               disturbance=disturbance)  # fmt: skip
+        return np.asarray(states[0, 0], dtype=float)
 
     def _need(self, kind: str) -> None:
         if self.metadata.kind != kind:

@@ -91,36 +91,41 @@ class RolloutSpec:
                 cols.append(fn(att[:, i]))
         return np.stack(cols, -1)
 
-    def rate(self, net: Network, x: np.ndarray, a: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
-        """ẋ (B, n_state): kinematics eq (1)+(3) (6dof) or (3) (attitude) and the network's ν̇ block."""
+    def rate(self, net: Network, x: np.ndarray, a: np.ndarray, a_prev: np.ndarray,
+             disturbance: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """ẋ (B, n_state): kinematics eq (1)+(3) (6dof) or (3) (attitude) and the network's ν̇ block, plus the
+        disturbance estimate (n_nu,) of offset-free control on ν̇ when given (`runtime.disturbance`)."""
         out = np.asarray(net(self.features(x, a, a_prev).astype(np.float32)), dtype=np.float64)
         att, nu = self.split_state(x)
         n_nu = nu.shape[1]
+        nu_dot = out[:, :n_nu] if disturbance is None else out[:, :n_nu] + disturbance
         if self.variant == "6dof":
-            return np.concatenate([eta_rate(x[:, 0:6], nu), out[:, :n_nu]], -1)
-        return np.concatenate([attitude_rate(att, nu), out[:, :n_nu]], -1)
+            return np.concatenate([eta_rate(x[:, 0:6], nu), nu_dot], -1)
+        return np.concatenate([attitude_rate(att, nu), nu_dot], -1)
 
-    def step(self, net: Network, x: np.ndarray, a: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+    def step(self, net: Network, x: np.ndarray, a: np.ndarray, a_prev: np.ndarray,
+             disturbance: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
         """Eq (23): (B, n_state) state after dt_s, RK4 with `substeps` sub-steps, actions held."""
         h = self.dt_s / self.substeps
         both = np.concatenate([a, a_prev], -1)
 
         def f(xx: np.ndarray, aa: np.ndarray) -> np.ndarray:
-            return self.rate(net, xx, aa[:, :N_ACTION], aa[:, N_ACTION:])
+            return self.rate(net, xx, aa[:, :N_ACTION], aa[:, N_ACTION:], disturbance)
 
         for _ in range(self.substeps):
             x = rk4_step(f, x, both, h)
         return x
 
 
-def rollout(spec: RolloutSpec, net: Network, x0: npt.ArrayLike, actions: npt.ArrayLike,
-            a_prev: npt.ArrayLike) -> FloatArray:  # fmt: skip
+def rollout(spec: RolloutSpec, net: Network, x0: npt.ArrayLike, actions: npt.ArrayLike, a_prev: npt.ArrayLike,
+            disturbance: npt.ArrayLike | None = None) -> FloatArray:  # fmt: skip
     """Predicted states of K action sequences from one start state (float64 integration).
 
     Args:
         x0: (n_state,) current state.
         actions: (K, H, 3) sampled action sequences (N, rad, rad).
         a_prev: (3,) the action applied before step 0 (the first step's "previous" action).
+        disturbance: (n_nu,) added to ν̇ at every stage, held over the horizon (None: zero).
     Returns:
         (K, H, n_state) states S_1 … S_H.
     """
@@ -133,27 +138,34 @@ def rollout(spec: RolloutSpec, net: Network, x0: npt.ArrayLike, actions: npt.Arr
         raise RolloutError(f"actions have shape {u.shape}, expected (K, H >= 1, {N_ACTION})")
     if ap.shape != (N_ACTION,):
         raise RolloutError(f"a_prev has shape {ap.shape}, expected ({N_ACTION},)")
+    d = None if disturbance is None else np.asarray(disturbance, dtype=np.float64)
+    n_nu = spec.n_state // 2
+    if d is not None and d.shape != (n_nu,):
+        raise RolloutError(f"disturbance has shape {d.shape}, expected ({n_nu},)")
     k, horizon = u.shape[:2]
     x = np.broadcast_to(x0, (k, spec.n_state)).copy()
     prev = np.broadcast_to(ap, (k, N_ACTION))
     out = np.empty((k, horizon, spec.n_state))
     for t in range(horizon):
-        x = spec.step(net, x, u[:, t], prev)
+        x = spec.step(net, x, u[:, t], prev, d)
         out[:, t] = x
         prev = u[:, t]
     return out
 
 
 def score(spec: RolloutSpec, net: Network, x0: npt.ArrayLike, actions: npt.ArrayLike, reference: npt.ArrayLike,
-          a_prev: npt.ArrayLike, q_s: npt.ArrayLike, q_a: npt.ArrayLike,
-          q_v: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:  # fmt: skip
+          a_prev: npt.ArrayLike, q_s: npt.ArrayLike, q_a: npt.ArrayLike, q_v: npt.ArrayLike,
+          disturbance: npt.ArrayLike | None = None,
+          a_ref: npt.ArrayLike | None = None) -> tuple[FloatArray, FloatArray]:  # fmt: skip
     """Eq (24) costs of K rollouts: returns ((K,) costs, (K, H, n_state) states). Shapes as `rollout`; reference
-    (H, n_state); q_s (n_state,), q_a and q_v (3,) the weight diagonals."""
-    states = rollout(spec, net, x0, actions, a_prev)
+    (H, n_state); q_s (n_state,), q_a and q_v (3,) the weight diagonals; a_ref (3,) the action reference of the
+    Q_A term (None: zero)."""
+    states = rollout(spec, net, x0, actions, a_prev, disturbance)
     ref = np.asarray(reference, dtype=np.float64)
     if ref.shape != states.shape[1:]:
         raise RolloutError(f"reference has shape {ref.shape}, expected {states.shape[1:]}")
     cost = rollout_cost(states, np.asarray(actions, dtype=np.float64), ref, np.asarray(a_prev, dtype=np.float64),
                         np.asarray(q_s, dtype=np.float64), np.asarray(q_a, dtype=np.float64),
-                        np.asarray(q_v, dtype=np.float64), angle_mask(spec.n_state))  # fmt: skip
+                        np.asarray(q_v, dtype=np.float64), angle_mask(spec.n_state),
+                        None if a_ref is None else np.asarray(a_ref, dtype=np.float64))  # fmt: skip
     return cost, states

@@ -39,7 +39,8 @@ def test_the_daemon_with_no_options_runs_on_the_config_defaults() -> None:
     for option, value in (("--baud", cfg.link.baud), ("--samples", cfg.controller.samples),
                           ("--duration", cfg.mission.duration_s), ("--ort-threads", cfg.model.ort_threads),
                           ("--status-every", cfg.status.every_s), ("--max-overruns", cfg.status.max_overrun_fraction),
-                          ("--temperature", cfg.controller.temperature), ("--seed", cfg.controller.seed)):  # fmt: skip
+                          ("--temperature", cfg.controller.temperature), ("--seed", cfg.controller.seed),
+                          ("--disturbance-tau", cfg.controller.disturbance_time_constant_s)):  # fmt: skip
         shown = re.search(rf"{option} \S+ [^()]*\(default ([0-9.]+)", help_text)
         assert shown and float(shown.group(1)) == value, (option, shown and shown.group(0))
     c = cfg.controller
@@ -52,6 +53,9 @@ def test_the_daemon_with_no_options_runs_on_the_config_defaults() -> None:
     assert c.weights("attitude", remus) == default_weights("attitude", remus)
     assert c.noise_std(remus)[1] == pytest.approx(0.15 * math.radians(13.6))
     assert cfg.gcs.url is None and cfg.gcs.on_gcs_lost is GcsLostAction.HOLD and cfg.vehicle is None
+    assert c.disturbance == "observer" and c.action_reference == "trim"  # offset-free MPPI by default
+    for option, value in (("--disturbance", c.disturbance), ("--action-reference", c.action_reference)):
+        assert re.search(rf"{option} {{[a-z,]+}} .*\(default {value}\)", help_text), option
 
 
 def test_the_example_file_loads(tmp_path: Path) -> None:
@@ -155,6 +159,10 @@ BAD_FILES = [
     ("[controller]\nantithetic = 1\n", r"controller\.antithetic=1: expected true or false"),
     ("[controller]\nnoise_scales = [1.0, 0.0]\n",
      r"controller\.noise_scales=\[1\.0, 0\.0\]: expected a list of 1 to 16 numbers in \(0, 10\]"),
+    ("[controller]\ndisturbance = \"on\"\n", r'controller\.disturbance="on": expected one of "observer", "off"'),
+    ("[controller]\ndisturbance_time_constant_s = 0.0\n",
+     r"controller\.disturbance_time_constant_s=0\.0: expected a finite number in \[0\.1, 3600\]"),
+    ("[controller]\naction_reference = \"trim!\"\n", r'controller\.action_reference="trim!": expected one of'),
     ("[controller]\nnoise_smoothing = 1.0\n",
      r"controller\.noise_smoothing=1\.0: expected a finite number in \[0, 0\.99\]"),
     ("[mission]\nduration_s = -1\n", r"mission\.duration_s=-1: expected a finite number in \(0, 86400\]"),

@@ -11,9 +11,12 @@ import pytest
 import torch
 
 from export.checkpoint import load_checkpoint, save_checkpoint
+from export.evaluation import forecast, spread_calibration
 from export.export_model import ExportConfig, Provenance, export_graph, verify_graph
 from export.model import ConfigError, Pinn, PinnConfig, PinnEnsemble
+from export.training import trajectories
 from runtime.dataset import save_dataset
+from tools import evaluate as eval_cli
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate
 
@@ -83,3 +86,23 @@ def test_train_cli_ensemble(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert not np.allclose(m0.net[0].weight.detach().numpy(), m1.net[0].weight.detach().numpy())  # other seeds
     assert train_cli.main([*argv, "--resume", str(tmp_path / "e.pt")]) == 2
     assert "cannot be combined with --ensemble" in capsys.readouterr().err
+    # auv-eval reports the spread against the error (printed, and in --out)
+    assert eval_cli.main([str(tmp_path / "e.pt"), str(data), "--out", str(tmp_path / "e.json")]) == 0
+    assert "ensemble spread against the forecast's error (2 members" in capsys.readouterr().out
+    spread = json.loads((tmp_path / "e.json").read_text())["ensemble_spread"]
+    assert spread["members"] == 2 and len(spread["bins"]) == 5
+
+
+def test_the_spread_grows_where_the_error_grows() -> None:
+    """Members that disagree more the further they forecast: the spread ranks with the error, and the top quintile
+    of the spread holds the largest errors."""
+    ds = generate(GeneratorConfig(profile="field", n_trajectories=4, duration_s=60.0, n_train=2, seed=3))
+    test = trajectories(ds, "test", "attitude")
+    ens = PinnEnsemble(members(4))
+    pred = forecast(ens.step, test.x[:, 0], test.a, test.a_prev)
+    cal = spread_calibration(list(ens.members), test, pred, outside=np.array([False, True]))
+    assert cal.rank_correlation > 0.3, cal
+    assert cal.bins[-1][2] > cal.bins[0][2] and cal.bins[-1][1] > cal.bins[0][1]
+    assert cal.inside is not None and cal.outside is not None
+    same = spread_calibration([ens.members[0]] * 2, test, pred)
+    assert all(b[1] == 0 for b in same.bins) and same.inside is None  # identical members: no spread

@@ -90,16 +90,28 @@ def test_rollout_costs_equal_numpy_reference(exported: dict, variant: str, layou
     weights = CostWeights(tuple(case["q_s"].tolist()), tuple(case["q_a"].tolist()), tuple(case["q_v"].tolist()))
     with open_model(path, Expectation("rollout", variant, dt_s=1.0, layout=layout, horizon=H)) as rollout_model, \
             open_model(dyn_path, Expectation("dynamics", variant, dt_s=1.0)) as dynamics:  # fmt: skip
+        assert rollout_model.offset_free
+        d, a_ref = case["disturbance"], case["a_ref"]
+        assert np.abs(d).max() > 0 and np.abs(a_ref).max() > 0
         costs, states = rollout_model.score(case["x0"], case["actions"], case["reference"], case["a_prev"], weights,
-                                            with_states=True)  # fmt: skip
+                                            with_states=True, disturbance=d, a_ref=a_ref)  # fmt: skip
+        alone, alone_states = rollout_model.score(case["x0"], case["actions"], case["reference"], case["a_prev"],
+                                                  weights, with_states=True)  # fmt: skip
+        one = rollout_model.predict(case["x0"], case["actions"][0, 0], case["a_prev"], d)
         m = dynamics.metadata
         spec = RolloutSpec(m.variant, m.feature_names, m.dt_s, m.substeps)
         ref_costs, ref_states = score(spec, dynamics.evaluate, case["x0"], case["actions"], case["reference"],
-                                      case["a_prev"], *weights.arrays(np.float64))  # fmt: skip
+                                      case["a_prev"], *weights.arrays(np.float64), disturbance=d,
+                                      a_ref=a_ref)  # fmt: skip
     assert costs.shape == (64,) and states.shape == (64, H, pinn.config.n_state)
     assert relative_error(costs, ref_costs) <= 1e-5
     assert relative_error(states, ref_states) <= 1e-5
     assert np.ptp(costs) > 1e-3 * np.abs(costs).max()  # the samples differ: the check compares something
+    # the disturbance moves the predicted velocities, and through the kinematics the angles; d = 0 is the model alone
+    n_nu = len(d)
+    assert relative_error(alone_states[:, :, -n_nu:], states[:, :, -n_nu:]) > 1e-3
+    # the observer's one-step prediction: the first state of sample 0 (step 1 depends on its first action only)
+    np.testing.assert_allclose(one, states[0, 0], rtol=1e-5, atol=1e-6)
 
 
 def test_numpy_features_match_torch() -> None:
@@ -162,7 +174,9 @@ def test_metadata_describes_the_model(exported: dict) -> None:
     assert f["actuators"] == pinn.vehicle.actuators.as_dict()
     assert f["dataset_sha256"] == "ab" * 32 and f["train_config"] == {"epochs": 1}
     assert f["torch_version"] == torch.__version__ and f["opset"] == 17
-    assert [t["name"] for t in f["inputs"]] == ["x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v"]
+    assert [t["name"] for t in f["inputs"]] == ["x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v",
+                                                "disturbance", "a_ref"]  # fmt: skip
+    assert f["inputs"][7]["shape"] == [6] and f["inputs"][7]["components"] == ["u", "v", "w", "p", "q", "r"]
     assert f["inputs"][1]["shape"] == ["K", H, 3] and f["dynamic_axes"]["actions"] == {"0": "K"}
     assert json.loads(meta["state_units"])[0] == "m"
     graph_inputs = [(i.name, [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim])

@@ -3,12 +3,14 @@ selection established by a real run, configuration validation, sharded scoring e
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import onnx
+import onnx.numpy_helper
 import pytest
 import torch
 
@@ -162,3 +164,39 @@ def test_inference_benchmark_runs_and_prints_its_floor() -> None:
     errors = [float(line.split()[-1]) for line in rows if "Mppi.command" not in line]  # a step's command: no cost
     assert max(errors) < 1e-5, out.stdout  # every variant computes what torch eager computes
     assert "network arithmetic alone:" in out.stdout and "best onnxruntime rollout scoring:" in out.stdout
+
+
+def version_2(src: Path, dst: Path) -> Path:
+    """A graph as format version 2 wrote it: no disturbance and a_ref inputs (here: the same graph with both bound
+    to zero constants, so that it computes the model alone), metadata format_version 2."""
+    model = onnx.load(str(src))
+    for name in ("disturbance", "a_ref"):
+        graph_input = next(i for i in model.graph.input if i.name == name)
+        shape = [d.dim_value for d in graph_input.type.tensor_type.shape.dim]
+        model.graph.input.remove(graph_input)
+        model.graph.initializer.append(onnx.numpy_helper.from_array(np.zeros(shape, dtype=np.float32), name))
+    props = {p.key: p.value for p in model.metadata_props}
+    props["format_version"] = "2"
+    props["inputs"] = json.dumps([t for t in json.loads(props["inputs"]) if t["name"] not in ("disturbance", "a_ref")])
+    del model.metadata_props[:]
+    onnx.helper.set_model_props(model, props)
+    onnx.save(model, str(dst))
+    return dst
+
+
+def test_a_format_version_2_graph_loads_and_runs_as_the_model_alone(files: dict[str, Path], tmp_path: Path) -> None:
+    old = version_2(files["rollout"], tmp_path / "v2.onnx")
+    g = np.random.default_rng(0)
+    x0, actions, ref, a_prev = g.normal(size=6) * 0.1, g.normal(size=(16, H, 3)) * 0.1, np.zeros((H, 6)), np.zeros(3)
+    w = CostWeights(q_s=(1.0,) * 6, q_a=(0.1,) * 3, q_v=(0.1,) * 3)
+    with open_model(old, ROLLOUT) as m_old, open_model(files["rollout"], ROLLOUT) as m_new:
+        assert not m_old.offset_free and m_new.offset_free
+        np.testing.assert_allclose(m_old.score(x0, actions, ref, a_prev, w), m_new.score(x0, actions, ref, a_prev, w),
+                                   rtol=1e-6)  # fmt: skip
+        d = np.full(3, 1e-3)
+        assert not np.allclose(m_new.score(x0, actions, ref, a_prev, w, disturbance=d),
+                               m_new.score(x0, actions, ref, a_prev, w))  # fmt: skip
+        with pytest.raises(ModelInputError, match="format version 2 has no disturbance input: re-export"):
+            m_old.score(x0, actions, ref, a_prev, w, disturbance=d)
+        with pytest.raises(ModelInputError, match="disturbance holds a non-finite value"):
+            m_new.score(x0, actions, ref, a_prev, w, disturbance=np.array([0.0, np.nan, 0.0]))

@@ -21,6 +21,7 @@ from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
 from runtime.daemon import MissionError, default_weights, run_loop, state_of
 from runtime.mppi import Mppi, MppiConfig
 from tests.board_fixtures import ROOT, running_board
+from tests.test_onnx_model import version_2
 
 DEG = math.pi / 180
 
@@ -54,8 +55,15 @@ def test_runtime_drives_the_board_over_a_pty(tmp_path: Path) -> None:
     assert summary["commands_sent"] == summary["steps"] + 1  # every step, then neutral at exit
     assert summary["compute_ms_median"] > 0
     assert 1.0 < summary["board_speed"] < 10.5  # board time over wall time: 10x at most, less on a busy CPU
-    sent = np.array([[float(r[k]) for k in ("thrust", "elevator_rad", "rudder_rad")]
-                     for r in csv.DictReader(open(log))])  # fmt: skip
+    rows = list(csv.DictReader(open(log)))
+    sent = np.array([[float(r[k]) for k in ("thrust", "elevator_rad", "rudder_rad")] for r in rows])
+    # offset-free MPPI by default: the disturbance estimate each step was scored with, within its bound (the
+    # model's ν̇ spread, 1e-3), and the trim the action cost was centred on
+    d = np.array([[float(r[k]) for k in ("d_p", "d_q", "d_r")] for r in rows])
+    assert np.isfinite(d).all() and np.abs(d).max() <= 1e-3 + 1e-9 and np.abs(d[5:]).max() > 0
+    assert not d[0].any()  # the first step has no prediction to compare with
+    trim = np.array([[float(r[k]) for k in ("elevator_ref_rad", "rudder_ref_rad")] for r in rows])
+    assert np.isfinite(trim).all() and np.abs(trim).max() <= MICRO_AUV_ACTUATORS.fin_max_rad.max()
     applied = np.loadtxt(cmd_log, delimiter=",", ndmin=2)[:, 1:]
     # none while the runtime flew (its verdict above); the board's command timeout (3 board s, 0.3 wall s at
     # --speed 10) may fire once after the final neutral command, while the runtime exits and the test stops the board
@@ -88,6 +96,12 @@ def test_runtime_refuses_a_6dof_model_on_a_field_board_and_bad_files(tmp_path: P
         run = subprocess.run([sys.executable, "-m", "runtime.daemon", str(model), "--port", "/dev/null", *bad],
                              capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
         assert run.returncode == 2 and f"{bad[0]} {bad[1]}: expected" in run.stderr, run.stderr
+    # a graph of format version 2 (no disturbance input): refused for offset-free control, in one line
+    old = version_2(model, tmp_path / "v2.rollout.onnx")
+    run = subprocess.run([sys.executable, "-m", "runtime.daemon", str(old), "--port", "/dev/null"],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
+    assert "controller.disturbance: " in run.stderr and "re-export it with auv-export" in run.stderr
     record = TelemetryRecord(0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0, -9.81)
     with pytest.raises(MissionError, match="6dof model needs position and u, v, w"):
         state_of(record, "6dof")

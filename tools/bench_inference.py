@@ -41,6 +41,7 @@ from export.onnx_graphs import FoldedNet, RolloutGraph
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.cli import OneLineParser, fail, first_paragraph, int_arg
 from runtime.cost import CostWeights, angle_mask, wrap_errors
+from runtime.disturbance import DisturbanceObserver, ObserverConfig, TrimEstimate
 from runtime.mppi import Mppi, MppiConfig
 from runtime.onnx_model import Expectation, OnnxModel, SessionConfig, open_model
 from runtime.rollout import RolloutSpec, score
@@ -124,6 +125,8 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
                torch_threads: tuple[int, ...]) -> tuple[list[Row], dict[str, np.ndarray], list[OnnxModel]]:  # fmt: skip
     """Export the graphs into folder and make every timed call; returns rows, reference outputs, models to close."""
     feeds = rollout_cases(pinn, horizon, k, seed=0, recorded=recorded)[-1].feeds
+    # the model alone (pytorch_mppi's rollout has no disturbance input): d = 0, a cost centred on zero
+    feeds["disturbance"], feeds["a_ref"] = np.zeros_like(feeds["disturbance"]), np.zeros_like(feeds["a_ref"])
     weights = CostWeights(*(tuple(feeds[q].tolist()) for q in ("q_s", "q_a", "q_v")))
     args = (feeds["x0"], feeds["actions"], feeds["reference"], feeds["a_prev"], weights)
     c = pinn.config
@@ -150,7 +153,8 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     per_stage = model(paths["dyn"], exp_d)
     torch_rollout = RolloutGraph(pinn, horizon, with_states=False)
     tf = torch.as_tensor(features)
-    targs = [torch.as_tensor(feeds[n]) for n in ("x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v")]
+    targs = [torch.as_tensor(feeds[n]) for n in ("x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v",
+                                                  "disturbance", "a_ref")]  # fmt: skip
     mppi_command, mppi_scoring = _pytorch_mppi(pinn, feeds, k, horizon)
 
     def threads(n: int, fn: Callable[[], np.ndarray]) -> Callable[[], np.ndarray]:
@@ -202,9 +206,24 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
 
         return call
 
+    def offset_free_step(scorer: OnnxModel, samples: int) -> Callable[[], np.ndarray]:
+        """Mppi.command with the disturbance observer (one K = 1 prediction a step) and the trim estimate."""
+        n_nu = len(c.nu_names)
+        cfg = ObserverConfig(c.dt_s, tuple(float(v) for v in pinn.out_std[:n_nu]), (0.0,) * n_nu)
+        mppi = Mppi(scorer.score, horizon, weights, c.dt_s, limits, MppiConfig(samples=samples),
+                    observer=DisturbanceObserver(scorer.predict, cfg), trim=TrimEstimate(20.0, c.dt_s))  # fmt: skip
+        mppi.reset(feeds["a_prev"].astype(float))
+
+        def call() -> np.ndarray:
+            return mppi.command(feeds["x0"].astype(float), feeds["reference"].astype(float)).action
+
+        return call
+
     channels = model(paths["channels"], exp_r)
     rows.append(Row("rollout", "runtime Mppi.command (sampling, feasibility, channels scoring, update), 1 thread",
                     mppi_step(channels, k)))  # fmt: skip
+    rows.append(Row("rollout", "runtime Mppi.command, offset-free (observer's prediction, trim), 1 thread",
+                    offset_free_step(channels, k)))  # fmt: skip
     rows.append(Row("rollout", "runtime Mppi.command, channels scoring in 2 shards x 1 thread",
                     mppi_step(model(paths["channels"], exp_r, shards=2), k)))  # fmt: skip
     ref = {"eval": threads(1, torch_eval)(), "rollout": threads(1, torch_score)(), "mppi": threads(1, mppi_scoring)()}

@@ -63,7 +63,7 @@ def plot(log: Path, out: Path, title: str) -> Path:
     t = d["t_s"]
     psi = np.unwrap(d["heading_rad"])
     ref = d["heading_ref_rad"] + 2 * np.pi * np.round((psi - d["heading_ref_rad"]) / (2 * np.pi))
-    fig, ax = plt.subplots(4, 1, figsize=(11, 8), sharex=True)
+    fig, ax = plt.subplots(5, 1, figsize=(11, 10), sharex=True)
     ax[0].plot(t, np.degrees(ref), "--", color="tab:orange", label="reference")
     ax[0].plot(t, np.degrees(psi), color="tab:blue", label="measured")
     ax[0].set_ylabel("heading (°)")
@@ -76,12 +76,21 @@ def plot(log: Path, out: Path, title: str) -> Path:
         ax[1].invert_yaxis()  # depth down, as NED
     ax[2].plot(t, np.degrees(d["rudder_rad"]), label="rudder")
     ax[2].plot(t, np.degrees(d["elevator_rad"]), label="elevator")
+    if "rudder_ref_rad" in d and np.any(d["rudder_ref_rad"] != 0):
+        ax[2].plot(t, np.degrees(d["rudder_ref_rad"]), ":", color="tab:blue", label="rudder trim (cost centre)")
+        ax[2].plot(t, np.degrees(d["elevator_ref_rad"]), ":", color="tab:orange", label="elevator trim")
     ax[2].set_ylabel("command (°)")
     ax[2].legend(loc="upper right", fontsize=8)
-    ax[3].plot(t, d["compute_ms"], color="0.3", label="MPPI step")
+    # the disturbance estimate of offset-free MPPI on the rotational axes (what the model got wrong, as ν̇)
+    for name in ("p", "q", "r"):
+        if f"d_{name}" in d:
+            ax[3].plot(t, np.degrees(d[f"d_{name}"]), label=f"d on {name}̇")
+    ax[3].set_ylabel("disturbance (°/s²)")
     ax[3].legend(loc="upper right", fontsize=8)
-    ax[3].set_ylabel("MPPI step (ms)")
-    ax[3].set_xlabel("mission time (board s)")
+    ax[4].plot(t, d["compute_ms"], color="0.3", label="MPPI step")
+    ax[4].legend(loc="upper right", fontsize=8)
+    ax[4].set_ylabel("MPPI step (ms)")
+    ax[4].set_xlabel("mission time (board s)")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(out, dpi=80)
@@ -272,6 +281,13 @@ def build_parser() -> OneLineParser:
                         help="MPPI's sampling noise: pairs ε, −ε or independent draws (auv-runtime --sampling)")
     parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99), default=0.0,
                         help="time correlation β of MPPI's sampling noise over the horizon (auv-runtime)")
+    parser.add_argument("--disturbance", choices=("observer", "off"),
+                        help="offset-free MPPI's disturbance observer, for both MPPI controllers (default: "
+                             "auv-runtime's, observer)")  # fmt: skip
+    parser.add_argument("--disturbance-tau", type=float_arg(0.1, 3600.0),
+                        help="the observer's shortest time constant, s (default: auv-runtime's, 15)")
+    parser.add_argument("--action-reference", choices=("trim", "zero"),
+                        help="centre of the action cost, both MPPI controllers (default: auv-runtime's, trim)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of MPPI and of the board's noise")
     parser.add_argument("--ort-threads", type=int_arg(1, 256), default=1, help="onnxruntime threads per session")
     parser.add_argument("--shards", type=int_arg(1, 64), default=1, help="onnxruntime sessions (auv-runtime)")
@@ -471,13 +487,20 @@ def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, e
               *(["--max-overruns", "1"] if lockstep else [])]  # in lockstep the board waits: no overruns  # fmt: skip
     mppi = ["--samples", str(args.samples), "--temperature", str(args.temperature), "--noise-smoothing",
             str(args.noise_smoothing), "--sampling", args.sampling]  # fmt: skip
+    for option, value in (("--disturbance", args.disturbance), ("--disturbance-tau", args.disturbance_tau),
+                          ("--action-reference", args.action_reference)):  # fmt: skip
+        if value is not None:
+            mppi += [option, str(value)]
     if flight.controller == "pinn-mppi":
         assert flight.model is not None
         daemon_cmd = [sys.executable, "-m", "runtime.daemon", str(Path(flight.model).resolve()), *common, *mppi,
                       "--ort-threads", str(args.ort_threads), "--shards", str(args.shards), "--providers",
                       args.providers]  # fmt: skip
     elif flight.controller == "oracle-mppi":
-        daemon_cmd = [sys.executable, "-m", "tools.oracle_runtime", *common, *mppi, "--vehicle", flight.vehicle_spec,
+        # the model gives the oracle's observer the same bound and noise as pinn-mppi's; without one, none
+        model = [str(Path(args.model).resolve())] if args.model else ["--disturbance", "off"]
+        daemon_cmd = [sys.executable, "-m", "tools.oracle_runtime", *model, *common, *mppi,
+                      "--vehicle", flight.vehicle_spec,
                       "--plant-rate", str(args.plant_rate), "--horizon", str(flight.horizon), "--dt",
                       str(flight.dt_s)]  # fmt: skip
     else:

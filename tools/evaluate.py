@@ -32,6 +32,7 @@ from export.evaluation import (
     evaluate,
     noise_levels,
     score,
+    spread_calibration,
 )
 from export.model import Pinn
 from export.training import TrainingDataError, Trajectories, trajectories
@@ -215,6 +216,11 @@ def run(args: argparse.Namespace) -> int:
         if inside.any() and not inside.all():
             subset = score(c.variant, test.x[inside], pred[inside], test.angle_index, noise_levels(ds.header))
         print(envelope_report(check, scores, subset))
+    calibration = None
+    if n_members > 1:
+        calibration = spread_calibration(list(model.members), test, pred,  # type: ignore[arg-type]
+                                         check.outside if check is not None else None)
+        print(calibration.describe())
     truth_scores = None
     if test.x_true is not None:
         truth_scores = score(c.variant, test.x_true, pred, test.angle_index, {**noise_levels(ds.header),
@@ -231,7 +237,10 @@ def run(args: argparse.Namespace) -> int:
             plot_r2_distribution(scores, staged.path, title)
         if json_path is not None:
             tmp = outputs.enter_context(atomic_output(json_path))
-            tmp.write_text(json.dumps(scores_json(scores, truth_scores), indent=1))
+            blob = scores_json(scores, truth_scores)
+            if calibration is not None:
+                blob["ensemble_spread"] = calibration.as_dict()
+            tmp.write_text(json.dumps(blob, indent=1))
         if plot_dir is not None:
             plots = staged.commit()
     if json_path is not None:

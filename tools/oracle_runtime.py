@@ -12,6 +12,11 @@ has: the telemetry. Takes auv-runtime's options (the model positional is not use
 What the telemetry does not carry is filled in as the vehicle holds it in steady flight: on the field profile
 (attitude variant: no velocity, no position) the surge speed is the steady speed at the held thrust and v = w = 0;
 the fins and the propeller start at the command held before the step (a_prev) on both profiles.
+
+Offset-free control runs as in auv-runtime, the disturbance added to the plant's ν̇ (a constant acceleration over
+each plant step) and the observer's one-step prediction made by the same plant, so that the comparison with
+pinn-mppi stays fair. The observer's bound and sensor noise come from the model's metadata: give the model
+(positional) for `--disturbance observer`.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from runtime.config import ControllerKind
 from runtime.cost import CostWeights, angle_mask, rollout_cost
 from runtime.kinematics import pitch_out_of_bounds
 from runtime.mppi import Mppi
+from runtime.onnx_model import ModelMetadata, read_metadata
 from tools.sim.dynamics import N_PLANT, S_ETA, S_FINS, S_NU, S_PROP
 from tools.sim.simulator import Simulator
 
@@ -76,9 +82,16 @@ class OracleScore:
         s[:, S_PROP] = self.sim.hydro.propeller_speed_command(np.array([a_prev[0]]))[0]
         return s
 
-    def rollout(self, x0: np.ndarray, actions: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
-        """(K, H, n) runtime states S_1 … S_H (NaN where the plant left its valid region)."""
+    def rollout(self, x0: np.ndarray, actions: np.ndarray, a_prev: np.ndarray,
+                disturbance: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """(K, H, n) runtime states S_1 … S_H (NaN where the plant left its valid region); a disturbance (n_nu,) is
+        added to the plant's ν̇ (on u … r, or p, q, r for the attitude variant) as a constant acceleration over each
+        plant step."""
         k, h = actions.shape[:2]
+        kick = None
+        if disturbance is not None:
+            kick = np.zeros(6)
+            kick[6 - len(disturbance):] = np.asarray(disturbance, dtype=float) * self.sim.dt_plant_s
         s = self.plant_state(np.asarray(x0, dtype=float), np.asarray(a_prev, dtype=float), k)
         out = np.broadcast_to(np.asarray(a_prev, dtype=float), (k, 3)).copy()  # the board's drive output
         valid = np.ones(k, dtype=bool)
@@ -88,6 +101,8 @@ class OracleScore:
             for _ in range(self.substeps):
                 # as the board: the plant holds the drive's output over a step, then the drive moves on
                 s = self.sim.step(s, out)
+                if kick is not None:
+                    s[:, S_NU] += kick
                 out[:, 0] = target[:, 0]
                 out[:, 1:] += np.clip(target[:, 1:] - out[:, 1:], -self.fin_step, self.fin_step)
             valid &= ~pitch_out_of_bounds(s[:, S_ETA]) & np.isfinite(s).all(axis=1)
@@ -96,14 +111,21 @@ class OracleScore:
         return states
 
     def __call__(self, x0: np.ndarray, actions: np.ndarray, reference: np.ndarray, a_prev: np.ndarray,
-                 weights: CostWeights) -> np.ndarray:  # fmt: skip
+                 weights: CostWeights, disturbance: np.ndarray | None = None,
+                 a_ref: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
         u = np.asarray(actions, dtype=float)
         ap = np.asarray(a_prev, dtype=float)
-        states = self.rollout(np.asarray(x0, dtype=float), u, ap)
+        states = self.rollout(np.asarray(x0, dtype=float), u, ap, disturbance)
         q_s, q_a, q_v = weights.arrays(np.float64)
         cost = rollout_cost(states, u, np.asarray(reference, dtype=float), ap, q_s, q_a, q_v,
-                            angle_mask(states.shape[2]))  # fmt: skip
+                            angle_mask(states.shape[2]), None if a_ref is None else np.asarray(a_ref, dtype=float))
         return np.where(np.isfinite(cost), cost, np.inf)
+
+    def predict(self, x0: np.ndarray, action: np.ndarray, a_prev: np.ndarray,
+                disturbance: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """The (n,) state one control step after x0 with `action` held (the observer's prediction)."""
+        a = np.asarray(action, dtype=float).reshape(1, 1, 3)
+        return self.rollout(np.asarray(x0, dtype=float), a, np.asarray(a_prev, dtype=float), disturbance)[0, 0]
 
 
 def build_parser() -> OneLineParser:
@@ -126,7 +148,19 @@ def oracle_setup(args: argparse.Namespace, cfg: daemon.RuntimeConfig) -> daemon.
     sim = Simulator.for_vehicle(setup.vehicle, dt_plant_s=1.0 / args.plant_rate)
     score = OracleScore(sim, setup.variant, setup.dt_s, limits)
     score.steady_speed(setup.thrust)  # before the link opens, not in the first control step
-    setup.controller = Mppi(score, args.horizon, weights, setup.dt_s, limits, config=c.mppi_config(limits))
+    fields: dict[str, object] = {}
+    if args.model:  # the model pinn-mppi flies: the observer's bound and sensor noise, as auv-runtime's
+        _, props = read_metadata(args.model)
+        meta = ModelMetadata.decode(props, args.model)
+        if meta.variant != setup.variant:
+            raise ValueError(f"{args.model}: a {meta.variant} model, the oracle flies {setup.variant}")
+        fields = meta.fields
+    elif c.disturbance == "observer":
+        raise ValueError("--disturbance observer: give the model (its metadata gives the observer's bound and "
+                         "sensor noise), or --disturbance off")  # fmt: skip
+    observer, trim = daemon.offset_free_parts(c, fields, setup.dt_s, score.predict)
+    setup.controller = Mppi(score, args.horizon, weights, setup.dt_s, limits, config=c.mppi_config(limits),
+                            observer=observer, trim=trim)  # fmt: skip
     setup.cfg = cfg.merged({"controller.kind": ControllerKind.MPPI.value})
     return setup
 
