@@ -157,10 +157,11 @@ def test_inference_benchmark_runs_and_prints_its_floor() -> None:
                          cwd=Path(__file__).parents[1])  # fmt: skip
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if line.startswith(("model evaluation", "rollout", "arithmetic"))]
-    assert len(rows) == 15, out.stdout
-    assert sum("runtime Mppi.command" in line for line in rows) == 2  # the whole control step, beside pytorch_mppi's
+    assert len(rows) == 16, out.stdout
+    # the whole control step, beside pytorch_mppi's: plain, offset-free, sharded
+    assert sum("runtime Mppi.command" in line for line in rows) == 3
     ratios = [line for line in out.stdout.splitlines() if "x pytorch_mppi's MPPI.command in the same run" in line]
-    assert len(ratios) == 2 and all(float(line.split(": ")[-1].split("x")[0]) > 0 for line in ratios), out.stdout
+    assert len(ratios) == 3 and all(float(line.split(": ")[-1].split("x")[0]) > 0 for line in ratios), out.stdout
     errors = [float(line.split()[-1]) for line in rows if "Mppi.command" not in line]  # a step's command: no cost
     assert max(errors) < 1e-5, out.stdout  # every variant computes what torch eager computes
     assert "network arithmetic alone:" in out.stdout and "best onnxruntime rollout scoring:" in out.stdout

@@ -134,9 +134,12 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     features = (pinn.in_mean.numpy() + pinn.in_std.numpy() * g.standard_normal((batch, c.n_in))).astype(np.float32)
     paths = {}
     t0 = time.perf_counter()
-    for name, kind, layout in (("dyn", "dynamics", "batch"), ("batch", "rollout", "batch"),
-                               ("channels", "rollout", "channels")):  # fmt: skip
-        cfg = ExportConfig(horizon=horizon, layout=layout, with_states=False)
+    # channels_states: the graph auv-export writes by default (with the states output the observer's prediction
+    # reads), for the runtime's own MPPI step with and without offset-free control
+    for name, kind, layout, states in (("dyn", "dynamics", "batch", False), ("batch", "rollout", "batch", False),
+                                       ("channels", "rollout", "channels", False),
+                                       ("channels_states", "rollout", "channels", True)):  # fmt: skip
+        cfg = ExportConfig(horizon=horizon, layout=layout, with_states=states)
         paths[name] = export_graph(pinn, kind, folder / f"{name}.onnx", cfg, Provenance())
     log.info("exported the graphs in %.1f s", time.perf_counter() - t0)
     exp_r = Expectation("rollout", c.variant, c.dt_s, horizon=horizon)
@@ -213,13 +216,15 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
         mppi = Mppi(scorer.score, horizon, weights, c.dt_s, limits, MppiConfig(samples=samples),
                     observer=DisturbanceObserver(scorer.predict, cfg), trim=TrimEstimate(20.0, c.dt_s))  # fmt: skip
         mppi.reset(feeds["a_prev"].astype(float))
+        for _ in range(2):  # the first update after a reset measures the model's sensitivity (n_nu + 1 predictions)
+            mppi.command(feeds["x0"].astype(float), feeds["reference"].astype(float))
 
         def call() -> np.ndarray:
             return mppi.command(feeds["x0"].astype(float), feeds["reference"].astype(float)).action
 
         return call
 
-    channels = model(paths["channels"], exp_r)
+    channels = model(paths["channels_states"], exp_r)
     rows.append(Row("rollout", "runtime Mppi.command (sampling, feasibility, channels scoring, update), 1 thread",
                     mppi_step(channels, k)))  # fmt: skip
     rows.append(Row("rollout", "runtime Mppi.command, offset-free (observer's prediction, trim), 1 thread",
