@@ -321,7 +321,7 @@ class ControllerSettings(_Section):
                                              "per rad² scaled to the vehicle's fins", optional=True)  # fmt: skip
     disturbance: str = _setting("observer", _OneOf(DISTURBANCE_MODES), "offset-free MPPI: observer (estimate the "
                                 "model's error as a disturbance on nu_dot and carry it over the horizon) or off")
-    disturbance_time_constant_s: float = _setting(15.0, _Float(0.1, 3600.0), "the observer's shortest time "
+    disturbance_time_constant_s: float = _setting(40.0, _Float(0.1, 3600.0), "the observer's shortest time "
                                                   "constant, s (longer where the sensor noise asks for it)")
     disturbance_bound: float = _setting(1.0, _Float(0.0, 10.0, lo_open=True), "largest disturbance, as a share of "
                                         "the training data's nu_dot spread per component")  # fmt: skip

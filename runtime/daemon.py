@@ -514,7 +514,7 @@ def build_parser() -> OneLineParser:
                         help="offset-free MPPI: estimate the model's error as a disturbance on nu_dot from each "
                              "step's prediction error and carry it over the horizon, or off (default observer)")
     parser.add_argument("--disturbance-tau", type=float_arg(0.1, 3600.0),
-                        help="the disturbance observer's shortest time constant, s (default 15)")
+                        help="the disturbance observer's shortest time constant, s (default 40)")
     parser.add_argument("--action-reference", choices=("trim", "zero"),
                         help="centre of the action cost: trim (the running mean of the applied commands) or zero "
                              "(eq 24 as written) (default trim)")  # fmt: skip

@@ -74,7 +74,7 @@ class ObserverConfig:
     dt_s: float
     bound: tuple[float, ...]
     noise_std: tuple[float, ...]
-    time_constant_s: float = 15.0
+    time_constant_s: float = 40.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt_s) and self.dt_s > 0):

@@ -285,7 +285,7 @@ def build_parser() -> OneLineParser:
                         help="offset-free MPPI's disturbance observer, for both MPPI controllers (default: "
                              "auv-runtime's, observer)")  # fmt: skip
     parser.add_argument("--disturbance-tau", type=float_arg(0.1, 3600.0),
-                        help="the observer's shortest time constant, s (default: auv-runtime's, 15)")
+                        help="the observer's shortest time constant, s (default: auv-runtime's, 40)")
     parser.add_argument("--action-reference", choices=("trim", "zero"),
                         help="centre of the action cost, both MPPI controllers (default: auv-runtime's, trim)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of MPPI and of the board's noise")
