@@ -23,25 +23,11 @@ from runtime.disturbance import (
     sensor_noise,
 )
 from runtime.mppi import Mppi, MppiConfig
+from tests.test_mppi import plant
 
-H, DT = 10, 1.0
+H, DT = 10, 1.0  # as test_mppi.py's plant
 MASK = angle_mask(6)
 BOUND = (0.05, 0.05, 0.05)
-
-
-def plant(x: np.ndarray, a: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
-    """(…, 6) [φ, θ, ψ, p, q, r], (…, 3) action, d (3,) on ṗ, q̇, ṙ -> the state one dt later (Euler, 10 steps)."""
-    d = np.zeros(3) if d is None else np.asarray(d, dtype=float)
-    x = x.copy()
-    for _ in range(10):
-        h = DT / 10
-        phi, theta, psi, p, q, r = np.moveaxis(x, -1, 0)
-        thrust, elev, rud = np.moveaxis(a, -1, 0)
-        gain = 0.05 * thrust
-        x = np.stack([phi + h * p, theta + h * q, psi + h * r, p + h * (-0.5 * p - phi + d[0]),
-                      q + h * (gain * elev - 0.8 * q - 0.6 * theta + d[1]),
-                      r + h * (gain * rud - 0.8 * r + d[2])], -1)  # fmt: skip
-    return x
 
 
 def score(x0, actions, reference, a_prev, w: CostWeights, disturbance=None, a_ref=None):  # type: ignore[no-untyped-def]

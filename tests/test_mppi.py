@@ -17,16 +17,19 @@ H, DT = 10, 1.0
 MASK = angle_mask(6)
 
 
-def plant(x: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """(…, 6) attitude state [φ, θ, ψ, p, q, r], (…, 3) action -> state one dt later (Euler, 10 sub-steps)."""
+def plant(x: np.ndarray, a: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+    """(…, 6) attitude state [φ, θ, ψ, p, q, r], (…, 3) action -> state one dt later (Euler, 10 sub-steps); d (3,),
+    optional: a constant disturbance on ṗ, q̇, ṙ (test_disturbance.py)."""
+    d = np.zeros(3) if d is None else np.asarray(d, dtype=float)
     x = x.copy()
     for _ in range(10):
         h = DT / 10
         phi, theta, psi, p, q, r = np.moveaxis(x, -1, 0)
         thrust, elev, rud = np.moveaxis(a, -1, 0)
         gain = 0.05 * thrust
-        x = np.stack([phi + h * p, theta + h * q, psi + h * r, p + h * (-0.5 * p - phi),
-                      q + h * (gain * elev - 0.8 * q - 0.6 * theta), r + h * (gain * rud - 0.8 * r)], -1)  # fmt: skip
+        x = np.stack([phi + h * p, theta + h * q, psi + h * r, p + h * (-0.5 * p - phi + d[0]),
+                      q + h * (gain * elev - 0.8 * q - 0.6 * theta + d[1]),
+                      r + h * (gain * rud - 0.8 * r + d[2])], -1)  # fmt: skip
     return x
 
 
