@@ -17,7 +17,8 @@ The file (deploy/runtime.example.toml shows every key with its default):
     [mission]     name (zigzag, helix, steps, sysid or a .csv/.toml file), duration_s, thrust, seed, max_depth_m
     [logs]        step_csv, tlog, max_bytes, keep                 the step CSV, the .tlog, their rotation
     [gcs]         url, signing_key, system_id, target_timeout_s, on_gcs_lost      the ground station (runtime.gcs)
-    [status]      every_s, max_overrun_fraction                   stderr status lines, the run's verdict
+    [status]      every_s, max_overrun_fraction, lost_attitude_deg, lost_heading_deg, lost_depth_m, lost_after_s
+                                                                  stderr status lines, the run's verdict
 
 Every key is optional; the defaults are the daemon's command-line defaults. A key that is not set (no port, no log)
 is absent from the file and None here. An unknown section or key, a value of the wrong type or out of range is
@@ -411,6 +412,13 @@ class StatusSettings(_Section):
     every_s: float = _setting(10.0, _Float(0.0, 86400.0), "board seconds between status lines on stderr (0: none)")
     max_overrun_fraction: float = _setting(0.05, _Float(0.0, 1.0),
                                            "fraction of steps that may overrun before the run is invalid")
+    lost_attitude_deg: float = _setting(60.0, _Float(1.0, 90.0), "control lost: roll or pitch beyond this, deg")
+    lost_heading_deg: float = _setting(45.0, _Float(1.0, 180.0), "control lost: heading error beyond this for "
+                                       "lost_after_s, deg")  # fmt: skip
+    lost_depth_m: float = _setting(2.0, _Float(0.01, 1000.0), "control lost: depth error beyond this for "
+                                   "lost_after_s (6dof), m")  # fmt: skip
+    lost_after_s: float = _setting(30.0, _Float(0.0, 86400.0, lo_open=True),
+                                   "how long a tracking error may stay beyond its bound, board s")
 
 
 @dataclass(frozen=True)

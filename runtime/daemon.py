@@ -11,7 +11,8 @@ The thrust is held at `--thrust` (the missions track heading and pitch or depth,
 Telemetry that is not finite is never fed to the controller: that tick is skipped and the board's command
 failsafe takes over if it persists. On exit (end of the mission, SIGINT or SIGTERM) the daemon sends the neutral
 command and prints one JSON line of statistics, then a verdict line: a run with failsafe entries, commands the
-board did not get or never applied, failed steps or too many overruns is invalid and exits 1. Every
+board did not get or never applied, failed steps, too many overruns, or lost control (the attitude outside its
+envelope, or a heading or depth error beyond its bound for too long: [status] lost_*) is invalid and exits 1. Every
 `--status-every` board seconds a one-line status goes to stderr; `--log` is flushed at every step. The model's
 metadata gives the variant and dt (`--variant`, `--dt` only check them).
 Needs numpy, onnxruntime, pymavlink and pyserial only.
@@ -177,6 +178,22 @@ def default_thrust(limits: ActuatorLimits) -> float:
     return share * limits.thrust_max
 
 
+@dataclass(frozen=True)
+class ControlLimits:
+    """When the loop says control was lost ([status] lost_*): the attitude envelope (rad), and the heading (rad)
+    and depth (m) errors that may not last beyond after_s (board s)."""
+
+    attitude_rad: float = math.radians(60.0)
+    heading_rad: float = math.radians(45.0)
+    depth_m: float = 2.0
+    after_s: float = 30.0
+
+    @classmethod
+    def of(cls, status: Any) -> ControlLimits:
+        return cls(math.radians(status.lost_attitude_deg), math.radians(status.lost_heading_deg), status.lost_depth_m,
+                   status.lost_after_s)  # fmt: skip
+
+
 @dataclass
 class LoopStats:
     steps: int = 0
@@ -191,6 +208,33 @@ class LoopStats:
     compute_ms: list[float] = field(default_factory=list)
     heading_err: list[float] = field(default_factory=list)
     second_err: list[float] = field(default_factory=list)
+    control_lost: str = ""  # why control was lost (the first time), "" while it was not
+    _beyond_since: dict[str, float] = field(default_factory=dict)
+
+    def track(self, t: float, x: np.ndarray, variant: str, heading_err: float, second_err: float,
+              limits: ControlLimits) -> None:  # fmt: skip
+        """Watch the control at mission time t: roll or pitch outside the safe envelope, or a heading (or depth,
+        6dof) error beyond its bound for `limits.after_s`, is control lost (recorded once, with the time)."""
+        if self.control_lost:
+            return
+        roll, pitch = (x[0], x[1]) if variant == "attitude" else (x[3], x[4])
+        worst = max(abs(float(roll)), abs(float(pitch)))
+        if worst > limits.attitude_rad:
+            self.control_lost = (f"control lost at t = {t:.0f} s: |{'roll' if abs(roll) >= abs(pitch) else 'pitch'}| "
+                                 f"{math.degrees(worst):.0f}° beyond {math.degrees(limits.attitude_rad):.0f}°")
+            return
+        channels = [("heading", abs(heading_err), limits.heading_rad, "°", math.degrees(1.0))]
+        if variant == "6dof" and not math.isnan(second_err):
+            channels.append(("depth", abs(second_err), limits.depth_m, " m", 1.0))
+        for name, err, bound, unit, k in channels:
+            if err <= bound:
+                self._beyond_since.pop(name, None)
+                continue
+            since = self._beyond_since.setdefault(name, t)
+            if t - since >= limits.after_s:
+                self.control_lost = (f"control lost: {name} error beyond {bound * k:g}{unit} for {t - since:.0f} s "
+                                     f"from t = {since:.0f} s")  # fmt: skip
+                return
 
     def as_dict(self) -> dict[str, Any]:
         ms = np.array(self.compute_ms or [np.nan])
@@ -200,6 +244,7 @@ class LoopStats:
                 "failsafe_entries": self.failsafe_entries, "board_active": self.board_active,
                 "compute_ms_median": float(np.median(ms)),
                 "compute_ms_p99": float(np.percentile(ms, 99)), "compute_ms_max": float(ms.max()),
+                "control_lost": self.control_lost or None,
                 "rms_heading_err_deg": float(np.sqrt(np.mean(he**2)) / DEG),
                 "rms_second_err": float(np.sqrt(np.mean(se**2)))}  # fmt: skip
 
@@ -209,7 +254,8 @@ class LoopStats:
         step = f"step {float(np.median(recent)):.0f} ms (median of the last {len(recent)})" if recent else "no step yet"
         return (f"t {t_s:6.1f} s: {self.steps} steps, {self.failed_steps} failed, {self.skipped_ticks} skipped, "
                 f"{self.bad_telemetry} bad telemetry, {step}, {self.overruns} overruns, {self.failsafe_entries} "
-                f"failsafe entries, board {board_state}")  # fmt: skip
+                f"failsafe entries, board {board_state}"
+                + (f"; {self.control_lost.upper()[:12]}{self.control_lost[12:]}" if self.control_lost else ""))
 
     def verdict(self, max_overrun_fraction: float) -> list[str]:
         """What makes the run invalid (empty when it is valid): failsafe entries, commands the board did not get
@@ -225,6 +271,8 @@ class LoopStats:
             why.append(f"{self.failed_steps} MPPI step(s) found no feasible sample")
         if self.overruns > max_overrun_fraction * max(self.steps, 1):
             why.append(f"{self.overruns} overruns in {self.steps} steps (more than {100 * max_overrun_fraction:g} %)")
+        if self.control_lost:
+            why.append(self.control_lost)
         return why
 
 
@@ -302,7 +350,8 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
              on_step: Callable[[dict[str, float]], None] | None = None,
              start_timeout_s: float = 10.0, telemetry_timeout_s: float = 3.0,
              on_status: Callable[[LoopStats, float], None] | None = None, status_every_s: float = 10.0,
-             gcs: GroundStation | None = None, gcs_lost: str = "hold") -> LoopStats:  # fmt: skip
+             gcs: GroundStation | None = None, gcs_lost: str = "hold",
+             control: ControlLimits = ControlLimits()) -> LoopStats:  # fmt: skip
     """Control until `duration_s` of board time has passed since the first tick (or stop() is true).
 
     mission: a built-in name (flown at `thrust`) or a plan (`runtime.missions.resolve_mission`, `GcsPlan`), bound
@@ -423,6 +472,7 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
         if not math.isnan(ref_2nd):
             stats.second_err.append(ref_2nd - x[i_2nd])
         stats.heading_err.append(float(wrap_pi(psi_ref - x[i_psi])))
+        stats.track(t, x, variant, stats.heading_err[-1], ref_2nd - x[i_2nd], control)
         if gcs is not None:
             gcs.send_status(running=True, mppi_ms=ms, cost=step.cost_min if math.isfinite(step.cost_min) else None)
         if on_step is not None:
@@ -727,7 +777,7 @@ def fly(setup: Setup, step_log: StepLog | None, tlog: TlogWriter | None, gcs: Gr
             stats = run_loop(link, setup.controller, setup.variant, setup.plan, setup.dt_s, cfg.mission.duration_s,
                              setup.thrust, stop, step_log.write if step_log else None, on_status=status,
                              status_every_s=cfg.status.every_s, gcs=gcs,
-                             gcs_lost=cfg.gcs.on_gcs_lost.value)  # fmt: skip
+                             gcs_lost=cfg.gcs.on_gcs_lost.value, control=ControlLimits.of(cfg.status))  # fmt: skip
         except Exception as exc:  # noqa: BLE001 - any failure in the loop: one line, neutral command, exit 1
             first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             print(f"auv-runtime: error: {first_line}", file=sys.stderr)

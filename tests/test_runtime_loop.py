@@ -18,7 +18,7 @@ from export.export_model import ExportConfig, Provenance, export_graph
 from export.model import Pinn, PinnConfig
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
-from runtime.daemon import MissionError, default_weights, run_loop, state_of
+from runtime.daemon import ControlLimits, LoopStats, MissionError, default_weights, run_loop, state_of
 from runtime.mppi import Mppi, MppiConfig
 from tests.board_fixtures import ROOT, running_board
 from tests.test_onnx_model import version_2
@@ -243,3 +243,22 @@ def test_closed_loop_writes_a_valid_run_and_keeps_it_through_an_invalid_one(tmp_
     run = subprocess.run(new, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert run.returncode != 0 and "--samples 0" in run.stderr, run.stderr
     assert not (tmp_path / "cl_new").exists()
+
+
+def test_control_lost_when_the_attitude_leaves_its_envelope_or_an_error_lasts() -> None:
+    limits = ControlLimits(attitude_rad=math.radians(60), heading_rad=math.radians(45), depth_m=2.0, after_s=30.0)
+    ok = np.zeros(12)
+    stats = LoopStats()
+    for t in range(100):  # a heading error beyond 45° for 29 s, then back: a turn, not a loss
+        stats.track(float(t), ok, "6dof", math.radians(50 if 10 <= t < 39 else 5), 0.5, limits)
+    assert not stats.control_lost and not stats.verdict(1.0)
+    for t in range(100, 140):  # depth 3 m off for 30 s: lost, said once with when
+        stats.track(float(t), ok, "6dof", 0.0, 3.0, limits)
+    assert stats.control_lost == "control lost: depth error beyond 2 m for 30 s from t = 100 s"
+    assert stats.control_lost in stats.verdict(1.0) and "CONTROL LOST" in stats.status_line(140.0, "ACTIVE")
+    tumbling = LoopStats()
+    x = np.zeros(6)
+    x[1] = math.radians(75)  # attitude layout: pitch
+    tumbling.track(12.0, x, "attitude", 0.0, math.nan, limits)
+    assert tumbling.control_lost == "control lost at t = 12 s: |pitch| 75° beyond 60°"
+    assert tumbling.as_dict()["control_lost"] == tumbling.control_lost and LoopStats().as_dict()["control_lost"] is None
