@@ -31,9 +31,10 @@ from firmware_bridge.messages import (
     command_to_controls,
 )
 from firmware_bridge.port import SerialPort
-from tests.board_fixtures import RawClient, running_board, thrust_controls, wait_for
+from runtime.vehicle import builtin, builtin_vehicles, load_vehicle
+from tests.board_fixtures import ROOT, RawClient, running_board, thrust_controls, wait_for
 from tools import board_emulator
-from tools.board_emulator import PtyPort
+from tools.board_emulator import PtyPort, warn_if_unstable
 from tools.fault_port import FaultConfig, FaultyPort
 
 # The options and inputs the issue found taken, or crashing, or failing only after the pty path was printed.
@@ -288,3 +289,18 @@ def test_a_signed_command_accepted_just_before_a_sigkill_is_refused_after_the_re
             second = board.stop()
         thrusts = [round(row[1], 3) for row in np.loadtxt(applied, delimiter=",", ndmin=2)]
         assert second["link"]["replayed"] >= 2 and 4.5 not in thrusts and 6.0 in thrusts, (trial, second, thrusts)
+
+
+def test_the_board_says_when_its_vehicle_is_open_loop_unstable(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Fins too small to keep the hull on its course: it turns away from it (λ ≈ +0.13 1/s in cruise); the
+    shipped vehicles are stable."""
+    text = (ROOT / "runtime" / "vehicles" / "micro_auv.toml").read_text()
+    small_fins = tmp_path / "small_fins.toml"
+    small_fins.write_text(text.replace("fin_lift_kg_m = 11.144121205268808", "fin_lift_kg_m = 0.5"))
+    for name in builtin_vehicles():
+        warn_if_unstable(builtin(name))
+    assert capsys.readouterr().err == ""
+    warn_if_unstable(load_vehicle(small_fins))
+    err = capsys.readouterr().err
+    assert err.startswith("auv-board: warning: vehicle 'micro_auv' is open-loop unstable in cruise") and "λ = +" in err

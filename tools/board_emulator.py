@@ -51,7 +51,9 @@ from firmware_bridge.sensors import NoiseConfig
 from firmware_bridge.tlog import TlogWriter
 from runtime.cli import OneLineParser, OutputError, check_output_file, float_arg, int_arg, open_output, run_main
 from runtime.vehicle import Vehicle, VehicleFileError, load_vehicle
+from tools.eigen import analyse
 from tools.sim.dynamics import S_ETA, S_NU
+from tools.sim.params import HydroParams
 from tools.sim.simulator import SimulationError, Simulator
 
 logger = logging.getLogger("auv-board")
@@ -363,6 +365,7 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
         raise ValueError(f"--initial-thrust {args.initial_thrust:g}: outside the vehicle's range ±{limit:g} "
                          f"{vehicle.actuators.thrust.unit}")  # fmt: skip
     simulator = Simulator.for_vehicle(vehicle, dt_plant_s=1.0 / args.plant_rate, free_surface=args.free_surface)
+    warn_if_unstable(vehicle)
     plant = SimulatorPlant(simulator, args.initial_speed, args.initial_thrust, args.initial_depth)
     try:
         config.telemetry_every(plant.dt_s)
@@ -436,6 +439,20 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
             if current:
                 current[0].close()
     return 0
+
+
+def warn_if_unstable(vehicle: Vehicle) -> None:
+    """Say on stderr when the vehicle is open-loop unstable in straight, level cruise at half its largest thrust
+    (an eigenvalue of the linearised plant with a positive real part, as `auv-eigen --vehicle` prints): a
+    controller must hold it, and an uncontrolled one diverges."""
+    hp = HydroParams.from_vehicle(vehicle)
+    thrust = 0.5 * hp.thrust_force_max_n(vehicle.actuators.thrust_max)
+    lam, _ = analyse(thrust, 1.0, (1,), hp)
+    worst = max(lam, key=lambda v: v.real)
+    if worst.real > 1e-6:
+        print(f"auv-board: warning: vehicle {vehicle.name!r} is open-loop unstable in cruise at {thrust:.1f} N "
+              f"(λ = {worst.real:+.3f}{worst.imag:+.3f}i 1/s; auv-eigen --vehicle shows every mode)",
+              file=sys.stderr, flush=True)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

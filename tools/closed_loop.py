@@ -17,8 +17,8 @@ time waits until the runtime's command for that tick has arrived, so a run is a 
 machine's load. `--real-time` runs the board at `--speed` times wall time instead, for measuring overruns and
 command latency. The field profile (INS attitude and rates, depth, noise) for the attitude variant, the simulation
 profile (full state) for 6dof. A valid run's files replace those in `--out-dir`; an invalid one (failsafe entries,
-commands not applied, failed steps, lost control, deadline misses in lockstep, overruns in real time) leaves the folder as it was,
-puts its files in `<out-dir>.failed` and exits 1.
+commands not applied, failed steps, lost control, deadline misses in lockstep, overruns in real time) leaves the
+folder as it was, puts its files in `<out-dir>.failed` and exits 1.
 """
 
 from __future__ import annotations
