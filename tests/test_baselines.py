@@ -16,7 +16,7 @@ from firmware_bridge.board import ActuatorDrive
 from firmware_bridge.messages import ActuatorCommand
 from runtime.daemon import STEP_LOG_FIELDS, default_weights
 from runtime.mppi import Mppi, MppiConfig
-from runtime.vehicle import load_vehicle
+from runtime.vehicle import builtin, load_vehicle
 from tests.board_fixtures import ROOT
 from tools.closed_loop import metrics, read_csv_columns, true_states
 from tools.oracle_runtime import OracleScore
@@ -146,6 +146,20 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
     assert res["horizon"] == 3 and res["starts"] == len(steps["t_s"]) - 3 and res["hold_starts"] == 0
     head = res["channels"]["heading"]
     assert len(head["rms"]) == 3 and all(np.isfinite(head["rms"])) and head["rms_hold"] == [None] * 3
+    # a model of another variant, or (by the run.json auv-closed-loop wrote) of another vehicle: refused in one line
+    flew = json.loads((tmp_path / "cl" / "run.json").read_text())
+    assert flew["vehicle"] == "micro_auv" and flew["controller"] == "pid" and flew["seed"] == 0
+    six = save_checkpoint(tmp_path / "six.pt", Pinn(PinnConfig(variant="6dof", hidden_layers=1, width=8)),
+                          dataset={}, train_config={}, epoch=0)  # fmt: skip
+    remus = save_checkpoint(tmp_path / "remus.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8),
+                                                        vehicle=builtin("remus100")), dataset={}, train_config={},
+                            epoch=0)  # fmt: skip
+    capsys.readouterr()
+    for other, said in ((six, "a run of the attitude variant (steps.csv tracks pitch); the model is 6dof"),
+                        (remus, "flown by vehicle 'micro_auv'")):  # fmt: skip
+        assert horizon_error.main([str(tmp_path / "cl"), str(other)]) == 2
+        err = capsys.readouterr().err
+        assert said in err and err.count("\n") == 1, err
     kept, steps_csv = ckpt.read_bytes(), (tmp_path / "cl" / "steps.csv").read_bytes()
     for given in (ckpt, tmp_path / "cl" / "steps.csv"):  # an input as the output: refused, kept
         assert horizon_error.main([str(tmp_path / "cl"), str(ckpt), "--out", str(given)]) == 2

@@ -441,8 +441,12 @@ def fly_checked(prog: str, args: argparse.Namespace, flight: Flight, out: Path, 
                                   **metrics(stage.path / "steps.csv", flight.variant, flight.dt_s,
                                             stage.path / "truth.csv"),
                                   "deadline_misses": board_stats.get("deadline_misses", 0)}  # fmt: skip
-        print("metrics: " + json.dumps({k: None if isinstance(v, float) and not np.isfinite(v) else v
-                                        for k, v in row.items()}))  # fmt: skip
+        shown_row = {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in row.items()}
+        print("metrics: " + json.dumps(shown_row))
+        # what flew, for the tools that read the folder later (auv-horizon-error checks its model against it)
+        (stage.path / "run.json").write_text(json.dumps({**shown_row, "vehicle_fingerprint":
+                                                         flight.vehicle.fingerprint(), "seed": args.seed,
+                                                         "model": flight.model}, indent=1) + "\n")  # fmt: skip
         why = []
         if board_stats["failsafe_entries"]:
             why.append(f"the board entered failsafe {board_stats['failsafe_entries']} time(s)")

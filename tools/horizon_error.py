@@ -3,7 +3,8 @@
     auv-horizon-error out/closed_loop out/models/attitude.pt
     auv-horizon-error out/compare/pinn-mppi out/models/6dof.pt --horizon 10 --out out/compare/horizon.json
 
-From every control step of an `auv-closed-loop` run (its `steps.csv` and the board's `truth.csv`), the checkpoint
+From every control step of an `auv-closed-loop` run (its `steps.csv` and the board's `truth.csv`; a run of
+another variant, or, by its `run.json`, of another vehicle than the model's is refused), the checkpoint
 forecasts the next H steps from the plant's true state with the commands the runtime actually sent, and compares
 each step ahead with the truth: the RMS and mean error of heading and pitch (°), and of depth (m) for a 6dof
 model, per step ahead, over the run and over the hold windows (10–20 s after each heading step). This is the model
@@ -42,6 +43,10 @@ def _truth_states(run: Path, variant: str) -> tuple[dict[str, np.ndarray], np.nd
     d, tr = read_csv_columns(steps), read_csv_columns(truth)
     if not d or not tr:
         raise ValueError(f"{run}: steps.csv or truth.csv is empty")
+    flown = "attitude" if "pitch_rad" in d else "6dof"
+    if flown != variant:
+        raise ValueError(f"{run}: a run of the {flown} variant (steps.csv tracks "
+                         f"{'pitch' if flown == 'attitude' else 'depth'}); the model is {variant}")  # fmt: skip
     index = {int(round(t * 1000)): i for i, t in enumerate(tr["board_time_s"])}
     rows = [index.get(int(round(t * 1000))) for t in d["board_time_s"]]
     if any(r is None for r in rows):
@@ -58,6 +63,16 @@ def horizon_errors(run: Path, checkpoint: str, horizon: int) -> dict[str, Any]:
     """Per channel: RMS and mean forecast error per step ahead (1 … H), over all steps and over the hold windows."""
     model = load_checkpoint(checkpoint).model.eval()
     variant = model.config.variant
+    meta = run / "run.json"  # written by auv-closed-loop: the vehicle the board flew
+    if meta.is_file():
+        try:
+            flew = json.loads(meta.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{meta}: not JSON ({exc.msg}, line {exc.lineno})") from None
+        fp = flew.get("vehicle_fingerprint")
+        if fp is not None and (fp != model.vehicle.fingerprint() or flew.get("vehicle") != model.vehicle.name):
+            raise ValueError(f"{run}: flown by vehicle {flew.get('vehicle')!r} ({fp}), the model {checkpoint} is of "
+                             f"{model.vehicle.name!r} ({model.vehicle.fingerprint()})")  # fmt: skip
     d, x_true = _truth_states(run, variant)
     a = np.stack([d["thrust"], d["elevator_rad"], d["rudder_rad"]], 1)
     a_prev = np.vstack([a[:1], a[:-1]])
