@@ -8,6 +8,10 @@ from __future__ import annotations
 import argparse
 import configparser
 import importlib
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -95,3 +99,17 @@ def test_bounded_number_types_name_the_option_and_value(capsys: pytest.CaptureFi
         assert exit_.value.code == 2 and message in err and err.count("\n") == 1, err
     assert parser.parse_args(["--speed", "100", "--seed", "3"]).speed == 100.0
     assert "(default: 0)" in parser.format_help()
+
+
+def test_ctrl_c_while_torch_loads_is_one_line_and_exit_130(tmp_path: Path) -> None:
+    """The torch tools' console scripts import their module inside a Ctrl-C guard (tools.launch): a Ctrl-C in the
+    seconds torch takes to load ends as a Ctrl-C later in the run does."""
+    assert SCRIPTS["auv-export"] == "tools.launch:export" and SCRIPTS["auv-train"] == "tools.launch:train"
+    code = "import sys; from tools.launch import export; sys.exit(export(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "m.pt"), "--out-dir", str(tmp_path / "o")],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    time.sleep(0.5)  # inside `import torch`
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err == "auv-export: interrupted while starting; nothing was done\n" and not (tmp_path / "o").exists()
