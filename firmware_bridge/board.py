@@ -255,6 +255,11 @@ class ActuatorDrive:
         )
         return self.output
 
+    @property
+    def time_s(self) -> float:
+        """Board time of `output`."""
+        return self._t_s
+
     def set_target(self, command: ActuatorCommand, t_s: float) -> ActuatorCommand:
         self.update(t_s)
         self.target = command
@@ -576,13 +581,14 @@ class Board:
             self._send_heartbeat()
         if self.command_log is not None:
             self.command_log(t_s, command)
-        self._send_servo_output()
+        # the actuators' positions go out with the telemetry (SERVO_OUTPUT_RAW at the telemetry rate), not once
+        # per command: a command flood must not multiply the board's output beyond what the line carries
         return None
 
     # output
 
     def _send_servo_output(self) -> None:
-        t_us = round(self.board_time_s() * 1e6)
+        t_us = round(self.drive.time_s * 1e6)  # the time of the positions it reports
         self.endpoint.send(encode_servo_output(self.endpoint.mav, t_us, self.drive.output, self.config.limits))
 
     def _send_heartbeat(self) -> None:

@@ -15,8 +15,9 @@ Board → runtime:
                        child frame BODY_FRD vx, vy, vz = u, v, w m/s; roll/pitch/yawspeed rad/s.
     SERVO_OUTPUT_RAW   time_usec (board µs, uint32, wraps after 71 min); each actuator's PWM (µs, through its
                        sign) in servo<channel+1>_raw of the vehicle file, 0 on unused outputs (the built-in
-                       vehicle: servo2 elevator, servo3 rudder, servo4 thrust). Sent at the telemetry rate and
-                       after each applied command.
+                       vehicle: servo2 elevator, servo3 rudder, servo4 thrust). Sent with each telemetry set
+                       and on a change of the board's state, never once per command (a command flood must not
+                       multiply the board's output).
     SYS_STATUS         1 Hz: errors_comm CRC errors, drop_rate_comm frame loss c%, errors_count1 rejected
                        commands, errors_count2 clamped, errors_count3 non-finite, errors_count4 failsafe entries.
     AUTOPILOT_VERSION  1 Hz: uid = the board's vehicle fingerprint (`runtime.vehicle.Vehicle.fingerprint`, 64

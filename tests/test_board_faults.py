@@ -11,6 +11,7 @@ import signal
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.board import PLANT_FAULT_TEXT, Board, BoardConfig
+from firmware_bridge.budget import budget_table, line_bytes_per_s, link_budget
 from firmware_bridge.endpoint import SEQUENCE_RESTART_SILENCE_S, MavEndpoint, load_signing_state
 from firmware_bridge.messages import (
     BOARD_COMPONENT_ID,
@@ -27,6 +29,7 @@ from firmware_bridge.messages import (
     RUNTIME_SYSTEM_ID,
     ActuatorCommand,
     BoardState,
+    SensorProfile,
     TelemetryRecord,
     command_to_controls,
 )
@@ -304,3 +307,58 @@ def test_the_board_says_when_its_vehicle_is_open_loop_unstable(tmp_path: Path,
     warn_if_unstable(load_vehicle(small_fins))
     err = capsys.readouterr().err
     assert err.startswith("auv-board: warning: vehicle 'micro_auv' is open-loop unstable in cruise") and "λ = +" in err
+
+
+def test_the_link_budget_fits_a_115200_line() -> None:
+    """docs/link.md's table: every message at its largest frame and its rate; the runtime's commands included."""
+    line = line_bytes_per_s(115200)
+    for profile, signed, share in ((SensorProfile.FIELD, False, 0.40), (SensorProfile.FIELD, True, 0.50),
+                                   (SensorProfile.SIMULATION, False, 0.85), (SensorProfile.SIMULATION, True, 0.95)):
+        rows = link_budget(profile, signed)
+        out = sum(r.bytes_per_s for r in rows if r.direction == "board -> runtime")
+        back = sum(r.bytes_per_s for r in rows if r.direction == "runtime -> board")
+        assert out < share * line and back < 0.01 * line, (profile, signed, out, back)
+    assert "| **board -> runtime, total** | at 115200 baud (11520 B/s)" in budget_table()
+
+
+def _paced_run(baud: int, flood: bool) -> tuple[dict, list[Any], float]:
+    """A client that heartbeats and commands (as fast as it can write, with flood) for 2 wall s at --speed 2;
+    (the board's statistics, what the client received, the board seconds it covered)."""
+    with running_board("--speed", "2", "--profile", "field", "--baud", str(baud)) as board:
+        with RawClient(board.path) as client:
+            client.heartbeat()
+            got: list[Any] = []
+            end = time.monotonic() + 2.0
+            last_beat = time.monotonic()
+            while time.monotonic() < end:
+                if time.monotonic() - last_beat > 0.4:
+                    client.heartbeat()
+                    last_beat = time.monotonic()
+                for _ in range(50 if flood else 1):
+                    client.command(thrust_controls(0.3))
+                got += client.receive(0.01 if flood else 0.05)
+        stats = board.stop()
+    times = [m.time_boot_ms for m in got if m.get_type() == "ATTITUDE"]
+    return stats, got, (max(times) - min(times)) / 1000 if len(times) > 1 else 0.0
+
+
+def test_a_command_flood_does_not_multiply_the_output_and_a_full_line_drops_counted_frames() -> None:
+    # a flood of commands on a 115200 line: the board reads them at the line's rate, applies them, and sends its
+    # actuators' positions at the telemetry rate, not once per command; no failsafe
+    stats, got, board_s = _paced_run(115200, flood=True)
+    servo = sum(m.get_type() == "SERVO_OUTPUT_RAW" for m in got)
+    sets = sum(m.get_type() == "ATTITUDE" for m in got)
+    assert stats["commands_applied"] > 100 and stats["failsafe_entries"] == 0, stats
+    assert board_s > 2.0 and servo <= sets + 2 and sets >= 0.8 * 20 * board_s, (servo, sets, board_s)
+    # the runtime's direction is paced too: no more commands crossed than a 115200 line carries in that time
+    assert stats["link"]["bytes_received"] <= line_bytes_per_s(115200) * 2 * (board_s / 2 + 1.5)
+    # a line too slow for the field profile's telemetry (≈ 2.3 kB/s on the wire, 4.3 kB/s at the largest frames,
+    # at 9600 baud = 0.96 kB/s): frames are dropped and counted, telemetry thins out, the commands still come
+    # through and the board never fails safe
+    slow, got, board_s = _paced_run(9600, flood=False)
+    kinds = ("ATTITUDE", "HIGHRES_IMU", "SCALED_PRESSURE", "SERVO_OUTPUT_RAW")
+    frames = sum(m.get_type() in kinds for m in got)
+    sets = sum(m.get_type() == "ATTITUDE" for m in got)
+    assert slow["link"]["tx_dropped"] > 0 and slow["failsafe_entries"] == 0 and slow["commands_applied"] > 10, slow
+    assert frames < 0.8 * len(kinds) * 20 * board_s, (frames, board_s)  # thinned to what the line carries
+    assert sets > 0.5 * 20 * board_s, (sets, board_s)  # whole frames, so the attitude still comes through

@@ -226,7 +226,7 @@ def test_closed_loop_writes_a_valid_run_and_keeps_it_through_an_invalid_one(tmp_
     assert "auv-closed-loop: verdict: valid run" in run.stdout and "auv-runtime: t " in run.stderr
     out = tmp_path / "cl"
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    assert sorted(before) == ["applied.csv", "board.log", "steps.csv", "tracking.png", "truth.csv"]
+    assert sorted(before) == ["applied.csv", "board.log", "run.json", "steps.csv", "tracking.png", "truth.csv"]
     run = subprocess.run([*cmd, "--board-args", "--signing-key link.key"], capture_output=True, text=True,
                          timeout=120, cwd=tmp_path)  # fmt: skip
     assert run.returncode == 1 and "verdict: INVALID run" in run.stderr, run.stderr

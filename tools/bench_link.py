@@ -29,6 +29,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
+from firmware_bridge.budget import budget_table
 from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import ActuatorCommand, command_to_controls, encode_servo_output
 from firmware_bridge.port import open_serial
@@ -82,8 +83,9 @@ def throughput(seconds: float, baud: int, profile: str) -> None:
     msgs = (s1.link.frames_received - s0.link.frames_received) / dt
     nbytes = (s1.link.bytes_received - s0.link.bytes_received) / dt
     records = (s1.telemetry_records - s0.telemetry_records) / dt
-    print(f"telemetry ({profile} profile, 20 Hz, speed 1, {seconds:g} s): {msgs:.1f} messages/s, {records:.1f} "
-          f"records/s, {nbytes:.0f} bytes/s = {100 * nbytes * 10 / baud:.1f} % of {baud} baud")  # fmt: skip
+    print(f"telemetry ({profile} profile, 20 Hz, speed 1, {seconds:g} s, paced pty): {msgs:.1f} messages/s, "
+          f"{records:.1f} records/s, {nbytes:.0f} bytes/s = {100 * nbytes * 10 / baud:.1f} % of {baud} baud "
+          f"(the wire drops trailing zero bytes; the budget counts whole frames)")  # fmt: skip
 
 
 def _frame_bytes() -> int:
@@ -117,9 +119,9 @@ def latency(samples: int, baud: int) -> None:
     delays_ms.sort()
     p99 = delays_ms[min(len(delays_ms) - 1, math.ceil(0.99 * len(delays_ms)) - 1)]
     wire_ms = 1e3 * 10 * _frame_bytes() / baud
-    print(f"command -> SERVO_OUTPUT_RAW latency over the pty ({len(delays_ms)} commands, {missed} missed): "
-          f"median {statistics.median(delays_ms):.2f} ms, p99 {p99:.2f} ms; on a real {baud}-baud line add "
-          f"{wire_ms:.1f} ms for the bytes of both frames")  # fmt: skip
+    print(f"command -> SERVO_OUTPUT_RAW latency over the paced pty ({len(delays_ms)} commands, {missed} missed; the "
+          f"positions go out with the next telemetry set, every 50 ms): median {statistics.median(delays_ms):.2f} "
+          f"ms, p99 {p99:.2f} ms, of which {wire_ms:.1f} ms are the bytes of both frames at {baud} baud")  # fmt: skip
 
 
 def corruption(seconds: float, rate: float, baud: int) -> None:
@@ -163,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     def body() -> int:
+        print(f"the link's byte budget at its largest frames (firmware_bridge.budget), {args.baud} baud:")
+        print(budget_table(args.baud))
         throughput(args.seconds, args.baud, args.profile)
         latency(args.samples, args.baud)
         corruption(args.seconds, args.corruption, args.baud)

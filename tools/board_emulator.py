@@ -116,14 +116,63 @@ class SimulatorPlant:
         )
 
 
+UART_BITS_PER_BYTE = 10  # start bit, 8 data bits, stop bit (8N1)
+UART_TX_BUFFER_BYTES = 2048  # the board's transmit buffer: a frame that does not fit is dropped (counted)
+UART_BURST_S = 0.005  # bytes the line may carry at once after an idle spell: this long of them
+
+
+class LinePacer:
+    """A byte budget at a UART's rate: `bytes_per_s` per second of line time, at most UART_BURST_S of them at once.
+
+    Line time advances by the larger of the wall time since the last call times `speed` and the board time since
+    (`board_clock`, when set): the line keeps pace with the emulated vehicle whether the board runs on its clock
+    (`--speed`) or in lockstep, where board time jumps a control period at each answered tick and stands still
+    while the board waits for the runtime (whose command must still cross the line)."""
+
+    def __init__(self, bytes_per_s: float, speed: float = 1.0) -> None:
+        self.rate, self.speed = bytes_per_s, speed
+        self.burst = max(64.0, bytes_per_s * UART_BURST_S)
+        self.tokens = self.burst
+        self.board_clock: Callable[[], float] | None = None
+        self._wall = time.monotonic()
+        self._board: float | None = None
+
+    def allowance(self) -> int:
+        wall = time.monotonic()
+        dt = (wall - self._wall) * self.speed
+        self._wall = wall
+        if self.board_clock is not None:
+            board = self.board_clock()
+            if self._board is not None:
+                dt = max(dt, board - self._board)
+            self._board = board
+        self.tokens = min(self.burst, self.tokens + dt * self.rate)
+        return int(self.tokens)
+
+    def spend(self, n: int) -> None:
+        self.tokens -= n
+
+    def wait_for(self, n: int) -> float:
+        """Wall seconds until n bytes are allowed (by the wall clock alone)."""
+        return max(0.0, (min(n, self.burst) - self.tokens) / (self.rate * self.speed))
+
+
 class PtyPort:
     """The board's end of a pseudo-terminal pair; the runtime opens the slave path.
 
-    The board keeps the slave open too, so the pty survives the runtime closing and reopening it. Writes never
-    block: a frame the pty has no room for is dropped, as a UART drops bytes nobody reads.
+    The board keeps the slave open too, so the pty survives the runtime closing and reopening it. Paced (the
+    default, `baud`): bytes cross at the UART's rate in both directions, 10 bits a byte at `baud` per second of
+    line time (LinePacer: the line keeps pace with the emulated vehicle), as a real line does; the
+    board's frames queue in a transmit buffer of UART_TX_BUFFER_BYTES and one that does not fit is dropped (the
+    endpoint counts it, `tx_dropped`); what the runtime writes is read no faster than the line carries it.
+    Unpaced (`baud` None): an infinitely fast line; a frame the pty has no room for is dropped.
     """
 
-    def __init__(self, link_path: str | None = None) -> None:
+    def __init__(self, link_path: str | None = None, baud: int | None = None, speed: float = 1.0) -> None:
+        rate = None if baud is None else baud / UART_BITS_PER_BYTE
+        self._tx = LinePacer(rate, speed) if rate else None
+        self._rx = LinePacer(rate, speed) if rate else None
+        self._queue = bytearray()
         self._master, self._slave = pty.openpty()
         tty.setraw(self._slave)  # no echo, no line editing: the pty carries bytes
         os.set_blocking(self._master, False)
@@ -141,23 +190,71 @@ class PtyPort:
                 raise
 
     def read(self, max_wait_s: float) -> bytes:
-        ready, _, _ = select.select([self._master], [], [], max(0.0, max_wait_s))
+        self._drain()
+        wait = max(0.0, max_wait_s)
+        if self._queue and self._tx is not None:  # wake up to move the queued bytes on at the line's rate
+            wait = min(wait, max(self._tx.wait_for(len(self._queue)), 0.0005))
+        if self._rx is not None and self._rx.allowance() < 1:
+            time.sleep(min(wait, self._rx.wait_for(1)))
+            self._drain()
+            return b""
+        ready, _, _ = select.select([self._master], [], [], wait)
+        self._drain()
         if not ready:
             return b""
+        n = 4096 if self._rx is None else max(1, min(4096, self._rx.allowance()))
         try:
-            return os.read(self._master, 4096)
+            data = os.read(self._master, n)
         except BlockingIOError:
             return b""
         except OSError as exc:
             raise PortError(f"pty {self.path}: read failed: {exc}") from exc
+        if self._rx is not None:
+            self._rx.spend(len(data))
+        return data
 
     def write(self, data: bytes) -> bool:
+        if self._tx is None:
+            try:
+                return os.write(self._master, data) == len(data)
+            except BlockingIOError:
+                return False
+            except OSError as exc:
+                raise PortError(f"pty {self.path}: write failed: {exc}") from exc
+        if len(self._queue) + len(data) > UART_TX_BUFFER_BYTES:
+            self._drain()
+            if len(self._queue) + len(data) > UART_TX_BUFFER_BYTES:
+                return False  # the transmit buffer is full: this frame is lost, as on a board whose line is
+        self._queue += data
+        self._drain()
+        return True
+
+    def pace_with(self, board_clock: Callable[[], float]) -> None:
+        """Let the line's time follow the board's clock too (LinePacer)."""
+        for pacer in (self._tx, self._rx):
+            if pacer is not None:
+                pacer.board_clock = board_clock
+
+    @property
+    def queued(self) -> int:
+        """Bytes waiting in the transmit buffer (paced)."""
+        return len(self._queue)
+
+    def _drain(self) -> None:
+        """Move as many queued bytes to the pty as the line has carried since the last time."""
+        if self._tx is None or not self._queue:
+            return
+        n = min(len(self._queue), self._tx.allowance())
+        if n < 1:
+            return
         try:
-            return os.write(self._master, data) == len(data)
+            written = os.write(self._master, bytes(self._queue[:n]))
         except BlockingIOError:
-            return False
+            written = n  # nobody reads the pty and its buffer is full: the bytes go out on a line nobody hears
         except OSError as exc:
             raise PortError(f"pty {self.path}: write failed: {exc}") from exc
+        del self._queue[:written]
+        self._tx.spend(written)
 
     def close(self) -> None:
         for fd in (self._master, self._slave):
@@ -177,7 +274,11 @@ def build_parser() -> OneLineParser:
     p = OneLineParser(prog="auv-board", description=__doc__.split("\n\n")[0])
     p.add_argument("--port", help="device path or pyserial URL; default: open a pty and print its path")
     p.add_argument("--link", help="with a pty: keep a symlink to it at this path")
-    p.add_argument("--baud", type=int_arg(50, 4_000_000), default=DEFAULT_BAUD, help="baud rate")
+    p.add_argument("--baud", type=int_arg(50, 4_000_000), default=DEFAULT_BAUD,
+                   help="baud rate; on the pty the line is paced at it (10 bits a byte, scaled by --speed), as a "
+                        "real UART (default %(default)s)")  # fmt: skip
+    p.add_argument("--unpaced", action="store_true",
+                   help="the pty as an infinitely fast line (no pacing at --baud)")
     p.add_argument("--speed", type=float_arg(0.01, 1000.0), default=1.0,
                    help="board time per wall time (with --lockstep: only while no controller is in command)")
     p.add_argument("--lockstep", action="store_true",
@@ -392,7 +493,9 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
             return None
         flags["replug"] = False
         current[0].close()
-        current[0] = PtyPort(link)
+        current[0] = PtyPort(link, None if args.unpaced else args.baud, args.speed)
+        if board is not None:
+            current[0].pace_with(board.board_time_s)
         logger.warning("re-plugged: new pty %s", current[0].path)
         return current[0]
 
@@ -413,7 +516,7 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
                 port: Port = SerialPort(args.port, args.baud, write_timeout_s=0.0)
                 path = args.port
             else:
-                port = PtyPort(link)
+                port = PtyPort(link, None if args.unpaced else args.baud, args.speed)
                 path = port.path
             current.append(port)
             endpoint = MavEndpoint(port, config.system_id, config.component_id, key)
@@ -424,6 +527,8 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
             if save is not None:  # running: from here on the file is not exact (a crash skips the save on exit)
                 save(endpoint.signing_state())
             board = Board(config, driven, endpoint, log_command if log_file else None, save)
+            if isinstance(port, PtyPort):
+                port.pace_with(board.board_time_s)
             signal.signal(signal.SIGTERM, lambda *_: flags.update(stop=True))
             signal.signal(signal.SIGINT, lambda *_: flags.update(stop=True))
             signal.signal(signal.SIGUSR1, lambda *_: flags.update(replug=True))
