@@ -207,3 +207,10 @@ def test_bench_mppi_sweeps_k_in_lockstep_and_writes_its_table_and_plot(tmp_path:
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
         "pid-s0", "pinn-mppi-antithetic-l0.5-b0-k20-s0", "pinn-mppi-antithetic-l0.5-b0-k40-s0",
         "pinn-mppi-plain-l0.5-b0-k20-s0", "pinn-mppi-plain-l0.5-b0-k40-s0"]  # fmt: skip
+    # a file that is not a model: one line, exit 2, and no empty output folder left behind
+    text = tmp_path / "text.onnx"
+    text.write_text("not a model\n")
+    run = subprocess.run([sys.executable, "-m", "tools.bench_mppi", str(text), "--out-dir", str(tmp_path / "none")],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 2 and "text.onnx: not a readable ONNX model" in run.stderr, run.stderr
+    assert not (tmp_path / "none").exists()

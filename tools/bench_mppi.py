@@ -130,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.model:  # the inputs before the output folder: a bad model leaves no folder behind
+        closed_loop.read_rollout_metadata(args.model, None)
     out = check_output_dir(args.out_dir)
     loop = closed_loop.build_parser()
     plan = [(c, smp, lam, b, k) for c in args.controllers for smp in args.sampling for lam in args.temperature
