@@ -72,6 +72,14 @@ def test_pwm_follows_each_actuators_sign_and_range() -> None:
         (("diameter_m = 0.1398", "diameter_m = 2.0"), "rigid_body.diameter_m=2.0: more than length_m=1.43"),
         (("inertia_kg_m2 = [0.055, 3.86, 3.86]", "inertia_kg_m2 = [0.055, 3860, 3.86]"),
          "rigid_body.inertia_kg_m2: I_yy=3860 implausible for the mass and hull"),
+        # [hydrodynamics] bounded by physics: a prime, a fin, a propeller of no real vehicle
+        (("X_udot = -0.000418", "X_udot = -4.18"),
+         "hydrodynamics.X_udot=-4.18: outside the plausible range [-1, 1] of a SNAME non-dimensional coefficient"),
+        (("fin_lift_kg_m = 11.144121205268808", "fin_lift_kg_m = 1.1e5"),
+         "hydrodynamics.fin_lift_kg_m=110000.0: outside the plausible range [0, 2096] kg/m (ρ L² of the hull)"),
+        (("prop_diameter_m = 0.12", "prop_diameter_m = 1.2"),
+         "hydrodynamics.prop_diameter_m=1.2: outside the plausible range [0, 0.2796] m"),
+        (("k_t = 0.30", "k_t = 30"), "hydrodynamics.k_t=30: outside the plausible range [0.0001, 2]"),
     ],
 )
 def test_bad_vehicle_files_are_refused_naming_the_key(edit: tuple[str, str], message: str, tmp_path: Path) -> None:

@@ -116,8 +116,8 @@ class HydroParams:
             if key not in h:
                 raise VehicleFileError(f"{where}: hydrodynamics.{key}: missing")
             values[key] = h.pop(key)
+        primes: dict[str, float] = {}
         if convention == "sname_nondimensional":
-            primes = {}
             for key in TABLE2:
                 if not isinstance(h.get(key), int | float):
                     raise VehicleFileError(f"{where}: hydrodynamics.{key}={h.get(key)!r}: expected a number")
@@ -135,6 +135,7 @@ class HydroParams:
                                    "'sname_nondimensional' or 'dimensional'")  # fmt: skip
         if h:
             raise VehicleFileError(f"{where}: hydrodynamics.{sorted(h)[0]}: unknown key")
+        _check_plausible(where, vehicle, values, primes if convention == "sname_nondimensional" else {})
         act = vehicle.actuators
         try:
             return cls(vehicle=vehicle.body, prop_time_constant_s=act.thrust.time_constant_s,
@@ -189,6 +190,42 @@ class HydroParams:
             "servo_rate_rad_s": list(self.servo_rate_rad_s),
             "thrust_unit": self.thrust_unit,
         }
+
+
+# Physically plausible ranges of [hydrodynamics] (a file beyond them is a typo or a unit slip, not a vehicle):
+# SNAME primes of AUVs are of order 1e-3 to 1e-1; added mass at most ten times the water the hull displaces (a
+# slender hull's sway and heave added mass is about its mass; rotations at the hull's length squared); a fin
+# pair's ρ c_Lα S below ρ L² of the hull; a propeller no wider than twice the hull; thrust and torque coefficients of real propellers (K_T ≲ 0.7, K_Q ≲ 0.1 at bollard pull).
+PLAUSIBLE_PRIME = 1.0
+PLAUSIBLE_ADDED_MASS_RATIO = 10.0
+PLAUSIBLE_HYDRO = {"k_t": (1e-4, 2.0), "k_q": (0.0, 0.5)}
+
+
+def _check_plausible(where: str, vehicle: Vehicle, values: dict[str, object], primes: dict[str, float]) -> None:
+    """VehicleFileError naming the key, its value and its plausible range (see the constants above)."""
+    for key, v in primes.items():
+        if abs(v) > PLAUSIBLE_PRIME:
+            raise VehicleFileError(f"{where}: hydrodynamics.{key}={v!r}: outside the plausible range "
+                                   f"[-{PLAUSIBLE_PRIME:g}, {PLAUSIBLE_PRIME:g}] of a SNAME non-dimensional "
+                                   "coefficient (AUVs: 1e-3 to 1e-1)")  # fmt: skip
+    body = vehicle.body
+    displaced = body.rho_kg_m3 * math.pi * (body.diameter_m / 2) ** 2 * body.length_m  # the hull's water, kg
+    scale = [displaced] * 3 + [displaced * body.length_m**2] * 3  # kg, kg m²
+    added = values.get("added_mass")
+    if isinstance(added, tuple) and len(added) == 6:
+        for i, (a, m) in enumerate(zip(added, scale, strict=True)):
+            if a > PLAUSIBLE_ADDED_MASS_RATIO * m:
+                raise VehicleFileError(f"{where}: hydrodynamics.added_mass[{i}]={a:.4g}: more than "
+                                       f"{PLAUSIBLE_ADDED_MASS_RATIO:g} times the hull's displaced water "
+                                       f"({m:.4g} {'kg' if i < 3 else 'kg m² at its length'})")  # fmt: skip
+    checks = [("fin_lift_kg_m", 0.0, body.rho_kg_m3 * body.length_m**2, "kg/m (ρ L² of the hull)"),
+              ("prop_diameter_m", 0.0, 2.0 * body.diameter_m, "m (twice the hull's diameter)")]  # fmt: skip
+    checks += [(k, lo, hi, "") for k, (lo, hi) in PLAUSIBLE_HYDRO.items()]
+    for key, lo, hi, unit in checks:
+        v = values.get(key)
+        if isinstance(v, int | float) and not lo <= v <= hi:
+            raise VehicleFileError(f"{where}: hydrodynamics.{key}={v!r}: outside the plausible range "
+                                   f"[{lo:g}, {hi:.4g}]{' ' + unit if unit else ''}")  # fmt: skip
 
 
 def _scaled(vehicle: VehicleConstants, kind: str, table: dict[str, float] = TABLE2) -> tuple[float, ...]:
