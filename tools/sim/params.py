@@ -195,7 +195,8 @@ class HydroParams:
 # Physically plausible ranges of [hydrodynamics] (a file beyond them is a typo or a unit slip, not a vehicle):
 # SNAME primes of AUVs are of order 1e-3 to 1e-1; added mass at most ten times the water the hull displaces (a
 # slender hull's sway and heave added mass is about its mass; rotations at the hull's length squared); a fin
-# pair's ρ c_Lα S below ρ L² of the hull; a propeller no wider than twice the hull; thrust and torque coefficients of real propellers (K_T ≲ 0.7, K_Q ≲ 0.1 at bollard pull).
+# pair's ρ c_Lα S below ρ L² of the hull; a propeller no wider than twice the hull; thrust and torque
+# coefficients of real propellers (K_T ≲ 0.7, K_Q ≲ 0.1 at bollard pull).
 PLAUSIBLE_PRIME = 1.0
 PLAUSIBLE_ADDED_MASS_RATIO = 10.0
 PLAUSIBLE_HYDRO = {"k_t": (1e-4, 2.0), "k_q": (0.0, 0.5)}
