@@ -116,3 +116,20 @@ def test_a_text_file_named_npz_is_said_to_be_no_dataset(tmp_path: Path) -> None:
     with pytest.raises(DatasetError) as err:
         load_dataset(bad)
     assert "not a dataset file" in str(err.value) and "pickle" not in str(err.value)
+
+
+def test_auv_vehicle_checks_a_file_on_its_own(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tools import vehicle_check
+
+    assert vehicle_check.main(["remus100"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"remus100: fingerprint {builtin('remus100').fingerprint()}") and "open-loop stable" in out
+    small_fins = tmp_path / "small_fins.toml"
+    small_fins.write_text(MICRO.replace("fin_lift_kg_m = 11.144121205268808", "fin_lift_kg_m = 0.5"))
+    assert vehicle_check.main([str(small_fins)]) == 0
+    assert "OPEN-LOOP UNSTABLE" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text(MICRO.replace("k_t = 0.30", "k_t = 30"))
+    assert vehicle_check.main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "hydrodynamics.k_t=30: outside the plausible range" in err and err.count("\n") == 1
