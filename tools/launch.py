@@ -24,37 +24,21 @@ def launch(prog: str, target: str, argv: list[str] | None = None) -> int:
     return main(argv)
 
 
-def train(argv: list[str] | None = None) -> int:
-    return launch("auv-train", "tools.train:main", argv)
+def _entry(prog: str, target: str) -> Callable[[list[str] | None], int]:
+    def entry(argv: list[str] | None = None) -> int:
+        return launch(prog, target, argv)
+
+    entry.__doc__ = f"{prog}: {target}, imported inside the Ctrl-C guard."
+    return entry
 
 
-def evaluate(argv: list[str] | None = None) -> int:
-    return launch("auv-eval", "tools.evaluate:main", argv)
-
-
-def ablation(argv: list[str] | None = None) -> int:
-    return launch("auv-ablation", "tools.ablation:main", argv)
-
-
-def sweep(argv: list[str] | None = None) -> int:
-    return launch("auv-sweep", "tools.sweep:main", argv)
-
-
-def export(argv: list[str] | None = None) -> int:
-    return launch("auv-export", "export.export_model:main", argv)
-
-
-def bench_inference(argv: list[str] | None = None) -> int:
-    return launch("auv-bench-inference", "tools.bench_inference:main", argv)
-
-
-def bench_robustness(argv: list[str] | None = None) -> int:
-    return launch("auv-bench-robustness", "tools.bench_robustness:main", argv)
-
-
-def bench_train(argv: list[str] | None = None) -> int:
-    return launch("auv-bench-train", "tools.bench_train:main", argv)
-
-
-def horizon_error(argv: list[str] | None = None) -> int:
-    return launch("auv-horizon-error", "tools.horizon_error:main", argv)
+# setup.cfg's console_scripts point here
+train = _entry("auv-train", "tools.train:main")
+evaluate = _entry("auv-eval", "tools.evaluate:main")
+ablation = _entry("auv-ablation", "tools.ablation:main")
+sweep = _entry("auv-sweep", "tools.sweep:main")
+export = _entry("auv-export", "export.export_model:main")
+bench_inference = _entry("auv-bench-inference", "tools.bench_inference:main")
+bench_robustness = _entry("auv-bench-robustness", "tools.bench_robustness:main")
+bench_train = _entry("auv-bench-train", "tools.bench_train:main")
+horizon_error = _entry("auv-horizon-error", "tools.horizon_error:main")
