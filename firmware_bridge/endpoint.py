@@ -73,6 +73,10 @@ def load_signing_key(path: str | Path) -> bytes:
         text = Path(path).read_text(encoding="ascii").strip()
     except (OSError, UnicodeDecodeError) as exc:
         raise SigningKeyError(path, f"cannot read: {exc}") from exc
+    lines = text.split()
+    if len(lines) > 1 and all(c in string.hexdigits for c in "".join(lines)):
+        raise SigningKeyError(path, f"the key is split over {len(lines)} lines or words; expected one line of "
+                                    f"{2 * SIGNING_KEY_BYTES} hex digits")  # fmt: skip
     if not text or any(c not in string.hexdigits for c in text):
         raise SigningKeyError(path, "not hexadecimal (expected 64 hex digits)")
     if len(text) != 2 * SIGNING_KEY_BYTES:

@@ -83,6 +83,7 @@ def test_bad_inputs_are_refused_naming_the_option_and_leave_nothing_behind(
     folder.mkdir()
     (tmp_path / "k63").write_text("a" * 63 + "\n")
     (tmp_path / "key").write_text("ab" * 32 + "\n")
+    (tmp_path / "split").write_text("ab" * 16 + "\n" + "ab" * 16 + "\n")
     (tmp_path / "state").write_text("{")
     (tmp_path / "file").write_text("keep me")
     cases = [
@@ -95,6 +96,8 @@ def test_bad_inputs_are_refused_naming_the_option_and_leave_nothing_behind(
         (["--signing-state", str(tmp_path / "new")], "needs --signing-key"),
         (["--port", "loop://", "--link", str(tmp_path / "x")], "--link"),
         (["--tlog", "/proc/x.tlog"], "--tlog /proc/x.tlog: cannot open (No such file or directory)"),
+        (["--signing-key", str(tmp_path / "split")], "the key is split over 2 lines or words; expected one line"),
+        (["--port", "/dev/nonexistent"], "--port /dev/nonexistent: cannot be opened at 115200 baud (No such file"),
     ]  # fmt: skip
     before = sorted(p.name for p in tmp_path.rglob("*"))
     for argv, needle in cases:

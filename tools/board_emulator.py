@@ -513,7 +513,12 @@ def run(args: argparse.Namespace, out: TextIO) -> int:
 
         try:
             if args.port:
-                port: Port = SerialPort(args.port, args.baud, write_timeout_s=0.0)
+                try:
+                    port: Port = SerialPort(args.port, args.baud, write_timeout_s=0.0)
+                except PortError as exc:
+                    code = getattr(exc.__cause__, "errno", None)
+                    reason = os.strerror(code) if isinstance(code, int) else str(exc.__cause__ or exc)
+                    raise PortError(f"--port {args.port}: cannot be opened at {args.baud} baud ({reason})") from None
                 path = args.port
             else:
                 port = PtyPort(link, None if args.unpaced else args.baud, args.speed)
