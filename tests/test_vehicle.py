@@ -128,6 +128,17 @@ def test_auv_vehicle_checks_a_file_on_its_own(tmp_path: Path, capsys: pytest.Cap
     small_fins.write_text(MICRO.replace("fin_lift_kg_m = 11.144121205268808", "fin_lift_kg_m = 0.5"))
     assert vehicle_check.main([str(small_fins)]) == 0
     assert "OPEN-LOOP UNSTABLE" in capsys.readouterr().out
+    # a plant other than the model's: the hydrodynamics perturbed as auv-bench-robustness draws them
+    out = tmp_path / "p0.toml"
+    assert vehicle_check.main(["micro_auv", "--perturb", "0", "--out", str(out)]) == 0
+    p0 = load_vehicle(out)
+    assert p0.fingerprint() == builtin("micro_auv").fingerprint() and p0.name == "micro_auv"
+    from tools.bench_robustness import perturbed_vehicle
+
+    assert p0.hydrodynamics == perturbed_vehicle(builtin("micro_auv"), 0).hydrodynamics
+    assert "wrote " in capsys.readouterr().out
+    assert vehicle_check.main(["micro_auv", "--perturb", "0"]) == 2
+    assert "--perturb and --out go together" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text(MICRO.replace("k_t = 0.30", "k_t = 30"))
     assert vehicle_check.main([str(bad)]) == 2
