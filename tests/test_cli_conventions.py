@@ -103,13 +103,14 @@ def test_bounded_number_types_name_the_option_and_value(capsys: pytest.CaptureFi
 
 def test_ctrl_c_while_torch_loads_is_one_line_and_exit_130(tmp_path: Path) -> None:
     """The torch tools' console scripts import their module inside a Ctrl-C guard (tools.launch): a Ctrl-C in the
-    seconds torch takes to load ends as a Ctrl-C later in the run does."""
+    seconds torch takes to load ends as a Ctrl-C later in the run does. A module that sleeps at import stands in
+    for torch, so that the Ctrl-C lands inside the import whatever the machine's speed."""
     assert SCRIPTS["auv-export"] == "tools.launch:export" and SCRIPTS["auv-train"] == "tools.launch:train"
-    code = "import sys; from tools.launch import export; sys.exit(export(sys.argv[1:]))"
-    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "m.pt"), "--out-dir", str(tmp_path / "o")],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
-    time.sleep(0.5)  # inside `import torch`
+    code = "import sys; from tools.launch import launch; sys.exit(launch('auv-export', 'tests.slow_import:main'))"
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    time.sleep(2.0)  # python started; the import sleeps for a minute
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert err == "auv-export: interrupted while starting; nothing was done\n" and not (tmp_path / "o").exists()
+    assert err == "auv-export: interrupted while starting; nothing was done\n" and out == ""
