@@ -106,7 +106,9 @@ def test_ctrl_c_while_torch_loads_is_one_line_and_exit_130(tmp_path: Path) -> No
     seconds torch takes to load ends as a Ctrl-C later in the run does. A module that sleeps at import stands in
     for torch, so that the Ctrl-C lands inside the import whatever the machine's speed."""
     assert SCRIPTS["auv-export"] == "tools.launch:export" and SCRIPTS["auv-train"] == "tools.launch:train"
-    code = "import sys; from tools.launch import launch; sys.exit(launch('auv-export', 'tests.slow_import:main'))"
+    # a shell in the background starts its children with SIGINT ignored; a terminal's foreground job gets it
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from tools.launch import launch; sys.exit(launch('auv-export', 'tests.slow_import:main'))")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)  # fmt: skip
     time.sleep(2.0)  # python started; the import sleeps for a minute
