@@ -355,7 +355,7 @@ def test_a_command_flood_does_not_multiply_the_output_and_a_full_line_drops_coun
     assert board_s > 2.0 and servo <= sets + 2 and sets >= 0.8 * 20 * board_s, (servo, sets, board_s)
     # the runtime's direction is paced too: no more commands crossed than a 115200 line carries in that time
     assert stats["link"]["bytes_received"] <= line_bytes_per_s(115200) * 2 * (board_s / 2 + 1.5)
-    # a line too slow for the field profile's telemetry (≈ 2.3 kB/s on the wire, 4.3 kB/s at the largest frames,
+    # a line too slow for the field profile's telemetry (≈ 3.3 kB/s on the wire, 4.3 kB/s at the largest frames,
     # at 9600 baud = 0.96 kB/s): frames are dropped and counted, telemetry thins out, the commands still come
     # through and the board never fails safe
     slow, got, board_s = _paced_run(9600, flood=False)
