@@ -62,6 +62,7 @@ from runtime.missions import BUILTIN, SYSID, BuiltinPlan, MissionError, MissionP
 from runtime.mppi import Mppi
 from runtime.onnx_model import Expectation, OnnxModel, SessionConfig, open_model
 from runtime.pid import PidController
+from runtime.state import NU_NAMES
 from runtime.vehicle import Vehicle, load_vehicle
 
 log = logging.getLogger(__name__)
@@ -255,7 +256,7 @@ class LoopStats:
         return (f"t {t_s:6.1f} s: {self.steps} steps, {self.failed_steps} failed, {self.skipped_ticks} skipped, "
                 f"{self.bad_telemetry} bad telemetry, {step}, {self.overruns} overruns, {self.failsafe_entries} "
                 f"failsafe entries, board {board_state}"
-                + (f"; {self.control_lost.upper()[:12]}{self.control_lost[12:]}" if self.control_lost else ""))
+                + (f"; {self.control_lost.replace('control lost', 'CONTROL LOST', 1)}" if self.control_lost else ""))
 
     def verdict(self, max_overrun_fraction: float) -> list[str]:
         """What makes the run invalid (empty when it is valid): failsafe entries, commands the board did not get
@@ -278,7 +279,6 @@ class LoopStats:
 
 STEP_LOG_FIELDS = ("t_s", "board_time_s", "heading_ref_rad", "heading_rad", "second_ref", "second", "thrust",
                    "elevator_rad", "rudder_rad", "cost_min", "effective_samples", "compute_ms", "ok")  # fmt: skip
-NU_NAMES = ("u", "v", "w", "p", "q", "r")
 
 
 def disturbance_fields(variant: str) -> tuple[str, ...]:
@@ -383,6 +383,8 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
     last_new = last_forward = time.monotonic()
     board_state = getattr(link, "board_state", None)
     i_psi, i_2nd = (2, 1) if variant == "attitude" else (5, 2)
+    d_names = disturbance_fields(variant)  # the step log's d_* columns, then the trim's
+    no_d = np.zeros(len(d_names) - 2)
     while not stop():
         records = link.poll(max_wait_s=0.005)
         state_now = getattr(link, "board_state", None)
@@ -476,12 +478,11 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
         if gcs is not None:
             gcs.send_status(running=True, mppi_ms=ms, cost=step.cost_min if math.isfinite(step.cost_min) else None)
         if on_step is not None:
-            n_d = len(disturbance_fields(variant)) - 2
             d = getattr(step, "disturbance", None)
-            d = np.zeros(n_d) if d is None else d  # the PID, or MPPI with the observer off: the model alone
+            d = no_d if d is None else d  # the PID, or MPPI with the observer off: the model alone
             a_ref = getattr(step, "a_ref", None)
-            a_ref = np.zeros(3) if a_ref is None else a_ref
-            extra = dict(zip(disturbance_fields(variant), [*d, a_ref[1], a_ref[2]], strict=True))
+            a_ref = (0.0, 0.0, 0.0) if a_ref is None else a_ref
+            extra = dict(zip(d_names, [*d, a_ref[1], a_ref[2]], strict=True))
             row = {"t_s": t, "board_time_s": now, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
                    "second_ref": ref_2nd, "second": float(x[i_2nd]), "thrust": command.thrust,
                    "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,

@@ -280,6 +280,7 @@ class OnnxModel:
         self._sessions = sessions
         self._pool = ThreadPoolExecutor(len(sessions)) if len(sessions) > 1 else None
         self._inputs = {i.name: i.shape for i in sessions[0].get_inputs()}
+        self._no_cost: tuple[CostWeights, np.ndarray] | None = None
 
     def __enter__(self) -> OnnxModel:
         return self
@@ -374,8 +375,10 @@ class OnnxModel:
         n, h = len(self.metadata.state_names), self.metadata.horizon
         assert h is not None
         actions = np.repeat(np.asarray(action, dtype=np.float32)[None, None], h, 1)
-        zero = CostWeights(q_s=(0.0,) * n, q_a=(0.0,) * 3, q_v=(0.0,) * 3)
-        _, states = self.score(x0, actions, np.zeros((h, n)), a_prev, zero, with_states=True,
+        if self._no_cost is None:  # made once: the prediction needs the states, not the cost
+            self._no_cost = (CostWeights(q_s=(0.0,) * n, q_a=(0.0,) * 3, q_v=(0.0,) * 3), np.zeros((h, n)))
+        weights, reference = self._no_cost
+        _, states = self.score(x0, actions, reference, a_prev, weights, with_states=True,
                                disturbance=disturbance)  # fmt: skip
         return np.asarray(states[0, 0], dtype=float)
 

@@ -12,7 +12,6 @@ import math
 import numpy as np
 import pytest
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.cost import CostWeights, angle_mask, rollout_cost
 from runtime.disturbance import (
     GAP_RESET_STEPS,
@@ -23,10 +22,12 @@ from runtime.disturbance import (
     sensor_noise,
 )
 from runtime.mppi import Mppi, MppiConfig
+from runtime.vehicle import builtin
 from tests.test_mppi import plant
 
 H, DT = 10, 1.0  # as test_mppi.py's plant
 MASK = angle_mask(6)
+LIMITS = builtin("micro_auv").actuators
 BOUND = (0.05, 0.05, 0.05)
 
 
@@ -118,7 +119,7 @@ def closed_loop(with_observer: bool, with_trim: bool = False, q_a: float = 0.1, 
                 target: tuple[float, float] = (0.1, 0.5)) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """MPPI on the model (plant without d) flying the plant with TRUE_D; (states (steps, 6), d estimates)."""
     weights = CostWeights(q_s=(0, 20.0, 20.0, 0, 0, 0), q_a=(0, q_a, q_a), q_v=(0, 1.0, 1.0))
-    ctl = Mppi(score, H, weights, DT, MICRO_AUV_ACTUATORS, config=MppiConfig(samples=300, seed=1),
+    ctl = Mppi(score, H, weights, DT, LIMITS, config=MppiConfig(samples=300, seed=1),
                observer=observer(tau=3.0) if with_observer else None,
                trim=TrimEstimate(10.0, DT) if with_trim else None)  # fmt: skip
     ctl.reset(np.array([15.0, 0.0, 0.0]))
@@ -157,7 +158,7 @@ def test_the_trim_removes_the_offset_of_an_action_cost_centred_on_zero() -> None
 def test_resetting_the_controller_forgets_the_disturbance_and_starts_the_trim_at_the_command() -> None:
     obs = observer()
     trim = TrimEstimate(10.0, DT)
-    ctl = Mppi(score, H, CostWeights(q_s=(0, 1, 1, 0, 0, 0), q_a=(0, 0, 0), q_v=(0, 0, 0)), DT, MICRO_AUV_ACTUATORS,
+    ctl = Mppi(score, H, CostWeights(q_s=(0, 1, 1, 0, 0, 0), q_a=(0, 0, 0), q_v=(0, 0, 0)), DT, LIMITS,
                MppiConfig(samples=8), observer=obs, trim=trim)  # fmt: skip
     obs.d = np.array([0.01, 0.01, 0.01])
     ctl.reset(np.array([10.0, 0.1, -0.1]))

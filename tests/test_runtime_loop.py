@@ -20,6 +20,7 @@ from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
 from runtime.daemon import ControlLimits, LoopStats, MissionError, default_weights, run_loop, state_of
 from runtime.mppi import Mppi, MppiConfig
+from runtime.vehicle import builtin
 from tests.board_fixtures import ROOT, running_board
 from tests.test_onnx_model import version_2
 
@@ -63,7 +64,7 @@ def test_runtime_drives_the_board_over_a_pty(tmp_path: Path) -> None:
     assert np.isfinite(d).all() and np.abs(d).max() <= 1e-3 + 1e-9 and np.abs(d[5:]).max() > 0
     assert not d[0].any()  # the first step has no prediction to compare with
     trim = np.array([[float(r[k]) for k in ("elevator_ref_rad", "rudder_ref_rad")] for r in rows])
-    assert np.isfinite(trim).all() and np.abs(trim).max() <= MICRO_AUV_ACTUATORS.fin_max_rad.max()
+    assert np.isfinite(trim).all() and np.abs(trim).max() <= builtin("micro_auv").actuators.fin_max_rad.max()
     applied = np.loadtxt(cmd_log, delimiter=",", ndmin=2)[:, 1:]
     # none while the runtime flew (its verdict above); the board's command timeout (3 board s, 0.3 wall s at
     # --speed 10) may fire once after the final neutral command, while the runtime exits and the test stops the board

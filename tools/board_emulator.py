@@ -36,6 +36,7 @@ from typing import TextIO
 import numpy as np
 
 from firmware_bridge.board import SIGNING_RESTORE_MARGIN_S, Board, BoardConfig, BoardConfigError, PlantError
+from firmware_bridge.budget import line_bytes_per_s
 from firmware_bridge.endpoint import (
     MavEndpoint,
     SigningKeyError,
@@ -116,7 +117,6 @@ class SimulatorPlant:
         )
 
 
-UART_BITS_PER_BYTE = 10  # start bit, 8 data bits, stop bit (8N1)
 UART_TX_BUFFER_BYTES = 2048  # the board's transmit buffer: a frame that does not fit is dropped (counted)
 UART_BURST_S = 0.005  # bytes the line may carry at once after an idle spell: this long of them
 
@@ -169,7 +169,7 @@ class PtyPort:
     """
 
     def __init__(self, link_path: str | None = None, baud: int | None = None, speed: float = 1.0) -> None:
-        rate = None if baud is None else baud / UART_BITS_PER_BYTE
+        rate = None if baud is None else line_bytes_per_s(baud)
         self._tx = LinePacer(rate, speed) if rate else None
         self._rx = LinePacer(rate, speed) if rate else None
         self._queue = bytearray()
@@ -224,7 +224,7 @@ class PtyPort:
         if len(self._queue) + len(data) > UART_TX_BUFFER_BYTES:
             self._drain()
             if len(self._queue) + len(data) > UART_TX_BUFFER_BYTES:
-                return False  # the transmit buffer is full: this frame is lost, as on a board whose line is
+                return False  # the transmit buffer is full: this frame is lost, as on a board whose line is full
         self._queue += data
         self._drain()
         return True
@@ -234,11 +234,6 @@ class PtyPort:
         for pacer in (self._tx, self._rx):
             if pacer is not None:
                 pacer.board_clock = board_clock
-
-    @property
-    def queued(self) -> int:
-        """Bytes waiting in the transmit buffer (paced)."""
-        return len(self._queue)
 
     def _drain(self) -> None:
         """Move as many queued bytes to the pty as the line has carried since the last time."""
