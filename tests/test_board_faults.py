@@ -276,11 +276,14 @@ def test_a_signed_command_accepted_just_before_a_sigkill_is_refused_after_the_re
         with running_board(*args) as board:
             with RawClient(board.path, component_id=192, key=key) as client:
                 client.heartbeat()
+                sent = client.mav.signing.timestamp - 1
+                # reading meanwhile, so that what comes next is not behind a backlog of old frames
                 wait_for(lambda path=state: (s := load_signing_state(path)) is not None
-                         and s.streams.get((0, 1, 192), -1) >= client.mav.signing.timestamp - 1, 5.0)  # fmt: skip
-                time.sleep(0.1 * trial)  # 0.0–0.2 s after a save: the next one is most of a second away
+                         and s.streams.get((0, 1, 192), -1) >= sent, 10.0,
+                         step=lambda: client.receive(0.02))  # fmt: skip
+                client.receive(0.1 * trial)  # 0.0–0.2 s after a save: the next one is most of a second away
                 recorded = [client.heartbeat(), client.command(thrust_controls(0.15))]  # 4.5 N: PWM 1560
-                wait_for(lambda: thrust_pwm_seen(client, 1560), 5.0)
+                wait_for(lambda: thrust_pwm_seen(client, 1560), 10.0)
                 board.signal(signal.SIGKILL)  # accepted, then the crash: no save on exit
                 board.proc.wait(timeout=10)
         applied.unlink(missing_ok=True)

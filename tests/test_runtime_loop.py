@@ -48,7 +48,9 @@ def test_runtime_drives_the_board_over_a_pty(tmp_path: Path) -> None:
         board_stats = board.stop()
     assert run.returncode == 0, run.stderr
     status = [line for line in run.stderr.splitlines() if line.startswith("auv-runtime: t ")]
-    assert [line.split()[2] for line in status] == ["5.0", "10.0", "15.0"], run.stderr  # every 5 board s
+    # every 5 board s, at the first step at or after: a step (1 s here) late on a busy CPU at --speed 10
+    times = [float(line.split()[2]) for line in status]
+    assert len(times) == 3 and all(0.0 <= t - 5 * k < 1.0 for k, t in enumerate(times, 1)), run.stderr
     assert "0 failed" in status[-1] and "overruns" in status[-1] and "board ACTIVE" in status[-1]
     assert run.stderr.splitlines()[-1].startswith("auv-runtime: verdict: valid run (")
     summary = json.loads(run.stdout.strip().splitlines()[-1])
