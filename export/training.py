@@ -201,15 +201,18 @@ class Trajectories:
     x_true: np.ndarray | None = None
 
 
+VELOCITY_PROFILES = ("simulation", "dvl")  # datasets with u, v, w: a 6dof model trains on them
+
+
 def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
     """The `split` of ds as rollout arrays for `variant`; TrainingDataError for the wrong profile or bad values."""
-    if variant == "6dof" and ds.profile != "simulation":
+    if variant == "6dof" and ds.profile not in VELOCITY_PROFILES:
         raise TrainingDataError(
-            f"a '6dof' model needs a 'simulation'-profile dataset (u, v, w measured); this one is {ds.profile!r}: "
-            "train the attitude variant on it (auv-train --variant attitude)"
+            f"a '6dof' model needs a 'simulation'- or 'dvl'-profile dataset (u, v, w measured); this one is "
+            f"{ds.profile!r}: train the attitude variant on it (auv-train --variant attitude)"
         )
     d = ds.split(split)
-    if ds.profile == "simulation":
+    if ds.profile in VELOCITY_PROFILES:
         if variant == "6dof":
             x, nu_dot, angles = np.concatenate([d["eta"], d["nu"]], -1), d["nu_dot"], (3, 4, 5)
         else:
@@ -220,7 +223,13 @@ def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:
     if x.shape[0] == 0:
         sizes = ", ".join(f"{k} {len(v)}" for k, v in ds.header["split"].items())
         raise TrainingDataError(f"the dataset has no {split} trajectories ({sizes})")
-    x_true = np.concatenate([d["att"], d["rates_true"]], -1) if "rates_true" in d else None
+    x_true = None
+    if "rates_true" in d:
+        x_true = np.concatenate([d["att"], d["rates_true"]], -1)
+    elif "eta_true" in d and "nu_true" in d:  # the dvl profile: against the true state
+        x_true = np.concatenate([d["eta_true"], d["nu_true"]], -1)
+        if variant == "attitude":
+            x_true = np.concatenate([d["eta_true"][..., 3:6], d["nu_true"][..., 3:6]], -1)
     a = d["action"]
     for name, arr in (("state", x), ("action", a), ("derivative label", nu_dot)):
         if not np.isfinite(arr).all():

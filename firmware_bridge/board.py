@@ -80,7 +80,7 @@ from firmware_bridge.messages import (
     statustext_bytes,
 )
 from firmware_bridge.port import Port
-from firmware_bridge.sensors import NoiseConfig, SensorModel
+from firmware_bridge.sensors import DvlConfig, NoiseConfig, SensorModel
 
 logger = logging.getLogger(__name__)
 
@@ -130,7 +130,8 @@ class BoardConfig:
         speed: board time per wall time.
         statustext_per_s: most STATUSTEXT per wall second (more are counted, not sent).
         limits: actuator ranges and the command slew limit.
-        noise: field-profile sensor noise.
+        noise: field-profile sensor noise (the dvl profile's too).
+        dvl: the dvl profile's DVL.
         vehicle_uid: the vehicle's fingerprint as 64 bits, announced in AUTOPILOT_VERSION (0: unknown).
         lockstep: board time advances to the next control tick only when the runtime answered the current one
             (see the module docstring); `speed` then only paces a board with no controller live.
@@ -150,6 +151,7 @@ class BoardConfig:
     component_id: int = BOARD_COMPONENT_ID
     limits: ActuatorLimits = MICRO_AUV_ACTUATORS
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    dvl: DvlConfig = field(default_factory=DvlConfig)
     vehicle_uid: int = 0
     lockstep: bool = False
     control_period_s: float = 1.0
@@ -324,7 +326,7 @@ class Board:
         self.endpoint = endpoint
         self.command_log = command_log
         self.save_signing_state = save_signing_state
-        self.sensors = SensorModel(config.profile, config.noise)
+        self.sensors = SensorModel(config.profile, config.noise, config.dvl)
         self.drive = ActuatorDrive(config.limits)
         self.state = BoardState.STANDBY
         self._dt_us = round(plant.dt_s * 1e6)

@@ -41,13 +41,16 @@ def frame_bytes(message: type[mavlink2.MAVLink_message], signed: bool) -> int:
 
 def link_budget(profile: SensorProfile, signed: bool, telemetry_rate_hz: float = 20.0, heartbeat_period_s: float = 1.0,
                 status_period_s: float = 1.0, statustext_per_s: float = 5.0,
-                control_rate_hz: float = 1.0) -> list[BudgetRow]:  # fmt: skip
+                control_rate_hz: float = 1.0, dvl_rate_hz: float = 5.0) -> list[BudgetRow]:  # fmt: skip
     """Every message of the link with its frame size and rate (defaults: the board's and the runtime's)."""
     m = mavlink2
     telemetry = [m.MAVLink_attitude_message, m.MAVLink_highres_imu_message, m.MAVLink_scaled_pressure_message]
     if profile is SensorProfile.SIMULATION:
         telemetry.append(m.MAVLink_odometry_message)
-    board = [(t, telemetry_rate_hz) for t in telemetry] + [
+    board = [(t, telemetry_rate_hz) for t in telemetry]
+    if profile is SensorProfile.DVL:  # at the DVL's rate (at most the telemetry's: one a set)
+        board.append((m.MAVLink_local_position_ned_message, min(dvl_rate_hz, telemetry_rate_hz)))
+    board += [
         (m.MAVLink_servo_output_raw_message, telemetry_rate_hz),
         (m.MAVLink_heartbeat_message, 1.0 / heartbeat_period_s),
         (m.MAVLink_sys_status_message, 1.0 / status_period_s),
@@ -64,25 +67,38 @@ def line_bytes_per_s(baud: int) -> float:
     return baud / UART_BITS_PER_BYTE
 
 
+BUDGET_PROFILES = (SensorProfile.FIELD, SensorProfile.DVL, SensorProfile.SIMULATION)
+
+
 def budget_table(baud: int = 115200) -> str:
     """The Markdown table of docs/link.md: bytes a second per message, per profile, unsigned and signed, and the
     share of the line each direction takes at `baud`."""
     line = line_bytes_per_s(baud)
-    lines = ["| direction | message | frame bytes (signed) | per second | field B/s (signed) "
-             "| simulation B/s (signed) |", "|---|---|---|---|---|---|"]  # fmt: skip
-    field_u, field_s = link_budget(SensorProfile.FIELD, False), link_budget(SensorProfile.FIELD, True)
-    sim_u, sim_s = link_budget(SensorProfile.SIMULATION, False), link_budget(SensorProfile.SIMULATION, True)
-    for row_s, row_u in zip(sim_s, sim_u, strict=True):
-        f = next((r for r in field_u if r.message == row_u.message and r.direction == row_u.direction), None)
-        fs = next((r for r in field_s if r.message == row_u.message and r.direction == row_u.direction), None)
-        field = f"{f.bytes_per_s:.0f} ({fs.bytes_per_s:.0f})" if f is not None and fs is not None else "—"
-        lines.append(f"| {row_u.direction} | {row_u.message} | {row_u.frame_bytes} ({row_s.frame_bytes}) | "
-                     f"{row_u.per_s:g} | {field} | {row_u.bytes_per_s:.0f} ({row_s.bytes_per_s:.0f}) |")
+    names = [p.name.lower() for p in BUDGET_PROFILES]
+    lines = ["| direction | message | frame bytes (signed) | per second | "
+             + " | ".join(f"{n} B/s (signed)" for n in names) + " |", "|---|---|---|---|" + "---|" * len(names)]
+    budgets = [(link_budget(p, False), link_budget(p, True)) for p in BUDGET_PROFILES]
+    order: list[tuple[str, str]] = []
+    for unsigned, _ in budgets:
+        for r in unsigned:
+            if (r.direction, r.message) not in order:
+                order.append((r.direction, r.message))
+    order.sort(key=lambda k: k[0] != "board -> runtime")  # stable: the board's first, in the order they appear
+    for direction, message in order:
+        cells, frame, per_s = [], "", ""
+        for unsigned, signed in budgets:
+            u = next((r for r in unsigned if (r.direction, r.message) == (direction, message)), None)
+            sg = next((r for r in signed if (r.direction, r.message) == (direction, message)), None)
+            if u is None or sg is None:
+                cells.append("—")
+                continue
+            frame, per_s = f"{u.frame_bytes} ({sg.frame_bytes})", f"{u.per_s:g}"
+            cells.append(f"{u.bytes_per_s:.0f} ({sg.bytes_per_s:.0f})")
+        lines.append(f"| {direction} | {message} | {frame} | {per_s} | " + " | ".join(cells) + " |")
     for direction in ("board -> runtime", "runtime -> board"):
         cells = []
-        for rows in (field_u, field_s, sim_u, sim_s):
-            total = sum(r.bytes_per_s for r in rows if r.direction == direction)
-            cells.append(f"{total:.0f} = {100 * total / line:.0f} %")
-        lines.append(f"| **{direction}, total** | at {baud} baud ({line:.0f} B/s) | | | {cells[0]} ({cells[1]}) | "
-                     f"{cells[2]} ({cells[3]}) |")
+        for unsigned, signed in budgets:
+            tu, ts = (sum(r.bytes_per_s for r in rows if r.direction == direction) for rows in (unsigned, signed))
+            cells.append(f"{tu:.0f} = {100 * tu / line:.0f} % ({ts:.0f} = {100 * ts / line:.0f} %)")
+        lines.append(f"| **{direction}, total** | at {baud} baud ({line:.0f} B/s) | | | " + " | ".join(cells) + " |")
     return "\n".join(lines)

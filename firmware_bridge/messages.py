@@ -39,6 +39,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from enum import Enum
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.actuators import ActuatorLimits
@@ -72,6 +73,7 @@ class SensorProfile(Enum):
 
     SIMULATION = 0  # full state, ODOMETRY with body velocities (the paper's simulation platform)
     FIELD = 1  # INS attitude and rates, depth from pressure, IMU specific force; no linear velocity (§4)
+    DVL = 2  # the field profile plus a DVL: LOCAL_POSITION_NED at the DVL's rate, dead-reckoned (sensors.Dvl)
 
 
 @dataclass(frozen=True)
@@ -212,6 +214,30 @@ def controls_to_command(controls: Sequence[float], limits: ActuatorLimits) -> Ac
     return ActuatorCommand(float(thrust), float(elevator), float(rudder))
 
 
+def body_to_ned_rotation(att_rad: np.ndarray) -> np.ndarray:
+    """(..., 3) Euler angles φ θ ψ, rad -> (..., 3, 3) rotations, NED = R @ body (Fossen's zyx T1; the link's copy of
+    runtime.kinematics.rotation_body_to_ned, which firmware_bridge may not import; a test holds them equal)."""
+    att = np.asarray(att_rad, dtype=float)
+    cf, sf, ct, st = np.cos(att[..., 0]), np.sin(att[..., 0]), np.cos(att[..., 1]), np.sin(att[..., 1])
+    cp, sp = np.cos(att[..., 2]), np.sin(att[..., 2])
+    rows = [[cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+            [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+            [-st, ct * sf, ct * cf]]  # fmt: skip
+    return np.stack([np.stack(r, -1) for r in rows], -2)
+
+
+def body_to_ned(record: TelemetryRecord, v_body: Sequence[float]) -> list[float]:
+    """A body-frame velocity in NED with the record's attitude."""
+    r = body_to_ned_rotation(np.array([record.roll_rad, record.pitch_rad, record.yaw_rad]))
+    return [float(v) for v in r @ np.asarray(v_body, dtype=float)]
+
+
+def ned_to_body(roll: float, pitch: float, yaw: float, v_ned: Sequence[float]) -> list[float]:
+    """A NED velocity in the body frame of the attitude (the transpose of body_to_ned's rotation)."""
+    r = body_to_ned_rotation(np.array([roll, pitch, yaw]))
+    return [float(v) for v in r.T @ np.asarray(v_ned, dtype=float)]
+
+
 def encode_telemetry(
     mav: mavlink2.MAVLink, record: TelemetryRecord, profile: SensorProfile
 ) -> list[mavlink2.MAVLink_message]:
@@ -242,6 +268,13 @@ def encode_telemetry(
         ),
         mav.scaled_pressure_encode(t_ms % _UINT32, pressure_hpa, 0.0, WATER_TEMPERATURE_CDEGC),
     ]
+    if profile is SensorProfile.DVL and record.u_m_s is not None:
+        # a DVL reading in this set: LOCAL_POSITION_NED as ArduSub sends it with a DVL (its EKF's output: the
+        # velocity in NED, the position dead-reckoned in x, y and from the pressure in z), first in the set so that
+        # the set's last message completes it; none in a dropout
+        v_ned = body_to_ned(record, (record.u_m_s, record.v_m_s or 0.0, record.w_m_s or 0.0))
+        messages.insert(0, mav.local_position_ned_encode(t_ms % _UINT32, record.north_m or 0.0, record.east_m or 0.0,
+                                                         record.depth_m, *v_ned))  # fmt: skip
     if profile is SensorProfile.SIMULATION:
         if record.u_m_s is None or record.v_m_s is None or record.w_m_s is None:
             raise ValueError("simulation profile telemetry needs u, v, w")
@@ -269,11 +302,18 @@ def encode_telemetry(
     return messages
 
 
+DVL_HOLD_S = 1.0  # board s a DVL reading stands for the state (5 readings at 5 Hz); then NaN until the next
+
+
 class TelemetryAssembler:
     """Collects the messages of one telemetry set (same board time) into a TelemetryRecord.
 
     A set is complete when ATTITUDE, HIGHRES_IMU and SCALED_PRESSURE (and ODOMETRY in the simulation profile) of
     the same board millisecond have arrived. A set left incomplete when a newer one starts is counted and dropped.
+    In the dvl profile a set may open with LOCAL_POSITION_NED (a DVL reading): its velocity, turned into the body
+    frame with the set's attitude, and its position are held and carried by the records that follow for up to
+    DVL_HOLD_S of board time; after that (a dropout, a lost frame) the records carry NaN there, which the runtime
+    counts as bad telemetry and does not act on.
     """
 
     _BASE = frozenset({"ATTITUDE", "HIGHRES_IMU", "SCALED_PRESSURE"})
@@ -283,11 +323,12 @@ class TelemetryAssembler:
         self.incomplete_sets = 0
         self._time_ms: int | None = None
         self._parts: dict[str, mavlink2.MAVLink_message] = {}
+        self._dvl: tuple[int, dict[str, float]] | None = None
 
     def add(self, msg: mavlink2.MAVLink_message) -> TelemetryRecord | None:
         """Feed one message; returns the record when this message completes a set."""
         kind = msg.get_type()
-        if kind in ("ATTITUDE", "SCALED_PRESSURE"):
+        if kind in ("ATTITUDE", "SCALED_PRESSURE", "LOCAL_POSITION_NED"):
             t_ms = int(msg.time_boot_ms)
         elif kind in ("HIGHRES_IMU", "ODOMETRY"):
             t_ms = int(msg.time_usec) // 1000
@@ -307,11 +348,19 @@ class TelemetryAssembler:
 
     def _record(self, t_ms: int) -> TelemetryRecord:
         att, imu, pres = self._parts["ATTITUDE"], self._parts["HIGHRES_IMU"], self._parts["SCALED_PRESSURE"]
-        odo = self._parts.get("ODOMETRY")
+        odo, lpn = self._parts.get("ODOMETRY"), self._parts.get("LOCAL_POSITION_NED")
         extra: dict[str, float] = {}
         if odo is not None:
             extra = {"north_m": odo.x, "east_m": odo.y, "down_m": odo.z, "u_m_s": odo.vx, "v_m_s": odo.vy,
                      "w_m_s": odo.vz}  # fmt: skip
+        elif self.profile is SensorProfile.DVL:
+            if lpn is not None:
+                u, v, w = ned_to_body(att.roll, att.pitch, att.yaw, (lpn.vx, lpn.vy, lpn.vz))
+                self._dvl = (t_ms, {"north_m": lpn.x, "east_m": lpn.y, "u_m_s": u, "v_m_s": v, "w_m_s": w})
+            fresh = self._dvl is not None and 0 <= t_ms - self._dvl[0] <= 1000 * DVL_HOLD_S
+            extra = dict(self._dvl[1]) if fresh and self._dvl is not None else dict.fromkeys(
+                ("north_m", "east_m", "u_m_s", "v_m_s", "w_m_s"), math.nan)
+            extra["down_m"] = depth_from_pressure_hpa(pres.press_abs)
         return TelemetryRecord(
             time_boot_ms=t_ms,
             roll_rad=att.roll,

@@ -130,7 +130,7 @@ def state_of(record: TelemetryRecord, variant: str) -> np.ndarray:
     if variant == "attitude":
         return np.array(att + rates, dtype=float)
     if not record.has_velocity:
-        raise MissionError("a 6dof model needs position and u, v, w (the board's simulation profile); "
+        raise MissionError("a 6dof model needs position and u, v, w (the board's simulation or dvl profile); "
                            "this board sends the field profile: use an attitude model")  # fmt: skip
     pos = [record.north_m, record.east_m, record.down_m]
     vel = [record.u_m_s, record.v_m_s, record.w_m_s]

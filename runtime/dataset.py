@@ -3,15 +3,15 @@
 A file holds `n_trajectories` trajectories of `n_samples` samples each, sampled every `dt_s` seconds; every
 array has shape (n_trajectories, n_samples, *tail). The header (array `__header__`, a JSON string) carries:
 
-    format "auv-pinn-dataset", version 3, profile ("simulation" or "field"), dt_s,
+    format "auv-pinn-dataset", version 3, profile ("simulation", "dvl" or "field"), dt_s,
     fields {name: {tail, units, names, description}}, split {train: [...], test: [...], val: [...]} (val:
     validation trajectories for model selection, optional, may be empty), vehicle (the vehicle file's content,
     `runtime.vehicle.Vehicle.as_dict`), the provenance (`generator` with its seed for auv-datagen, `import` for
     auv-import), families [per trajectory], content_sha256 (SHA-256 over the arrays in name order: name, dtype,
     shape, bytes).
 
-Arrays marked optional below may be absent: the diagnostics only a simulator knows (`tau`, `rates_true`, the
-simulation profile's `thrust`), and `action_prev` (the command held before each sample; without it the previous
+Arrays marked optional below may be absent: the diagnostics only a simulator knows (`tau`, `rates_true`,
+`eta_true`, `nu_true`, `thrust`), and `action_prev` (the command held before each sample; without it the previous
 sample's action is used, and the current one at sample 0). `reference` may hold NaN where a log has none. The
 thrust component of `action` is in the vehicle's thrust unit (N or rpm).
 
@@ -73,7 +73,7 @@ _COMMON = {
     "action_prev": FieldSpec((3,), ACTION_UNITS, ACTION_NAMES, "command held before t (optional)"),
     "tau": FieldSpec((6,), TAU_UNITS, TAU_NAMES, "true external force and moment of eq (8)-(9) (diagnostics)"),
 }
-OPTIONAL = frozenset({"action_prev", "tau", "rates_true", "thrust"})
+OPTIONAL = frozenset({"action_prev", "tau", "rates_true", "thrust", "eta_true", "nu_true"})
 MAY_BE_NAN = frozenset({"reference"})
 THRUST_UNITS = ("N", "rpm")
 
@@ -83,6 +83,20 @@ PROFILES: dict[str, dict[str, FieldSpec]] = {
         "eta": FieldSpec((6,), ETA_UNITS, ETA_NAMES, "position (NED) and Euler angles"),
         "nu": FieldSpec((6,), NU_UNITS, NU_NAMES, "body velocities and rates"),
         "nu_dot": FieldSpec((6,), NU_DOT_UNITS, NU_NAMES, "true derivative of nu"),
+        "thrust": FieldSpec((), ("N",), ("thrust",), "thrust produced by the propeller at t (diagnostics)"),
+        "reference": FieldSpec((3,), ("rad", "m", "N"), ("psi_ref", "depth_ref", "thrust_ref"), "PID references"),
+    },
+    "dvl": {
+        **_COMMON,
+        "eta": FieldSpec((6,), ETA_UNITS, ETA_NAMES,
+                         "measured: north and east dead-reckoned from the DVL, depth from the pressure gauge, INS "
+                         "attitude"),  # fmt: skip
+        "nu": FieldSpec((6,), NU_UNITS, NU_NAMES,
+                        "measured: DVL body velocities and gyro rates, each through the anti-alias line fit over the "
+                        "centred window"),  # fmt: skip
+        "nu_dot": FieldSpec((6,), NU_DOT_UNITS, NU_NAMES, "the line fits' slopes: derivative of the measured nu"),
+        "eta_true": FieldSpec((6,), ETA_UNITS, ETA_NAMES, "true position and attitude at t (diagnostics)"),
+        "nu_true": FieldSpec((6,), NU_UNITS, NU_NAMES, "true body velocities and rates at t (diagnostics)"),
         "thrust": FieldSpec((), ("N",), ("thrust",), "thrust produced by the propeller at t (diagnostics)"),
         "reference": FieldSpec((3,), ("rad", "m", "N"), ("psi_ref", "depth_ref", "thrust_ref"), "PID references"),
     },
@@ -105,7 +119,8 @@ SPLITS = ("train", "val", "test")  # val: validation trajectories for model sele
 # A vehicle at the surface has its centre within a hull radius (0.07 m) of it, and the depth gauge's noise is a few
 # cm; a depth above −0.5 m (a third of the hull's length out of the water) is a plant that flew, not a measurement.
 SURFACE_TOLERANCE_M = 0.5
-DEPTH_FIELD = {"simulation": ("eta", 2), "field": ("depth", None)}  # where each profile keeps depth z (m)
+# where each profile keeps depth z (m)
+DEPTH_FIELD = {"simulation": ("eta", 2), "dvl": ("eta", 2), "field": ("depth", None)}
 
 
 class DatasetError(ValueError):
@@ -208,7 +223,7 @@ def load_dataset(path: str | Path, profile: str | None = None) -> Dataset:
 
     Args:
         path: the .npz file.
-        profile: when given, the profile the caller needs ("simulation" or "field").
+        profile: when given, the profile the caller needs ("simulation", "dvl" or "field").
     """
     path = Path(path)
     try:

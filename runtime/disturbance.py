@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_bridge.sensors import NoiseConfig
+from firmware_bridge.sensors import DvlConfig, NoiseConfig
 
 # (x (n,), action (3,), a_prev (3,), disturbance (n_nu,)) -> (n,) the state one control step later
 PredictFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -111,14 +111,17 @@ class ObserverConfig:
 
 
 def sensor_noise(dataset: dict[str, Any], variant: str) -> tuple[float, ...]:
-    """(n_nu,) σ of the measured velocities on the profile the model was trained for: the field profile's gyro noise
-    (the generator's, or the board's default for imported logs) on p, q, r; 0 on the simulation profile (its
-    telemetry is the exact state)."""
+    """(n_nu,) σ of the measured velocities on the profile the model was trained for: the field and dvl profiles'
+    gyro noise (the generator's, or the board's default for imported logs) on p, q, r and the dvl profile's DVL
+    noise on u, v, w; 0 on the simulation profile (its telemetry is the exact state)."""
     n_nu = 6 if variant == "6dof" else 3
-    if dataset.get("profile") != "field":
+    profile = dataset.get("profile")
+    if profile not in ("field", "dvl"):
         return (0.0,) * n_nu
-    gyro = float((dataset.get("generator") or {}).get("gyro_noise_rad_s", NoiseConfig().gyro_noise_rad_s))
-    return (0.0,) * (n_nu - 3) + (gyro,) * 3
+    generator = dataset.get("generator") or {}
+    gyro = float(generator.get("gyro_noise_rad_s", NoiseConfig().gyro_noise_rad_s))
+    dvl = float(generator.get("dvl_noise_m_s", DvlConfig().noise_m_s))  # the runtime acts on single readings
+    return (dvl,) * (n_nu - 3) + (gyro,) * 3
 
 
 class DisturbanceObserver:

@@ -278,7 +278,7 @@ def test_a_signed_command_accepted_just_before_a_sigkill_is_refused_after_the_re
                 client.heartbeat()
                 sent = client.mav.signing.timestamp - 1
                 # reading meanwhile, so that what comes next is not behind a backlog of old frames
-                wait_for(lambda path=state: (s := load_signing_state(path)) is not None
+                wait_for(lambda path=state, sent=sent: (s := load_signing_state(path)) is not None
                          and s.streams.get((0, 1, 192), -1) >= sent, 10.0,
                          step=lambda: client.receive(0.02))  # fmt: skip
                 client.receive(0.1 * trial)  # 0.0–0.2 s after a save: the next one is most of a second away

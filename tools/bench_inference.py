@@ -105,7 +105,7 @@ def _pytorch_mppi(pinn: Pinn, feeds: dict[str, np.ndarray], k: int, horizon: int
 def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
     """The model (a checkpoint's, or a random one of the default shape with the scaling fitted on a small simulated
     dataset, so that its outputs are of physical size) and recorded states and actions to roll out from."""
-    from export.training import fit_scaling, trajectories
+    from export.training import VELOCITY_PROFILES, fit_scaling, trajectories
     from tools.datagen import GeneratorConfig, generate
 
     ds = generate(GeneratorConfig(n_trajectories=2, duration_s=60.0, n_train=1, seed=0))
@@ -115,7 +115,7 @@ def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
         torch.manual_seed(0)
         config = PinnConfig()
         pinn = Pinn(config, *fit_scaling(config, trajectories(ds, "train", config.variant), ds.vehicle)).eval()
-    profile_ok = pinn.config.variant == "attitude" or ds.profile == "simulation"
+    profile_ok = pinn.config.variant == "attitude" or ds.profile in VELOCITY_PROFILES
     tr = trajectories(ds, "test", pinn.config.variant) if profile_ok else None
     recorded = {"x": tr.x[0], "a": tr.a[0], "a_prev": tr.a_prev[0]} if tr is not None else {}
     return pinn, recorded

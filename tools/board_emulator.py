@@ -48,7 +48,7 @@ from firmware_bridge.endpoint import (
 )
 from firmware_bridge.messages import ActuatorCommand, SensorProfile, TelemetryRecord, vehicle_uid, wrap_two_pi
 from firmware_bridge.port import DEFAULT_BAUD, Port, PortError, SerialPort
-from firmware_bridge.sensors import NoiseConfig
+from firmware_bridge.sensors import DvlConfig, NoiseConfig
 from firmware_bridge.tlog import TlogWriter
 from runtime.cli import OneLineParser, OutputError, check_output_file, float_arg, int_arg, open_output, run_main
 from runtime.vehicle import Vehicle, VehicleFileError, load_vehicle
@@ -315,15 +315,28 @@ def build_parser() -> OneLineParser:
                    help="initial thrust command, in the vehicle's unit (N or rpm), within its range")  # fmt: skip
     noise = NoiseConfig()
     sigma = float_arg(0.0, 1.0)
-    p.add_argument("--gyro-noise", type=sigma, default=noise.gyro_noise_rad_s, help="field: gyro σ, rad/s")
-    p.add_argument("--gyro-bias", type=sigma, default=noise.gyro_bias_rad_s, help="field: gyro bias σ, rad/s")
+    p.add_argument("--gyro-noise", type=sigma, default=noise.gyro_noise_rad_s, help="field, dvl: gyro σ, rad/s")
+    p.add_argument("--gyro-bias", type=sigma, default=noise.gyro_bias_rad_s, help="field, dvl: gyro bias σ, rad/s")
     p.add_argument("--attitude-noise-deg", type=float_arg(0.0, _NOISE_DEG_MAX),
-                   default=math.degrees(noise.attitude_noise_rad), help="field: roll and pitch σ, °")  # fmt: skip
+                   default=math.degrees(noise.attitude_noise_rad), help="field, dvl: roll and pitch σ, °")  # fmt: skip
     p.add_argument("--heading-noise-deg", type=float_arg(0.0, _NOISE_DEG_MAX),
-                   default=math.degrees(noise.heading_noise_rad), help="field: heading σ, °")  # fmt: skip
-    p.add_argument("--depth-noise", type=sigma, default=noise.depth_noise_m, help="field: depth σ, m")
-    p.add_argument("--accel-noise", type=sigma, default=noise.accel_noise_m_s2, help="field: accelerometer σ, m/s²")
-    p.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="sensor noise seed")
+                   default=math.degrees(noise.heading_noise_rad), help="field, dvl: heading σ, °")  # fmt: skip
+    p.add_argument("--depth-noise", type=sigma, default=noise.depth_noise_m, help="field, dvl: depth σ, m")
+    p.add_argument("--accel-noise", type=sigma, default=noise.accel_noise_m_s2,
+                   help="field, dvl: accelerometer σ, m/s²")  # fmt: skip
+    dvl = DvlConfig()
+    p.add_argument("--dvl-rate", type=float_arg(0.1, 100.0), default=dvl.rate_hz,
+                   help="dvl: DVL readings per board second (LOCAL_POSITION_NED at this rate)")  # fmt: skip
+    p.add_argument("--dvl-noise", type=sigma, default=dvl.noise_m_s, help="dvl: σ of each velocity axis, m/s")
+    p.add_argument("--dvl-bias", type=sigma, default=dvl.bias_m_s,
+                   help="dvl: σ of a constant velocity bias per run and axis, m/s")  # fmt: skip
+    p.add_argument("--dvl-dropouts", type=float_arg(0.0, 60.0), default=dvl.dropouts_per_min,
+                   help="dvl: mean dropouts (lost bottom lock) a minute of board time, seeded")  # fmt: skip
+    p.add_argument("--dvl-dropout-s", type=float_arg(0.01, 3600.0), default=dvl.dropout_mean_s,
+                   help="dvl: mean length of a dropout, board s")  # fmt: skip
+    p.add_argument("--dvl-surface-blank", type=float_arg(0.0, 100.0), default=dvl.surface_blank_m,
+                   help="dvl: no reading shallower than this, m")  # fmt: skip
+    p.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="sensor noise seed (the DVL's too)")
     p.add_argument("--tlog", help="MAVLink telemetry log of every frame the board sends and receives (.tlog, flushed "
                                   "as it goes; mavlogdump.py, MAVProxy and auv-import read it)")  # fmt: skip
     p.add_argument("--truth-log", help="append the plant's true state at every telemetry sample as CSV: "
@@ -373,6 +386,9 @@ def _config(args: argparse.Namespace, vehicle: Vehicle) -> BoardConfig:
         limits=vehicle.actuators if args.fin_slew is None else vehicle.actuators.with_fin_slew(
             math.radians(args.fin_slew)),
         noise=noise,
+        dvl=DvlConfig(rate_hz=args.dvl_rate, noise_m_s=args.dvl_noise, bias_m_s=args.dvl_bias,
+                      dropouts_per_min=args.dvl_dropouts, dropout_mean_s=args.dvl_dropout_s,
+                      surface_blank_m=args.dvl_surface_blank, seed=args.seed),  # fmt: skip
         vehicle_uid=vehicle_uid(vehicle.fingerprint()),
         lockstep=args.lockstep,
         control_period_s=args.control_period,

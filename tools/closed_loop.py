@@ -329,6 +329,11 @@ class Flight:
     model: str | None
     dt_s: float
     horizon: int
+    profile: str = ""  # the board's sensor profile: the model's dataset's, else the variant's (field, simulation)
+
+    def __post_init__(self) -> None:
+        if not self.profile:
+            object.__setattr__(self, "profile", "field" if self.variant == "attitude" else "simulation")
 
 
 def flight_of(args: argparse.Namespace, controller: str) -> Flight:
@@ -351,8 +356,11 @@ def flight_of(args: argparse.Namespace, controller: str) -> Flight:
     variant = meta.variant if meta is not None else args.variant
     dt_s = meta.dt_s if meta is not None else 1.0
     horizon = (meta.horizon or 10) if meta is not None else 10
+    # a model trained on DVL data flies on the board's dvl profile, the baselines beside it too
+    trained_on = ((meta.fields.get("dataset") or {}).get("profile") if meta is not None else None)
+    profile = "dvl" if trained_on == "dvl" else ""
     return Flight(controller, variant, vehicle, spec, args.model if controller == "pinn-mppi" else None, dt_s,
-                  horizon)  # fmt: skip
+                  horizon, profile)  # fmt: skip
 
 
 def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
@@ -419,7 +427,7 @@ def table(rows: list[dict[str, object]], columns: tuple[str, ...] = TABLE_COLUMN
 def fly_checked(prog: str, args: argparse.Namespace, flight: Flight, out: Path, extra_board: list[str],
                  extra_runtime: list[str]) -> tuple[int, dict[str, object] | None]:  # fmt: skip
     """One run staged into `out`: its figures printed and its files committed when valid; (exit status, row)."""
-    profile = "field" if flight.variant == "attitude" else "simulation"
+    profile = flight.profile
     with StagedDir(out) as stage:
         try:
             summary, board_stats, lat = _fly(args, flight, profile, stage.path, extra_board, extra_runtime)

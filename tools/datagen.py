@@ -8,6 +8,10 @@ Profiles:
                 bias, depth; no linear velocity; angular acceleration from the measured rates. Training runs
                 track sinusoids at thrusts stratified over 10-18 N, test runs a ladder, a polyline and a
                 high-frequency sine.
+    dvl         the simulation profile's trajectories as a DVL-equipped vehicle measures them: the field
+                profile's INS, gyro and depth gauge plus a DVL (firmware_bridge.sensors.Dvl, the board's own:
+                5 Hz, 1 cm/s), its velocities through the anti-alias line fit, position dead-reckoned; ν̇ from
+                the fits' slopes; the true state kept as eta_true, nu_true.
 
 Control at 1 Hz held between updates (zero-order hold), plant at 20 Hz, samples at 1 Hz.
 """
@@ -24,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_bridge.sensors import Dvl, DvlConfig
 from runtime.cli import (
     OneLineParser,
     Progress,
@@ -54,7 +59,8 @@ FIELD_TEST_FAMILIES = (Family.LADDER, Family.POLYLINE, Family.FAST_SINE)
 class GeneratorConfig:
     """Everything that determines a dataset; stored in its header.
 
-    Noise figures apply to the field profile only (σ of white noise per 20 Hz sample; bias σ per run).
+    Noise figures apply to the field and dvl profiles (σ of white noise per 20 Hz sample; bias σ per run); the dvl_*
+    figures to the dvl profile's DVL (`firmware_bridge.sensors.DvlConfig`).
     The depth envelope (min_depth_m, max_depth_m) bounds the references: depth references are clipped to it and
     the field runs' pitch programmes planned to stay in it (`tools.sim.references.plan_pitch_in_envelope`). 1 m
     keeps seven hull diameters of water over the vehicle; the depth PID can overshoot a reference clipped there by
@@ -81,10 +87,16 @@ class GeneratorConfig:
     depth_noise_m: float = 0.02
     derivative_window_s: float = 1.0
     max_turn_rate_rad_s: float = math.radians(12.0)
+    dvl_rate_hz: float = DvlConfig.rate_hz
+    dvl_noise_m_s: float = DvlConfig.noise_m_s
+    dvl_bias_m_s: float = DvlConfig.bias_m_s
+    dvl_dropouts_per_min: float = DvlConfig.dropouts_per_min
+    dvl_dropout_mean_s: float = DvlConfig.dropout_mean_s
+    dvl_surface_blank_m: float = DvlConfig.surface_blank_m
 
     def __post_init__(self) -> None:
-        if self.profile not in ("simulation", "field"):
-            raise ValueError(f"profile={self.profile!r}: expected 'simulation' or 'field'")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile={self.profile!r}: expected one of {', '.join(PROFILES)}")
         if self.n_trajectories < 2:
             raise ValueError(f"n_trajectories={self.n_trajectories}: need at least 2 (train and test)")
         if not 1 <= self.n_train < self.n_trajectories:
@@ -97,6 +109,11 @@ class GeneratorConfig:
         ratio = self.dt_s / self.dt_plant_s
         if self.dt_plant_s <= 0 or abs(ratio - round(ratio)) > 1e-9:
             raise ValueError(f"dt_s={self.dt_s} must be a whole multiple of dt_plant_s={self.dt_plant_s}")
+        self.dvl()  # the DVL figures in their ranges
+        every = 1.0 / (self.dvl_rate_hz * self.dt_plant_s)
+        if self.profile == "dvl" and abs(every - round(every)) > 1e-9:
+            raise ValueError(f"dvl_rate_hz={self.dvl_rate_hz:g}: the plant rate {1 / self.dt_plant_s:g} Hz must be "
+                             "a whole multiple of it")  # fmt: skip
         if not (math.isfinite(self.max_depth_m) and 0 <= self.min_depth_m < self.depth0_m < self.max_depth_m):
             raise ValueError(f"depth0_m={self.depth0_m!r}, min_depth_m={self.min_depth_m!r}, max_depth_m="
                              f"{self.max_depth_m!r}: need 0 <= min_depth_m < depth0_m < max_depth_m")  # fmt: skip
@@ -106,15 +123,21 @@ class GeneratorConfig:
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}={value!r}: must be finite and >= 0")
 
+    def dvl(self) -> DvlConfig:
+        """The DVL of the dvl profile (seeded from the dataset's noise stream)."""
+        return DvlConfig(rate_hz=self.dvl_rate_hz, noise_m_s=self.dvl_noise_m_s, bias_m_s=self.dvl_bias_m_s,
+                         dropouts_per_min=self.dvl_dropouts_per_min, dropout_mean_s=self.dvl_dropout_mean_s,
+                         surface_blank_m=self.dvl_surface_blank_m)  # fmt: skip
+
     @classmethod
     def default(cls, profile: str) -> GeneratorConfig:
         if profile == "field":
             return cls(profile="field", n_trajectories=10, duration_s=120.0, n_train=7, n_val=0)
-        return cls(profile=profile, n_trajectories=24, n_train=10, n_val=4)
+        return cls(profile=profile, n_trajectories=24, n_train=10, n_val=4)  # simulation, dvl
 
 
 def _families(cfg: GeneratorConfig) -> list[Family]:
-    if cfg.profile == "simulation":
+    if cfg.profile != "field":
         cycle = (Family.SINE, Family.RAMP, Family.SPIRAL)
         return [cycle[i % 3] for i in range(cfg.n_trajectories)]
     # field: training runs, then the test runs, then validation runs (sines too), so that adding validation
@@ -125,7 +148,7 @@ def _families(cfg: GeneratorConfig) -> list[Family]:
 
 def _split(cfg: GeneratorConfig, rng: np.random.Generator) -> dict[str, list[int]]:
     n_fit = cfg.n_train + cfg.n_val
-    if cfg.profile == "simulation":
+    if cfg.profile != "field":
         perm = rng.permutation(cfg.n_trajectories)
         parts = perm[: cfg.n_train], perm[cfg.n_train : n_fit], perm[n_fit:]
         return {name: sorted(int(i) for i in part) for name, part in zip(("train", "val", "test"), parts, strict=True)}
@@ -162,7 +185,7 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle | None = None,
     ref_rngs = [np.random.default_rng(s) for s in ref_seed.bit_generator.seed_seq.spawn(b)]  # type: ignore[attr-defined]
     envelope = (cfg.min_depth_m, cfg.max_depth_m)
     gains = PidGains()
-    if cfg.profile == "simulation":
+    if cfg.profile != "field":
         refs = np.stack(
             [
                 simulation_reference(f, r, t, cfg.depth0_m, cfg.max_turn_rate_rad_s * fin_scale, envelope,
@@ -203,7 +226,8 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle | None = None,
 
     sub = int(round(cfg.dt_s / cfg.dt_plant_s))
     half_window = int(round(cfg.derivative_window_s / (2 * cfg.dt_plant_s)))
-    plant_rates = np.zeros((n_samples * sub + half_window + 1, b, 3))
+    plant_nu = np.zeros((n_samples * sub + half_window + 1, b, 6))  # at the plant rate, for the sensors
+    plant_eta = np.zeros_like(plant_nu)
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("eta", "nu", "nu_dot", "fins", "thrust", "tau", "action",
                                                         "action_prev")}  # fmt: skip
     valid = np.ones(b, dtype=bool)
@@ -221,7 +245,7 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle | None = None,
         out["action"].append(cmd)
         steps = sub if k < n_samples - 1 else half_window + 1
         for j in range(steps):
-            plant_rates[k * sub + j] = s[:, 9:12]
+            plant_nu[k * sub + j], plant_eta[k * sub + j] = s[:, S_NU], s[:, S_ETA]
             s = sim.step(s, cmd)
         s = s.copy()
         s[:, S_ETA] = wrap_angles(s[:, S_ETA])
@@ -241,10 +265,16 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle | None = None,
         "tau": arr["tau"],
         "reference": np.swapaxes(refs, 0, 1).copy(),
     }
+    plant_rates = plant_nu[..., 3:6]
     if cfg.profile == "simulation":
         arrays = {**common, "eta": arr["eta"], "nu": arr["nu"], "nu_dot": arr["nu_dot"], "thrust": arr["thrust"]}
-    else:
+    elif cfg.profile == "field":
         arrays = {**common, **_field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, noise_seed)}
+    else:
+        field_rng, dvl_seed = noise_seed, int(cfg.seed)
+        ins = _field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, field_rng)
+        arrays = {**common, **_dvl_measurements(cfg, ins, plant_eta, plant_nu, sub, dvl_seed, field_rng),
+                  "eta_true": arr["eta"], "nu_true": arr["nu"], "thrust": arr["thrust"]}  # fmt: skip
     meta = {
         "dt_s": cfg.dt_s,
         "dt_plant_s": cfg.dt_plant_s,
@@ -289,6 +319,46 @@ def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.n
     return {"att": att, "rates": rates, "rates_true": rates_true, "rates_dot": rates_dot, "depth": depth}
 
 
+def _dvl_measurements(cfg: GeneratorConfig, ins: dict[str, np.ndarray], plant_eta: np.ndarray, plant_nu: np.ndarray,
+                      sub: int, seed: int, rng: np.random.Generator) -> dict[str, np.ndarray]:  # fmt: skip
+    """The dvl profile's η, ν, ν̇ from the field profile's INS, gyro and depth (`ins`) and the board's DVL.
+
+    The DVL (`firmware_bridge.sensors.Dvl`, seeded with the dataset's seed as the board is with --seed) reads the
+    plant's body velocities every 1 / dvl_rate_hz, rotated for dead reckoning with an INS attitude of its own
+    draw; each sample's u, v, w is the line fit of the valid readings over t_k ± dt/2 (`tools.import_log.line_fit`,
+    auv-import's filter: 5 readings at 5 Hz and dt 1 s) and u̇, v̇, ẇ its slope; where a dropout leaves fewer than
+    3 readings in the window the 3 nearest are fitted (auv-import cuts there instead: a dataset generated here is
+    rectangular). North and east: the dead reckoning at t_k.
+    """
+    from tools.import_log import line_fit  # the import's filter, one implementation
+
+    b, n = ins["att"].shape[:2]
+    every = int(round(1.0 / (cfg.dvl_rate_hz * cfg.dt_plant_s)))
+    idx = np.arange(0, plant_nu.shape[0], every)
+    t_read = idx * cfg.dt_plant_s
+    att_sigma = np.array([cfg.attitude_noise_rad, cfg.attitude_noise_rad, cfg.heading_noise_rad])
+    dvl = Dvl(dataclasses.replace(cfg.dvl(), seed=seed), n=b)
+    v = np.zeros((idx.size, b, 3))
+    valid = np.zeros((idx.size, b), dtype=bool)
+    pos = np.zeros((idx.size, b, 2))
+    for j, i in enumerate(idx):
+        att = plant_eta[i, :, 3:6] + rng.normal(0.0, 1.0, size=(b, 3)) * att_sigma
+        v[j], valid[j], pos[j] = dvl.read(float(t_read[j]), plant_nu[i, :, :3], plant_eta[i, :, 2], att)
+    t_k = np.arange(n) * cfg.dt_s
+    vel, vel_dot = np.zeros((b, n, 3)), np.zeros((b, n, 3))
+    for traj in range(b):
+        ok = valid[:, traj]
+        if ok.sum() < 3:
+            raise DatasetError(f"trajectory {traj}: the DVL gave {int(ok.sum())} readings in {cfg.duration_s:g} s")
+        vel[traj], vel_dot[traj] = line_fit(t_read[ok], v[ok, traj], t_k, cfg.dt_s / 2)
+    at_k = np.searchsorted(t_read, t_k - 1e-9)
+    eta = np.concatenate([np.swapaxes(pos[at_k], 0, 1), ins["depth"][..., None], ins["att"]], -1)
+    nu = np.concatenate([vel, ins["rates"]], -1)
+    nu_dot = np.concatenate([vel_dot, ins["rates_dot"]], -1)
+    return {"eta": eta, "nu": nu, "nu_dot": nu_dot}
+
+
+PROFILES = ("simulation", "field", "dvl")
 MAX_TRAJECTORIES = 1000
 MAX_DURATION_S = 3600.0
 MAX_SAMPLES = 2_000_000  # trajectories x samples: about 1.5 GB of arrays in memory at the plant rate
@@ -297,8 +367,9 @@ MAX_SAMPLES = 2_000_000  # trajectories x samples: about 1.5 GB of arrays in mem
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(prog="auv-datagen", description=first_paragraph(__doc__),
                            epilog="Example: auv-datagen --profile field --out out/data/field.npz")  # fmt: skip
-    parser.add_argument("--profile", choices=("simulation", "field"), default="simulation",
-                        help="what the data looks like: full state (simulation) or the micro-AUV's sensors (field)")
+    parser.add_argument("--profile", choices=PROFILES, default="simulation",
+                        help="what the data looks like: full state (simulation), the micro-AUV's sensors (field), "
+                             "or those and a DVL (dvl)")  # fmt: skip
     parser.add_argument("--out", required=True, help="output dataset file (.npz)")
     parser.add_argument("--trajectories", type=int_arg(2, MAX_TRAJECTORIES),
                         help="number of trajectories (default: the profile's, 24 simulation / 10 field)")
@@ -311,6 +382,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vehicle", default="micro_auv",
                         help="vehicle file (.toml, with [hydrodynamics]) or a built-in name (micro_auv, remus100)")
     parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of references, split and noise")
+    dvl = DvlConfig()
+    parser.add_argument("--dvl-noise", type=float_arg(0.0, 1.0), default=dvl.noise_m_s,
+                        help="dvl: σ of each DVL velocity axis per reading, m/s")  # fmt: skip
+    parser.add_argument("--dvl-bias", type=float_arg(0.0, 1.0), default=dvl.bias_m_s,
+                        help="dvl: σ of a constant DVL bias per trajectory and axis, m/s")  # fmt: skip
+    parser.add_argument("--dvl-dropouts", type=float_arg(0.0, 60.0), default=dvl.dropouts_per_min,
+                        help="dvl: mean DVL dropouts a minute (mean length 3 s)")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar or lines")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -323,7 +401,8 @@ def _run(args: argparse.Namespace) -> int:
     HydroParams.from_vehicle(vehicle)  # the simulator needs its coefficients: refuse a file without, before work
     base = GeneratorConfig.default(args.profile)
     given = {"n_trajectories": args.trajectories, "duration_s": args.duration, "n_train": args.train,
-             "n_val": args.val}  # fmt: skip
+             "n_val": args.val, "dvl_noise_m_s": args.dvl_noise, "dvl_bias_m_s": args.dvl_bias,
+             "dvl_dropouts_per_min": args.dvl_dropouts}  # fmt: skip
     try:
         cfg = dataclasses.replace(base, seed=args.seed, **{k: v for k, v in given.items() if v is not None})
     except ValueError as exc:  # GeneratorConfig names its fields: name the options instead

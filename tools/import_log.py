@@ -1,7 +1,11 @@
-"""auv-import: turn flight logs (MAVLink .tlog, or CSV from other autopilots) into a field-profile training dataset.
+"""auv-import: turn flight logs (MAVLink .tlog, or CSV from other autopilots) into a training dataset.
 
     auv-import flight.tlog more.tlog --vehicle my_auv.toml --out out/data/flight.npz
     auv-import log.csv --format csv --vehicle remus100 --out out/data/flight.npz --min-segment 30 --val 0
+
+The profile follows what the logs hold (`--profile auto`): body velocities (a DVL's: LOCAL_POSITION_NED or
+ODOMETRY in a tlog, u_m_s, v_m_s, w_m_s in a CSV) make a dvl-profile dataset, which the 6dof variant trains on;
+without them, the field profile (attitude variant).
 
 A log is read on the board's clock (ATTITUDE.time_boot_ms; a CSV's t_s), cut into segments where the flight is not
 fit to learn from (telemetry gaps, board restarts, clock jumps, failsafe or standby, mode changes, commands missing
@@ -28,7 +32,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.messages import BoardState, depth_from_pressure_hpa, vehicle_uid
+from firmware_bridge.messages import BoardState, body_to_ned_rotation, depth_from_pressure_hpa, vehicle_uid
 from runtime.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, float_arg, int_arg, run_main
 from runtime.dataset import SPLITS, SURFACE_TOLERANCE_M, Dataset, make_dataset, save_dataset
 from runtime.kinematics import wrap_pi
@@ -45,11 +49,16 @@ SERVO_WRAP_S = 2**32 / 1e6  # SERVO_OUTPUT_RAW.time_usec is a uint32
 CSV_COLUMNS = ("t_s", "roll_rad", "pitch_rad", "yaw_rad", "p_rad_s", "q_rad_s", "r_rad_s", "depth_m", "thrust_<unit>",
                "elevator_rad", "rudder_rad")  # fmt: skip
 CSV_OPTIONAL = ("elevator_pos_rad", "rudder_pos_rad", "ok", "mode")
+CSV_VELOCITY = ("u_m_s", "v_m_s", "w_m_s")  # body velocities (a DVL's): all three or none
+CSV_POSITION = ("x_m", "y_m")  # north, east, m (optional with the velocities; else dead-reckoned)
+PROFILES = ("auto", "field", "dvl")
+MAX_SPEED_M_S = 10.0  # a body velocity beyond this is a glitch, not an AUV of this class
+SPEED_FOR_FRAME_CHECK_M_S = 0.2  # the frame check needs the vehicle moving: below this mean speed it passes
 SPLIT_RULE = ("by segment: numpy default_rng(seed).permutation of the kept segments; the first --val go to val, the "
               "next --test to test, the rest to train; every trajectory cut from a segment goes where its segment goes")
 
 _WANTED = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in (
-    "ATTITUDE", "HIGHRES_IMU", "SCALED_PRESSURE", "ODOMETRY", "SERVO_OUTPUT_RAW", "HEARTBEAT",
+    "ATTITUDE", "HIGHRES_IMU", "SCALED_PRESSURE", "ODOMETRY", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "HEARTBEAT",
     "SET_ACTUATOR_CONTROL_TARGET", "AUTOPILOT_VERSION"))  # fmt: skip
 _PRESSURE_UPDATED = mavlink2.HIGHRES_IMU_UPDATED_ABS_PRESSURE
 _NOT_THE_VEHICLE = frozenset({mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER})
@@ -86,6 +95,8 @@ class RawRun:
         t_cmd, cmd: (c,), (c, 3) commands sent, physical (thrust in the vehicle's unit, fins rad).
         t_fins, fins: (f,), (f, 2) fin positions driven (elevator, rudder), rad; None where the log has none.
         states: (t, None when active else why not, mode) at each state report; None where the log has none.
+        t_vel, vel: (v,), (v, 3) body velocities u, v, w (m/s), a DVL's; None where the log has none.
+        pos: (v, 2) north, east (m) at t_vel (the autopilot's dead reckoning); None where the log has none.
     """
 
     t_att: np.ndarray
@@ -97,20 +108,25 @@ class RawRun:
     t_fins: np.ndarray | None = None
     fins: np.ndarray | None = None
     states: list[tuple[float, str | None, int]] | None = None
+    t_vel: np.ndarray | None = None
+    vel: np.ndarray | None = None
+    pos: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class Segment:
-    """A stretch fit to learn from, resampled: arrays of the field profile without the trajectory axis."""
+    """A stretch fit to learn from, resampled: arrays of the field or dvl profile without the trajectory axis
+    (`t_board`: the samples' board times, to look the truth up)."""
 
     source: int
     run: int
     t_start_board_s: float
     arrays: dict[str, np.ndarray]
+    t_board: np.ndarray | None = None
 
     @property
     def n(self) -> int:
-        return int(self.arrays["att"].shape[0])
+        return int(self.arrays["t"].shape[0])
 
 
 # the anti-alias filter
@@ -304,8 +320,9 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
 
     n_runs = run + 1
     streams: dict[str, list[list[tuple[float, Any]]]] = {
-        k: [[] for _ in range(n_runs)] for k in ("SCALED_PRESSURE", "HIGHRES_IMU", "ODOMETRY", "SERVO_OUTPUT_RAW",
-                                                   "HEARTBEAT", "SET_ACTUATOR_CONTROL_TARGET")}  # fmt: skip
+        k: [[] for _ in range(n_runs)] for k in ("SCALED_PRESSURE", "HIGHRES_IMU", "ODOMETRY", "LOCAL_POSITION_NED",
+                                                   "SERVO_OUTPUT_RAW", "HEARTBEAT",
+                                                   "SET_ACTUATOR_CONTROL_TARGET")}  # fmt: skip
     for i, (t_log, m) in enumerate(msgs):
         kind = m.get_type()
         if kind == "ATTITUDE":
@@ -318,7 +335,7 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
             continue
         cand = candidates(i, t_log)
         stamp = None
-        if kind == "SCALED_PRESSURE":
+        if kind in ("SCALED_PRESSURE", "LOCAL_POSITION_NED"):
             stamp = m.time_boot_ms / 1000.0
         elif kind in ("HIGHRES_IMU", "ODOMETRY", "SERVO_OUTPUT_RAW"):
             stamp = m.time_usec / 1e6
@@ -352,6 +369,10 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
     else:
         raise FlightLogError(f"{path}: no SCALED_PRESSURE, HIGHRES_IMU pressure or ODOMETRY (the depth), so nothing "
                              "to import")  # fmt: skip
+    velocity_kind = ("LOCAL_POSITION_NED" if has["LOCAL_POSITION_NED"] else "ODOMETRY" if has["ODOMETRY"]
+                     else None)  # fmt: skip
+    if has["LOCAL_POSITION_NED"] and has["ODOMETRY"]:
+        report.note("LOCAL_POSITION_NED and ODOMETRY: velocities from LOCAL_POSITION_NED")
     if not has["SERVO_OUTPUT_RAW"]:
         report.note("no SERVO_OUTPUT_RAW: fin positions taken from the commands")
     else:
@@ -387,13 +408,55 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
         if has["HEARTBEAT"]:
             states = [(t, None if m.system_status == mavlink2.MAV_STATE_ACTIVE else _state_name(m.system_status),
                        int(m.custom_mode)) for t, m in streams["HEARTBEAT"][r]]  # fmt: skip
+        t_vel, vel, pos = _tlog_velocities(streams, r, bt[sel], values[sel], path, velocity_kind)
         runs.append(RawRun(
             t_att=bt[sel], att=values[sel],
             t_depth=np.array([t for t, _ in dep]), depth=np.array([d for _, d in dep]),
             t_cmd=np.array([t for t, _ in cmd]), cmd=np.array([c for _, c in cmd]).reshape(-1, 3),
             t_fins=None if raw is None else raw[:, 0], fins=run_fins, states=states,
+            t_vel=t_vel, vel=vel, pos=pos,
         ))  # fmt: skip
     return runs
+
+
+_BODY_FRAMES = {mavlink2.MAV_FRAME_BODY_FRD: "BODY_FRD", mavlink2.MAV_FRAME_BODY_NED: "BODY_NED"}
+_NED_FRAMES = {mavlink2.MAV_FRAME_LOCAL_NED: "LOCAL_NED"}
+
+
+Velocities = tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]
+
+
+def _tlog_velocities(streams: dict[str, list[list[tuple[float, Any]]]], r: int, t_att: np.ndarray, att: np.ndarray,
+                     path: Path, kind: str | None) -> Velocities:  # fmt: skip
+    """The body velocities (and north, east) of run r from LOCAL_POSITION_NED (NED: turned into the body frame with
+    the attitude interpolated at each stamp, as the board rotated them out) or ODOMETRY (velocities in its
+    child frame: a body frame as they are, LOCAL_NED turned); (None, None, None) where the log has neither."""
+    if kind is None:
+        return None, None, None
+    rows = streams[kind][r]
+    if not rows:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 2))
+    t = np.array([tt for tt, _ in rows])
+    pos = np.array([[m.x, m.y] for _, m in rows], float)
+    v = np.array([[m.vx, m.vy, m.vz] for _, m in rows], float)
+    ned = np.ones(t.size, dtype=bool)
+    if kind == "ODOMETRY":
+        frames = Counter(int(m.child_frame_id) for _, m in rows)
+        for frame in frames:
+            if frame not in _BODY_FRAMES and frame not in _NED_FRAMES:
+                raise FlightLogError(f"{path}: ODOMETRY velocities in frame {frame} (child_frame_id): expected a body "
+                                     f"frame (BODY_FRD {mavlink2.MAV_FRAME_BODY_FRD}) or LOCAL_NED "
+                                     f"({mavlink2.MAV_FRAME_LOCAL_NED})")  # fmt: skip
+        ned = np.array([int(m.child_frame_id) in _NED_FRAMES for _, m in rows])
+        pos[np.array([int(m.frame_id) not in _NED_FRAMES for _, m in rows])] = math.nan
+    if ned.any() and t_att.size:
+        yaw = np.unwrap(att[:, 2])
+        angles = np.stack([np.interp(t[ned], t_att, att[:, 0]), np.interp(t[ned], t_att, att[:, 1]),
+                           np.interp(t[ned], t_att, yaw)], 1)  # fmt: skip
+        v[ned] = np.einsum("nji,nj->ni", body_to_ned_rotation(angles), v[ned])  # R^T v: NED -> body
+    elif ned.any():
+        v[ned] = math.nan
+    return t, v, pos
 
 
 def _state_name(system_status: int) -> str:
@@ -448,7 +511,17 @@ def read_csv(path: Path, vehicle: Vehicle, dt: float, report: SourceReport) -> l
     pos_cols = [c in header for c in CSV_OPTIONAL[:2]]
     if any(pos_cols) and not all(pos_cols):
         raise FlightLogError(f"{path}: elevator_pos_rad and rudder_pos_rad come together (or neither)")
-    cols = [c for c in (*required, *CSV_OPTIONAL) if c in header]
+    for group, what in ((CSV_VELOCITY, "the body velocities"), (CSV_POSITION, "north and east")):
+        present = [c in header for c in group]
+        if any(present) and not all(present):
+            missing = next(c for c, p in zip(group, present, strict=True) if not p)
+            raise FlightLogError(f"{path}: no column {missing}: {', '.join(group)} come together ({what}; "
+                                 "docs/import.md)")  # fmt: skip
+    if CSV_POSITION[0] in header and CSV_VELOCITY[0] not in header:
+        raise FlightLogError(f"{path}: columns x_m, y_m without u_m_s, v_m_s, w_m_s: the position comes with the "
+                             "velocities (docs/import.md)")  # fmt: skip
+    has_vel, has_pos = CSV_VELOCITY[0] in header, CSV_POSITION[0] in header
+    cols = [c for c in (*required, *CSV_OPTIONAL, *CSV_VELOCITY, *CSV_POSITION) if c in header]
     index = [header.index(c) for c in cols]
     table = np.empty((len(lines) - 1, len(cols)))
     for r, (no, row) in enumerate(lines[1:]):
@@ -499,7 +572,12 @@ def read_csv(path: Path, vehicle: Vehicle, dt: float, report: SourceReport) -> l
                          int(mode[i]) if np.isfinite(mode[i]) else -1)  # fmt: skip
                 if not states or state[1:] != states[-1][1:]:
                     states.append(state)
-        runs.append(RawRun(ts, att, ts, col["depth_m"][sel], ts, cmd, ts if fins is not None else None, fins, states))
+        vel = np.stack([col[c][sel] for c in CSV_VELOCITY], 1) if has_vel else None
+        pos = np.stack([col[c][sel] for c in CSV_POSITION], 1) if has_pos else None
+        if vel is not None and pos is None:
+            pos = np.full((ts.size, 2), math.nan)
+        runs.append(RawRun(ts, att, ts, col["depth_m"][sel], ts, cmd, ts if fins is not None else None, fins, states,
+                           ts if vel is not None else None, vel, pos))  # fmt: skip
     if not all(pos_cols):
         report.note("no elevator_pos_rad / rudder_pos_rad: fin positions taken from the commands")
     return runs
@@ -558,8 +636,9 @@ def _held_mean(t_c: np.ndarray, c: np.ndarray, a: np.ndarray, b: np.ndarray) -> 
 
 
 def run_segments(run: RawRun, vehicle: Vehicle, dt: float, report: SourceReport, source: int,
-                 index: int) -> list[Segment]:  # fmt: skip
-    """Drop the bad samples of a run, cut it where it is not fit to learn from, and resample each stretch at dt."""
+                 index: int, profile: str = "field") -> list[Segment]:  # fmt: skip
+    """Drop the bad samples of a run, cut it where it is not fit to learn from, and resample each stretch at dt
+    (the dvl profile: the velocities too, cut where the DVL gave none for more than dt)."""
     limits = vehicle.actuators
     a = run.att
     with np.errstate(invalid="ignore"):
@@ -592,6 +671,18 @@ def run_segments(run: RawRun, vehicle: Vehicle, dt: float, report: SourceReport,
                 ("fin position outside the vehicle's range", (np.abs(run.fins) > scale[1:]).any(1))], report)
             t_f, fins = run.t_fins[f_good], run.fins[f_good]
             inv += bad + _gaps(t_f, 2 * dt, "fin positions missing")
+        t_v = vel = pos = None
+        if profile == "dvl":
+            v_raw = run.vel if run.vel is not None else np.zeros((0, 3))
+            t_raw = run.t_vel if run.t_vel is not None else np.zeros(0)
+            v_good, bad = _screen(t_raw, [("velocity not finite", ~np.isfinite(v_raw).all(1)),
+                                          (f"velocity beyond {MAX_SPEED_M_S:g} m/s",
+                                           (np.abs(v_raw) > MAX_SPEED_M_S).any(1))], report)  # fmt: skip
+            t_v, vel = t_raw[v_good], v_raw[v_good]
+            pos = run.pos[v_good] if run.pos is not None else np.full((t_v.size, 2), math.nan)
+            report.frames["velocity readings"] += int(t_v.size)
+            _check_body_frame(vel, report.path)
+            inv += bad + _gaps(t_v, dt, "DVL velocity missing")
     if run.states is not None:
         inv += _state_stretches(run.states)
     t0, t1 = float(t_a[0]), float(t_a[-1])
@@ -623,8 +714,45 @@ def run_segments(run: RawRun, vehicle: Vehicle, dt: float, report: SourceReport,
         arrays = {"t": dt * np.arange(n), "att": ang, "rates": rates, "rates_dot": rates_dot,
                   "depth": np.interp(tk, t_d, depth), "action": action, "action_pwm": limits.to_pwm_us(action),
                   "fins": fin_k, "reference": np.full((n, 3), math.nan)}  # fmt: skip
-        segments.append(Segment(source, index, float(start), arrays))
+        if t_v is not None and vel is not None and pos is not None:
+            arrays = _dvl_arrays(arrays, tk, t_v, vel, pos, t_a, att, dt)
+        segments.append(Segment(source, index, float(start), arrays, tk))
     return segments
+
+
+def _check_body_frame(vel: np.ndarray, path: Path) -> None:
+    """FlightLogError for velocities that cannot be the body frame's: a moving AUV's sway (and heave) stay below its
+    surge; velocities in NED (or another fixed frame) put the speed into v whenever the vehicle heads east or west."""
+    if vel.shape[0] < 2 or float(np.linalg.norm(vel, axis=1).mean()) < SPEED_FOR_FRAME_CHECK_M_S:
+        return
+    rms = np.sqrt((vel**2).mean(0))
+    if max(rms[1], rms[2]) > rms[0]:
+        raise FlightLogError(f"{path}: velocities not in the body frame (u forward, v starboard, w down): sway RMS "
+                             f"{rms[1]:.2f} m/s and heave RMS {rms[2]:.2f} m/s against surge RMS {rms[0]:.2f} m/s "
+                             "(NED velocities given as u, v, w?)")  # fmt: skip
+
+
+def _dvl_arrays(field: dict[str, np.ndarray], tk: np.ndarray, t_v: np.ndarray, vel: np.ndarray, pos: np.ndarray,
+                t_a: np.ndarray, att: np.ndarray, dt: float) -> dict[str, np.ndarray]:  # fmt: skip
+    """A resampled segment of the field profile turned into the dvl profile's η, ν, ν̇: u, v, w through the same
+    line fit as the gyro (value and slope at t_k over t_k ± dt/2); north, east from the log where it has them
+    (interpolated), else dead-reckoned from the velocities (rotated with the attitude at each reading) from 0."""
+    uvw, uvw_dot = line_fit(t_v, vel, tk, dt / 2)
+    inside = (t_v >= tk[0] - dt) & (t_v <= tk[-1] + dt)
+    tv, vv, pv = t_v[inside], vel[inside], pos[inside]
+    if np.isfinite(pv).all() and tv.size:
+        ne = np.stack([np.interp(tk, tv, pv[:, i]) for i in range(2)], 1)
+    else:
+        angles = np.stack([np.interp(tv, t_a, att[:, i]) for i in range(3)], 1)
+        v_ned = np.einsum("nij,nj->ni", body_to_ned_rotation(angles), vv)
+        steps = np.diff(tv, prepend=tv[0])[:, None]
+        track = np.cumsum(np.vstack([np.zeros((1, 3)), v_ned[:-1]]) * steps, 0)[:, :2]
+        ne = np.stack([np.interp(tk, tv, track[:, i]) for i in range(2)], 1)
+        ne -= ne[0]
+    eta = np.concatenate([ne, field["depth"][:, None], field["att"]], 1)
+    out = {k: v for k, v in field.items() if k not in ("att", "rates", "rates_dot", "depth")}
+    return {**out, "eta": eta, "nu": np.concatenate([uvw, field["rates"]], 1),
+            "nu_dot": np.concatenate([uvw_dot, field["rates_dot"]], 1)}
 
 
 def _state_stretches(states: list[tuple[float, str | None, int]]) -> list[tuple[float, float, str]]:
@@ -690,6 +818,8 @@ class ImportConfig:
     min_segment_s: float = 60.0
     segment_length_s: float | None = None
     format: str | None = None
+    profile: str = "auto"
+    truth_logs: tuple[Path, ...] = ()
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt_s) and self.dt_s > 0):
@@ -699,6 +829,8 @@ class ImportConfig:
                 raise ValueError(f"{name} {value:g}: expected at least two samples, 2 x --dt = {2 * self.dt_s:g} s")
         if self.format is not None and self.format not in FORMATS:
             raise ValueError(f"--format {self.format}: expected one of {', '.join(FORMATS)}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"--profile {self.profile}: expected one of {', '.join(PROFILES)}")
 
 
 @dataclass
@@ -731,8 +863,11 @@ def _sha256(path: Path) -> str:
 def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> ImportResult:
     """Read the logs, cut, resample and split them; raise FlightLogError naming what cannot be imported."""
     dt = cfg.dt_s
-    reports, segments = [], []
-    for s, path in enumerate(paths):
+    if cfg.truth_logs and len(cfg.truth_logs) != len(paths):
+        raise FlightLogError(f"--truth-log: {len(cfg.truth_logs)} given for {len(paths)} logs: one per log, in the "
+                             "logs' order")  # fmt: skip
+    reports, sources = [], []
+    for path in paths:
         fmt = _format_of(path, cfg.format)
         report = SourceReport(path, fmt, _sha256(path))
         reports.append(report)
@@ -740,11 +875,21 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
             msgs = read_tlog(path, report)
             check_board_vehicle(msgs, path, vehicle)
             msgs = [(t, m) for t, m in msgs if m.get_type() != "AUTOPILOT_VERSION"]
-            runs = _tlog_runs(msgs, path, vehicle, dt, report)
+            sources.append(_tlog_runs(msgs, path, vehicle, dt, report))
         else:
-            runs = read_csv(path, vehicle, dt, report)
+            sources.append(read_csv(path, vehicle, dt, report))
+    profile = _profile_of(paths, sources, reports, cfg.profile)
+    truths = [read_truth(p) for p in cfg.truth_logs]
+    segments = []
+    for s, (runs, report) in enumerate(zip(sources, reports, strict=True)):
         for r, run in enumerate(runs):
-            segments += run_segments(run, vehicle, dt, report, s, r)
+            segments += run_segments(run, vehicle, dt, report, s, r, profile)
+        if profile == "dvl" and not report.frames["velocity readings"]:
+            raise FlightLogError(f"{report.path}: no valid DVL velocity in the whole log "
+                                 f"({_velocity_stream(report)}): the DVL dropped out throughout, or its readings are "
+                                 "all bad")  # fmt: skip
+    if truths:
+        segments = [_with_truth(g, truths[g.source], cfg.truth_logs[g.source], profile) for g in segments]
     min_n = int(math.ceil(cfg.min_segment_s / dt - 1e-9))
     kept = [g for g in segments if g.n >= min_n]
     dropped: Counter[str] = Counter()
@@ -800,9 +945,14 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
         "settings": {"dt_s": dt, "min_segment_s": cfg.min_segment_s, "segment_length_s": length * dt,
                      "segment_length_rule": "--segment-length" if cfg.segment_length_s is not None
                      else "the shortest kept segment", "val": cfg.n_val, "test": cfg.n_test,
+                     "profile": profile, "profile_rule": "--profile" if cfg.profile != "auto" else
+                     "from the logs: dvl where every log has body velocities, else field",
+                     "truth_logs": [str(p) for p in cfg.truth_logs],
                      "filter": f"rates: line fit over t_k ± {dt / 2:g} s of the gyro (value and slope at t_k); "
                                "angles, depth and fins interpolated at t_k; action: the command's mean over "
-                               "[t_k, t_k + dt)"},  # fmt: skip
+                               "[t_k, t_k + dt)" + (f"; u, v, w: line fit over t_k ± {dt / 2:g} s of the DVL's "
+                               "readings (value and slope: u̇, v̇, ẇ); north, east: the log's, interpolated, or "
+                               "dead-reckoned" if profile == "dvl" else "")},  # fmt: skip
         "segments": seg_records,
         "trajectories": traj_records,
         "dropped": {"segments": {k: v for k, v in dropped.items() if v}, "segments_s": short_s,
@@ -814,8 +964,65 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
     }
     meta = {"dt_s": dt, "split": {k: sorted(v) for k, v in split.items()}, "families": ["flight"] * len(pieces),
             "seed": cfg.seed, "vehicle": vehicle.as_dict(), "import": record}  # fmt: skip
-    ds = make_dataset("field", arrays, meta)
+    ds = make_dataset(profile, arrays, meta)
     return ImportResult(ds, reports, _summary(ds, record, kept, dropped, short_s, length, leftover, cfg))
+
+
+def _velocity_stream(report: SourceReport) -> str:
+    return "LOCAL_POSITION_NED or ODOMETRY" if report.format == "tlog" else "columns u_m_s, v_m_s, w_m_s"
+
+
+def _profile_of(paths: Sequence[Path], sources: list[list[RawRun]], reports: list[SourceReport], given: str) -> str:
+    """The dataset's profile: --profile, or dvl where every log holds body velocities (auto); FlightLogError for a
+    log that lacks what the profile needs, naming the stream."""
+    has = [any(run.vel is not None for run in runs) for runs in sources]
+    if given == "field":
+        return "field"
+    if given == "auto" and not any(has):
+        return "field"
+    for path, report, ok in zip(paths, reports, has, strict=True):
+        if not ok:
+            why = "--profile dvl needs them" if given == "dvl" else (
+                "the other logs have them; give --profile field to import the attitude only")
+            raise FlightLogError(f"{path}: no body velocities ({_velocity_stream(report)}, the DVL's): {why}")
+    return "dvl"
+
+
+def read_truth(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The board's truth log (`auv-board --truth-log`: TRUTH_COLUMNS, every telemetry sample) as runs of
+    (board times, (n, 12) true state) split where the board time goes back (a restart)."""
+    from tools.board_emulator import TRUTH_COLUMNS
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            head = fh.readline().strip()
+        if head != ",".join(TRUTH_COLUMNS):
+            raise ValueError(f"its first line is not the header {','.join(TRUTH_COLUMNS)}")
+        table = np.loadtxt(path, delimiter=",", ndmin=2, skiprows=1)
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise FlightLogError(f"--truth-log {path}: not a truth log of auv-board ({exc})") from None
+    if table.shape[1] != len(TRUTH_COLUMNS) or not table.shape[0]:
+        raise FlightLogError(f"--truth-log {path}: {table.shape[1]} columns in {table.shape[0]} rows, expected "
+                             f"{len(TRUTH_COLUMNS)}: {', '.join(TRUTH_COLUMNS)}")  # fmt: skip
+    if not np.isfinite(table).all():
+        raise FlightLogError(f"--truth-log {path}: holds a value that is not finite")
+    cuts = np.flatnonzero(np.diff(table[:, 0]) <= 0) + 1
+    return [(part[:, 0], part[:, 1:]) for part in np.split(table, cuts)]
+
+
+def _with_truth(g: Segment, truth: list[tuple[np.ndarray, np.ndarray]], path: Path, profile: str) -> Segment:
+    """The segment with the plant's true state at its samples: rates_true (field) or eta_true, nu_true (dvl)."""
+    tk = g.t_board if g.t_board is not None else g.t_start_board_s + g.arrays["t"]
+    cover = [(t, x) for t, x in truth if t[0] - 1e-6 <= tk[0] and tk[-1] <= t[-1] + 1e-6]
+    if not cover:
+        raise FlightLogError(f"--truth-log {path}: no stretch of it covers board time {tk[0]:.2f}-{tk[-1]:.2f} s "
+                             "(a truth log of another flight?)")  # fmt: skip
+    t, x = cover[-1][0], cover[-1][1].copy()
+    x[:, 3:6] = np.unwrap(x[:, 3:6], axis=0)
+    at = np.stack([np.interp(tk, t, x[:, i]) for i in range(x.shape[1])], 1)
+    at[:, 3], at[:, 5] = wrap_pi(at[:, 3]), _wrap_2pi(at[:, 5])
+    extra = ({"rates_true": at[:, 9:12]} if profile == "field" else {"eta_true": at[:, 0:6], "nu_true": at[:, 6:12]})
+    return Segment(g.source, g.run, g.t_start_board_s, {**g.arrays, **extra}, g.t_board)
 
 
 def _n(count: int, noun: str) -> str:
@@ -856,8 +1063,15 @@ def build_parser() -> OneLineParser:
     p.add_argument("--vehicle", required=True,
                    help="the vehicle the logs are of: its file (.toml) or a built-in name (micro_auv, remus100); its "
                         "channels, PWM mapping and ranges read the log")  # fmt: skip
-    p.add_argument("--out", required=True, help="output dataset file (.npz, the field profile)")
+    p.add_argument("--out", required=True, help="output dataset file (.npz)")
     p.add_argument("--format", choices=FORMATS, help="format of every log (default: from each file's suffix)")
+    p.add_argument("--profile", choices=PROFILES, default="auto",
+                   help="the dataset's profile: dvl (body velocities: the 6dof variant), field (attitude), or auto: "
+                        "dvl where every log has velocities, else field")  # fmt: skip
+    p.add_argument("--truth-log", action="append", default=[],
+                   help="the board's truth log of a log (auv-board --truth-log), once per log in the logs' order: "
+                        "the true state goes into the dataset (rates_true; eta_true, nu_true) and auv-eval scores "
+                        "against it")  # fmt: skip
     p.add_argument("--dt", type=float_arg(0.05, 10.0), default=1.0, help="the model's sample period, s")
     p.add_argument("--val", type=int_arg(0, 10_000), default=1, help="segments in the validation split")
     p.add_argument("--test", type=int_arg(0, 10_000), default=2, help="segments in the test split")
@@ -879,7 +1093,8 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args: argparse.Namespace) -> int:
     out = check_output_file(args.out)
     cfg = ImportConfig(dt_s=args.dt, n_val=args.val, n_test=args.test, seed=args.seed,
-                       min_segment_s=args.min_segment, segment_length_s=args.segment_length, format=args.format)
+                       min_segment_s=args.min_segment, segment_length_s=args.segment_length, format=args.format,
+                       profile=args.profile, truth_logs=tuple(Path(p) for p in args.truth_log))  # fmt: skip
     paths = [Path(p) for p in args.logs]
     for p in paths:
         if not p.is_file():
@@ -887,6 +1102,11 @@ def _run(args: argparse.Namespace) -> int:
             raise FlightLogError(f"{p}: {what}")
         if p.resolve() == out.resolve():
             raise FlightLogError(f"--out {out}: is one of the logs")
+    for p in cfg.truth_logs:
+        if not p.is_file():
+            raise FlightLogError(f"--truth-log {p}: no such file")
+        if p.resolve() == out.resolve():
+            raise FlightLogError(f"--out {out}: is one of the truth logs")
         _format_of(p, cfg.format)
     vehicle = load_vehicle(args.vehicle)
     result = import_logs(paths, vehicle, cfg)

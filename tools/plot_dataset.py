@@ -31,14 +31,14 @@ def plot_3d(ds: Dataset, path: Path) -> Path:
     for i in range(ds.n_trajectories):
         style = "--" if i in test else "-"
         label = f"{i} {ds.header['families'][i]}{' (test)' if i in test else ''}"
-        if ds.profile == "simulation":
+        if ds.profile != "field":
             eta = ds["eta"][i]
             ax.plot(eta[:, 1], eta[:, 0], eta[:, 2], style, color=colours[i], lw=1, label=label)
         else:
             att = np.unwrap(ds["att"][i], axis=0)
             ax.plot(ds["t"][i], np.degrees(att[:, 2]), np.degrees(att[:, 1]), style, color=colours[i], lw=1,
                     label=label)  # fmt: skip
-    if ds.profile == "simulation":
+    if ds.profile != "field":
         ax.set_xlabel("east y (m)")
         ax.set_ylabel("north x (m)")
         ax.set_zlabel("depth z (m)")
@@ -63,7 +63,7 @@ def plot_trajectory(ds: Dataset, i: int, path: Path) -> Path:
     t = ds["t"][i]
     ref = ds["reference"][i]
     fig, axes = plt.subplots(6, 1, figsize=(10, 14), sharex=True)
-    if ds.profile == "simulation":
+    if ds.profile != "field":
         att, rates, depth = ds["eta"][i, :, 3:6], ds["nu"][i, :, 3:6], ds["eta"][i, :, 2]
     else:
         att, rates, depth = ds["att"][i], ds["rates"][i], ds["depth"][i]
@@ -84,7 +84,7 @@ def plot_trajectory(ds: Dataset, i: int, path: Path) -> Path:
     ax.set_ylabel("roll, pitch (deg)")
     ax.legend(fontsize=7, ncol=3)
     ax = axes[2]
-    if ds.profile == "simulation":
+    if ds.profile != "field":
         for j, name in enumerate(("u", "v", "w")):
             ax.plot(t, ds["nu"][i, :, j], label=name)
         ax.set_ylabel("velocity (m/s)")
@@ -100,7 +100,7 @@ def plot_trajectory(ds: Dataset, i: int, path: Path) -> Path:
     ax.legend(fontsize=7, ncol=3)
     ax = axes[4]
     ax.plot(t, depth, label="depth" if ds.profile == "simulation" else "depth (gauge)")
-    if ds.profile == "simulation":
+    if ds.profile != "field":
         ax.plot(t, ref[:, 1], "k--", lw=0.8, label="depth ref")
     ax.invert_yaxis()  # depth down, as NED
     ax.set_ylabel("depth (m, down)")

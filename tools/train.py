@@ -37,6 +37,7 @@ from export.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from export.evaluation import evaluate, noise_levels
 from export.model import ACTIVATIONS, MODELS, Pinn, PinnConfig, PinnEnsemble
 from export.training import (
+    VELOCITY_PROFILES,
     TrainConfig,
     TrainConfigError,
     Trainer,
@@ -83,7 +84,7 @@ def plant_modes(ds: Dataset) -> tuple[np.ndarray, str]:
         hp = HydroParams.from_vehicle(vehicle)
         thrust = 0.5 * hp.thrust_force_max_n(vehicle.actuators.thrust.max)
         lam_cruise, _ = analyse(thrust, ds.dt_s, (1,), hp)
-        if ds.profile != "simulation":
+        if ds.profile not in VELOCITY_PROFILES:
             return lam_cruise, f"vehicle file {vehicle.name} linearised at cruise ({thrust:.1f} N)"
         d = ds.split("train")
         s = np.zeros((d["t"].size, N_PLANT))
@@ -96,7 +97,7 @@ def plant_modes(ds: Dataset) -> tuple[np.ndarray, str]:
         return np.concatenate([lam.reshape(-1), lam_cruise]), (
             f"vehicle file {vehicle.name} linearised at cruise and along {s.shape[0]} train samples")
     d = ds.split("train")
-    if ds.profile == "simulation":
+    if ds.profile in VELOCITY_PROFILES:
         nu, nu_dot, att = d["nu"], d["nu_dot"], d["eta"][..., 3:5]
     else:
         nu, nu_dot, att = d["rates"], d["rates_dot"], d["att"][..., 0:2]
