@@ -79,11 +79,15 @@ def budget_table(baud: int = 115200) -> str:
              + " | ".join(f"{n} B/s (signed)" for n in names) + " |", "|---|---|---|---|" + "---|" * len(names)]
     budgets = [(link_budget(p, False), link_budget(p, True)) for p in BUDGET_PROFILES]
     order: list[tuple[str, str]] = []
-    for unsigned, _ in budgets:
+    for unsigned, _ in budgets:  # each profile's messages in its order, one a profile adds after its predecessor
+        at = 0
         for r in unsigned:
-            if (r.direction, r.message) not in order:
-                order.append((r.direction, r.message))
-    order.sort(key=lambda k: k[0] != "board -> runtime")  # stable: the board's first, in the order they appear
+            key = (r.direction, r.message)
+            if key in order:
+                at = order.index(key) + 1
+            else:
+                order.insert(at, key)
+                at += 1
     for direction, message in order:
         cells, frame, per_s = [], "", ""
         for unsigned, signed in budgets:

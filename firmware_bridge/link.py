@@ -46,7 +46,7 @@ from firmware_bridge.tlog import TlogWriter
 
 logger = logging.getLogger(__name__)
 
-_TELEMETRY = frozenset({"ATTITUDE", "HIGHRES_IMU", "SCALED_PRESSURE", "ODOMETRY"})
+_TELEMETRY = frozenset({"ATTITUDE", "HIGHRES_IMU", "SCALED_PRESSURE", "ODOMETRY", "LOCAL_POSITION_NED"})
 
 
 class LinkConfigError(ValueError):

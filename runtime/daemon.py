@@ -368,6 +368,14 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
     first = link.read_state(start_timeout_s)
     if first is None:
         raise MissionError(f"no telemetry from the board within {start_timeout_s} s (wall)")
+    # a DVL's first reading may come a few sets after the first record (5 Hz against 20 Hz): the mission starts on
+    # the first complete state
+    deadline = time.monotonic() + start_timeout_s
+    while variant == "6dof" and first.has_velocity and not np.isfinite(state_of(first, variant)).all():
+        if (later := link.read_state(max(0.0, deadline - time.monotonic()))) is None:
+            raise MissionError(f"no complete state (position and u, v, w) from the board within {start_timeout_s} s "
+                               "(wall): no DVL reading")  # fmt: skip
+        first = later
     t0, wall0 = first.board_time_s, time.monotonic()
     plan = BuiltinPlan(mission, thrust) if isinstance(mission, str) else mission
     setpoints = plan.start(first.yaw_rad, first.depth_m)

@@ -29,8 +29,10 @@ DEPTH_M = 20.0
 
 @contextmanager
 def board_at_depth(*args: str) -> Iterator[BoardProcess]:
-    """auv-board with its plant started DEPTH_M down and the surface modelled."""
-    with running_board("--initial-depth", str(DEPTH_M), "--free-surface", *args, exit_after_s=120.0) as board:
+    """auv-board with its plant started DEPTH_M down and the surface modelled; its command timeout well above a busy
+    CPU's stall at --speed 20 (3 board s is 0.15 wall s there): these flights test the chain, not the failsafe."""
+    with running_board("--initial-depth", str(DEPTH_M), "--free-surface", "--failsafe-timeout", "30", *args,
+                       exit_after_s=120.0) as board:  # fmt: skip
         yield board
 
 
@@ -90,3 +92,49 @@ def test_sysid_flights_import_train_export_and_fly_mppi_on_the_remus(tmp_path: P
     assert (np.abs(cmd[:, 1:]) <= limits.fin_max_rad + 1e-9).all()  # ±15° fins, not the micro-AUV's ±40°
     assert (np.abs(np.diff(cmd[:, 1:], axis=0)) <= limits.fin_slew_rad_s + 1e-9).all()  # per 1 s step
     assert stats["commands_applied"] == len(rows) + 1 and stats["failsafe_entries"] == 0
+
+
+def test_dvl_flights_import_train_a_6dof_model_scored_against_the_truth_and_fly_mppi(tmp_path: Path) -> None:
+    """The dvl profile's chain on the micro-AUV: sysid flights on `auv-board --profile dvl` (a DVL's velocities as
+    LOCAL_POSITION_NED, the plant's truth logged beside) → auv-import --truth-log → a 6dof model → auv-eval against
+    the truth → auv-export → MPPI on the board's dvl profile."""
+    tlogs = [tmp_path / f"sysid_{k}.tlog" for k in range(2)]
+    truth = tmp_path / "truth.csv"
+    with board_at_depth("--profile", "dvl", "--speed", "10", "--truth-log", str(truth)) as board:
+        for seed, tlog in enumerate(tlogs):
+            config = tmp_path / f"sysid_{seed}.toml"
+            config.write_text(f"[mission]\nseed = {seed}\n")
+            run = daemon("--config", str(config), "--controller", "pid", "--vehicle", "micro_auv", "--mission",
+                         "sysid", "--duration", str(FLIGHT_S), "--port", board.path, "--tlog", str(tlog))  # fmt: skip
+            assert run.returncode == 0, run.stderr
+        board.stop()
+    data = tmp_path / "flight.npz"
+    truths = [a for _ in tlogs for a in ("--truth-log", str(truth))]
+    assert import_log.main([*map(str, tlogs), "--vehicle", "micro_auv", *truths, "--out", str(data), "--val", "0",
+                            "--test", "1", "--min-segment", "40", "--segment-length", "40"]) == 0  # fmt: skip
+    ds = load_dataset(data, profile="dvl")  # chosen from the logs: they hold the DVL's velocities
+    measured, true = ds["nu"][..., :3], ds["nu_true"][..., :3]
+    rms = np.sqrt(((measured - true) ** 2).mean((0, 1)))
+    assert (rms < 0.01).all() and np.ptp(true[..., 0]) > 0.1, rms  # the DVL's 1 cm/s, through the line fit
+    assert np.abs(ds["eta"][..., 2] - ds["eta_true"][..., 2]).max() < 0.1  # depth from the pressure gauge
+
+    ckpt = tmp_path / "flight_6dof.pt"
+    assert train.main([str(data), "--variant", "6dof", "--out", str(ckpt), "--epochs", "2", "--hidden-layers", "2",
+                       "--width", "16", "--steps", "3", "--substeps", "1", "--no-progress"]) == 0  # fmt: skip
+    scores = tmp_path / "eval.json"
+    assert evaluate.main([str(ckpt), str(data), "--out", str(scores)]) == 0
+    r2 = json.loads(scores.read_text())
+    assert r2["names"][6:9] == ["u", "v", "w"] and r2["summary_vs_true_rates"] is not None  # scored against truth
+    assert export_main([str(ckpt), "--dataset", str(data), "--out-dir", str(tmp_path), "--horizon", "10"]) == 0
+    model = tmp_path / "flight_6dof.rollout.onnx"
+    log = tmp_path / "mppi.csv"
+    with board_at_depth("--profile", "dvl", "--speed", "2") as board:
+        run = daemon(str(model), "--port", board.path, "--mission", "steps", "--duration", "10", "--samples", "100",
+                     "--log", str(log))  # fmt: skip
+        stats = board.stop()
+    assert run.returncode == 0, run.stderr
+    rows = list(csv.DictReader(open(log)))
+    assert len(rows) >= 9 and all(r["ok"] == "1" for r in rows)
+    summary = json.loads(run.stdout.splitlines()[-1])
+    assert summary["bad_telemetry"] == 0  # every step had the DVL's velocity (held between its 5 Hz readings)
+    assert stats["failsafe_entries"] == 0

@@ -19,7 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.messages import pressure_hpa_from_depth
+from firmware_bridge.messages import body_to_ned_rotation, pressure_hpa_from_depth
 from firmware_bridge.tlog import TlogWriter
 from runtime.dataset import load_dataset
 from runtime.vehicle import Vehicle, builtin
@@ -38,6 +38,11 @@ def truth(t: np.ndarray) -> np.ndarray:
     return np.stack([0.05 * np.sin(0.3 * t), 0.1 * np.sin(0.2 * t), 3.0 + 0.15 * t + 0.5 * np.sin(0.1 * t),
                      0.015 * np.cos(0.3 * t), 0.02 * np.cos(0.2 * t), 0.15 + 0.05 * np.cos(0.1 * t),
                      5.0 + np.sin(0.05 * t)], -1)  # fmt: skip
+
+
+def body_velocity(t: np.ndarray) -> np.ndarray:
+    """(n, 3) u, v, w (m/s) at flight times t: a DVL-equipped flight's body velocities."""
+    return np.stack([1.5 + 0.1 * np.sin(0.1 * t), 0.05 * np.sin(0.2 * t), 0.03 * np.cos(0.15 * t)], -1)
 
 
 def normalised_command(j: int) -> np.ndarray:
@@ -64,6 +69,10 @@ class Flight:
     pwm: dict[float, float] = field(default_factory=dict)  # flight time -> elevator PWM written instead
     bad: dict[float, str] = field(default_factory=dict)  # flight time -> "roll nan", "depth above", "command 1.5"
     seed: int = 0
+    # a DVL at 5 Hz: "lpn" (LOCAL_POSITION_NED, NED velocities as ArduSub sends them), "odometry" (body frame),
+    # "odometry-frame" (ODOMETRY velocities in a frame that is neither body nor NED); "" none
+    dvl: str = ""
+    dvl_off: tuple[float, float] | None = None  # no DVL reading in between (a dropout)
 
 
 def write_flight(path: Path, vehicle: Vehicle, f: Flight) -> Path:
@@ -106,6 +115,16 @@ def write_flight(path: Path, vehicle: Vehicle, f: Flight) -> Path:
             if bad == "depth above":
                 x[6] = -3.0
             ms = round(b * 1000)
+            if f.dvl and i % (TELEMETRY_HZ // 5) == 0 and not (f.dvl_off and f.dvl_off[0] <= t < f.dvl_off[1]):
+                v_body = body_velocity(np.array([t]))[0]
+                rot = body_to_ned_rotation(np.array([x[0], x[1], x[2]]))
+                if f.dvl == "lpn":
+                    send(board, board.local_position_ned_encode(ms, 0.1 * t, 0.0, x[6], *(rot @ v_body)), t)
+                else:
+                    child = mavlink2.MAV_FRAME_BODY_FRD if f.dvl == "odometry" else mavlink2.MAV_FRAME_LOCAL_FRD
+                    send(board, board.odometry_encode(ms * 1000, mavlink2.MAV_FRAME_LOCAL_NED, child, 0.1 * t, 0.0,
+                                                      x[6], [1, 0, 0, 0], *v_body, *x[3:6], [math.nan] + [0] * 20,
+                                                      [math.nan] + [0] * 20, 0, 0, 100), t)  # fmt: skip
             if f.attitude:
                 send(board, board.attitude_encode(ms, x[0], x[1], (x[2] + math.pi) % (2 * math.pi) - math.pi,
                                                   *x[3:6]), t)  # fmt: skip
@@ -352,19 +371,27 @@ def test_another_vehicles_channel_mapping_is_refused(tmp_path: Path, remus: Vehi
 
 
 def write_csv(path: Path, rate_hz: float, duration_s: float, thrust_col: str = "thrust_rpm",
-              ok_off: tuple[float, float] | None = None) -> Path:  # fmt: skip
+              ok_off: tuple[float, float] | None = None, velocity: str = "") -> Path:  # fmt: skip
+    """A CSV log of the truth; velocity: "body" (u_m_s, v_m_s, w_m_s), "ned" (NED velocities in those columns),
+    "no v" (u_m_s and w_m_s only), "nan" (body, all NaN), "" none."""
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     x = truth(t)
+    v_body = body_velocity(t)
+    v_ned = np.einsum("nij,nj->ni", body_to_ned_rotation(x[:, :3]), v_body)
+    vel_cols = {"": [], "no v": ["u_m_s", "w_m_s"]}.get(velocity, ["u_m_s", "v_m_s", "w_m_s"])
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         fh.write("# REMUS 100, autopilot X\n")
         w.writerow(["t_s", "roll_rad", "pitch_rad", "yaw_rad", "p_rad_s", "q_rad_s", "r_rad_s", "depth_m",
-                    thrust_col, "elevator_rad", "rudder_rad", "ok"])  # fmt: skip
-        for ti, xi in zip(t, x, strict=True):
+                    thrust_col, "elevator_rad", "rudder_rad", "ok", *vel_cols])  # fmt: skip
+        for i, (ti, xi) in enumerate(zip(t, x, strict=True)):
             cmd = builtin("remus100").actuators.to_physical(normalised_command(int(ti)))
             ok = 0 if ok_off and ok_off[0] <= ti < ok_off[1] else 1
+            vel = {"": [], "no v": list(v_body[i, [0, 2]]), "ned": list(v_ned[i]), "nan": ["nan"] * 3}.get(
+                velocity, list(v_body[i]))
             w.writerow([f"{ti:.3f}", *(f"{v:.9g}" for v in xi[:2]), f"{xi[2] % (2 * math.pi):.9g}",
-                        *(f"{v:.9g}" for v in xi[3:]), *(f"{v:.9g}" for v in cmd), ok])  # fmt: skip
+                        *(f"{v:.9g}" for v in xi[3:]), *(f"{v:.9g}" for v in cmd), ok,
+                        *(v if isinstance(v, str) else f"{v:.9g}" for v in vel)])  # fmt: skip
     return path
 
 
@@ -407,6 +434,87 @@ def test_csv_refusals(tmp_path: Path, remus: Vehicle) -> None:
     bad.write_text("t_s,roll_rad\n0,abc\n")
     with pytest.raises(FlightLogError, match="no column pitch_rad"):
         run([bad], remus)
+
+
+# DVL velocities: the dvl profile
+
+
+def board_times(res: import_log.ImportResult) -> np.ndarray:
+    ds = res.dataset
+    return np.concatenate([s["t_start_board_s"] + ds["t"][i]
+                           for i, s in enumerate(ds.header["import"]["trajectories"])])  # fmt: skip
+
+
+def test_dvl_velocities_in_a_tlog_import_to_the_truth(tmp_path: Path, remus: Vehicle) -> None:
+    """LOCAL_POSITION_NED (NED, as ArduSub sends it) and ODOMETRY in the body frame give the same body velocities:
+    the line fit of the 5 Hz readings, its slope as u̇, v̇, ẇ, north and east from the log."""
+    for kind in ("lpn", "odometry"):
+        res = run([write_flight(tmp_path / f"{kind}.tlog", remus, Flight(duration_s=100.0, dvl=kind))], remus)
+        ds = res.dataset
+        assert ds.profile == "dvl" and ds.header["import"]["settings"]["profile"] == "dvl"
+        tb = board_times(res)
+        v, x = body_velocity(tb), truth(tb)
+        assert np.abs(ds["nu"].reshape(-1, 6)[:, :3] - v).max() < 2e-4, kind
+        assert np.abs(ds["nu"].reshape(-1, 6)[:, 3:] - x[:, 3:6]).max() < 2e-4
+        u_dot = 0.01 * np.cos(0.1 * tb)
+        assert np.abs(ds["nu_dot"].reshape(-1, 6)[:, 0] - u_dot).max() < 2e-4
+        eta = ds["eta"].reshape(-1, 6)
+        assert np.abs(eta[:, 0] - 0.1 * tb).max() < 1e-3 and np.abs(eta[:, 2] - x[:, 6]).max() < 1e-3
+    # the same log as the field profile, on request; a log without velocities as dvl: refused, naming the stream
+    field_res = run([tmp_path / "lpn.tlog"], remus, profile="field")
+    assert field_res.dataset.profile == "field"
+    plain = write_flight(tmp_path / "plain.tlog", remus, Flight(duration_s=60.0))
+    assert run([plain], remus).dataset.profile == "field"  # auto: no velocities, the field profile
+    with pytest.raises(FlightLogError, match=r"plain.tlog: no body velocities \(LOCAL_POSITION_NED or ODOMETRY, the "
+                                             r"DVL's\): --profile dvl needs them"):  # fmt: skip
+        run([plain], remus, profile="dvl")
+    with pytest.raises(FlightLogError, match=r"plain.tlog: no body velocities .*give --profile field"):
+        run([tmp_path / "lpn.tlog", plain], remus)
+    odd = write_flight(tmp_path / "odd.tlog", remus, Flight(duration_s=60.0, dvl="odometry-frame"))
+    with pytest.raises(FlightLogError, match=r"odd.tlog: ODOMETRY velocities in frame 20 \(child_frame_id\)"):
+        run([odd], remus)
+
+
+def test_a_dvl_dropout_cuts_the_segment(tmp_path: Path, remus: Vehicle) -> None:
+    path = write_flight(tmp_path / "f.tlog", remus, Flight(duration_s=120.0, dvl="lpn", dvl_off=(50.0, 58.0)))
+    res = run([path], remus)
+    assert res.dataset.header["import"]["cuts"] == {"DVL velocity missing": 1}
+    (a0, a1), (b0, b1) = segment_spans(res)
+    assert a1 <= 50 and b0 >= 57  # nothing of the dropout is in a segment (a reading at 49.8, the next at 58.0)
+    gone = write_flight(tmp_path / "gone.tlog", remus, Flight(duration_s=60.0, dvl="lpn", dvl_off=(0.0, 1e9)))
+    with pytest.raises(FlightLogError, match="gone.tlog: no body velocities"):  # a DVL that never read: no stream
+        run([gone], remus, profile="dvl")
+
+
+def test_dvl_columns_of_a_csv(tmp_path: Path, remus: Vehicle) -> None:
+    res = run([write_csv(tmp_path / "log.csv", 10.0, 100.0, velocity="body")], remus)
+    ds = res.dataset
+    assert ds.profile == "dvl"
+    tb = board_times(res)
+    assert np.abs(ds["nu"].reshape(-1, 6)[:, :3] - body_velocity(tb)).max() < 2e-4
+    # no x_m, y_m: north and east dead-reckoned from the velocities and the attitude, from 0 at each segment
+    eta = ds["eta"]
+    assert np.allclose(eta[:, 0, :2], 0.0) and np.abs(np.diff(eta[..., :2], axis=1)).max() < 1.7
+    refusals = [
+        ("no v", r"no column v_m_s: u_m_s, v_m_s, w_m_s come together \(the body velocities"),
+        ("ned", r"velocities not in the body frame .* \(NED velocities given as u, v, w\?\)"),
+        ("nan", r"no valid DVL velocity in the whole log \(columns u_m_s, v_m_s, w_m_s\)"),
+    ]
+    for kind, message in refusals:
+        path = write_csv(tmp_path / f"{kind.replace(' ', '_')}.csv", 10.0, 100.0, velocity=kind)
+        with pytest.raises(FlightLogError, match=f"{path.name}: {message}"):
+            run([path], remus)
+
+
+def test_nan_velocities_are_dropped_counted_and_cut_at(tmp_path: Path, remus: Vehicle) -> None:
+    path = write_csv(tmp_path / "log.csv", 10.0, 120.0, velocity="body")
+    lines = path.read_text().splitlines()
+    for row in range(2 + 400, 2 + 420):  # t = 40.0-41.9 s: two seconds of NaN velocity
+        lines[row] = ",".join(lines[row].split(",")[:-3] + ["nan"] * 3)
+    path.write_text("\n".join(lines) + "\n")
+    rec = run([path], remus, min_segment_s=10.0).dataset.header["import"]
+    assert rec["dropped"]["samples"] == {"velocity not finite": 20}
+    assert rec["cuts"] == {"DVL velocity missing": 1, "dropped samples": 1}
 
 
 # the CLI and the chain to training

@@ -478,6 +478,9 @@ def fly_checked(prog: str, args: argparse.Namespace, flight: Flight, out: Path, 
     return 0, row
 
 
+DVL_START_DEPTH_M = 10.0  # the dvl profile's runs start here: the DVL reads nothing near the surface (its blank)
+
+
 def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, extra_board: list[str],
          extra_runtime: list[str]) -> tuple[dict, dict, np.ndarray]:  # fmt: skip
     """Run the board and the daemon with their files in `folder`; (daemon summary, board statistics, latencies)."""
@@ -493,7 +496,8 @@ def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, e
                  "--initial-thrust", str(args.thrust), "--log", str(applied), "--truth-log", str(truth),
                  "--seed", str(args.seed),
                  "--vehicle", flight.vehicle_spec, "--plant-rate", str(args.plant_rate), *timing,
-                 "--exit-after", str(wall_limit + 30.0), *signing, *extra_board]  # fmt: skip
+                 "--exit-after", str(wall_limit + 30.0), *signing,
+                 *(["--initial-depth", str(DVL_START_DEPTH_M)] if profile == "dvl" else []), *extra_board]  # fmt: skip
     common = ["--variant", flight.variant, "--mission", args.mission, "--duration", str(args.duration),
               "--thrust", str(args.thrust), "--seed", str(args.seed), "--log", str(log), *signing,
               *(["--max-overruns", "1"] if lockstep else [])]  # in lockstep the board waits: no overruns  # fmt: skip

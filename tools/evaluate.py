@@ -223,10 +223,13 @@ def run(args: argparse.Namespace) -> int:
         print(calibration.describe())
     truth_scores = None
     if test.x_true is not None:
+        exact = ("p", "q", "r") if ds.profile == "field" else tuple(noise_levels(ds.header))
         truth_scores = score(c.variant, test.x_true, pred, test.angle_index, {**noise_levels(ds.header),
-                             **{n: 0.0 for n in ("p", "q", "r")}})  # fmt: skip
-        print("\nthe same forecast against the true rates (the dataset's rates_true diagnostics; on a vehicle only "
-              "the measured gyro exists, so the figures above are what a field team can check):")
+                             **{n: 0.0 for n in exact}})  # fmt: skip
+        what = ("the true rates (the dataset's rates_true diagnostics; on a vehicle only the measured gyro exists"
+                if ds.profile == "field" else "the true state (the dataset's eta_true, nu_true diagnostics; on a "
+                "vehicle only the measured DVL, gyro and INS exist")  # fmt: skip
+        print(f"\nthe same forecast against {what}, so the figures above are what a field team can check):")
         print(report(truth_scores))
     plots: list[Path] = []
     with contextlib.ExitStack() as outputs:

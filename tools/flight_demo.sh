@@ -2,8 +2,10 @@
 # `make flight`: a vehicle team's chain on the second vehicle (docs/flight_logs.md), every stage a real process:
 # fly the sysid mission with the PID on `auv-board --profile field` over a pty, logged to tlogs -> auv-import ->
 # auv-train --variant attitude -> auv-eval -> auv-export -> auv-closed-loop (MPPI on that model, on the board).
+# PROFILE=dvl: the board's dvl profile (a DVL's body velocities), the 6dof variant, scored against the board's truth
+# log, the closed loop on the steps mission.
 #
-# Settings (environment): VENV (.venv), OUT (out; everything goes to $OUT/flight), VEHICLE (remus100), FLIGHTS
+# Settings (environment): VENV (.venv), OUT (out; everything goes to $OUT/flight), PROFILE (field), VEHICLE (remus100), FLIGHTS
 # (sysid flights, one tlog each, mission seeds 0..FLIGHTS-1; 4), FLIGHT_S (board s per flight; 300), SPEED (board
 # time per wall time; 10), TEST (flights in the test split; 1), SEGMENT_S (trajectory length, s; 120), TRAIN_ARGS
 # (--short), CLOSED_LOOP_S (board s of the closed loop; 120), BOARD_DEPTH_M (depth the plant starts at; 20).
@@ -20,8 +22,14 @@ SEGMENT_S=${SEGMENT_S:-120}
 TRAIN_ARGS=${TRAIN_ARGS:---short}
 CLOSED_LOOP_S=${CLOSED_LOOP_S:-120}
 BOARD_DEPTH_M=${BOARD_DEPTH_M:-20}
+PROFILE=${PROFILE:-field}
 BIN=$VENV/bin
-MODEL=$DIR/flight_attitude
+case $PROFILE in
+    field) VARIANT=attitude MISSION=zigzag ;;
+    dvl) VARIANT=6dof MISSION=steps ;;
+    *) echo "flight: PROFILE=$PROFILE: expected field or dvl" >&2; exit 2 ;;
+esac
+MODEL=$DIR/flight_$VARIANT
 
 BOARD_PID=
 stop_board() {
@@ -34,11 +42,12 @@ stop_board() {
 trap stop_board EXIT
 
 mkdir -p "$DIR"
-rm -f "$DIR"/sysid_*.tlog
-echo "flight: $FLIGHTS sysid flights of $FLIGHT_S board s on auv-board --profile field --vehicle $VEHICLE --speed $SPEED"
-# the plant starts BOARD_DEPTH_M down, with the surface modelled: a buoyant vehicle cannot fly above it
-"$BIN/auv-board" --initial-depth "$BOARD_DEPTH_M" --free-surface --profile field --vehicle "$VEHICLE" \
-    --speed "$SPEED" > "$DIR/board.out" 2> "$DIR/board.err" &
+rm -f "$DIR"/sysid_*.tlog "$DIR/truth.csv"
+echo "flight: $FLIGHTS sysid flights of $FLIGHT_S board s on auv-board --profile $PROFILE --vehicle $VEHICLE --speed $SPEED"
+# the plant starts BOARD_DEPTH_M down, with the surface modelled: a buoyant vehicle cannot fly above it; the board
+# logs the plant's true state beside what its sensors report (the import scores against it)
+"$BIN/auv-board" --initial-depth "$BOARD_DEPTH_M" --free-surface --profile "$PROFILE" --vehicle "$VEHICLE" \
+    --speed "$SPEED" --truth-log "$DIR/truth.csv" > "$DIR/board.out" 2> "$DIR/board.err" &
 BOARD_PID=$!
 for _ in $(seq 200); do
     [[ -s $DIR/board.out ]] && break
@@ -57,12 +66,14 @@ done
 stop_board
 echo "flight: board: $(tail -1 "$DIR/board.out")"
 
-"$BIN/auv-import" "$DIR"/sysid_*.tlog --vehicle "$VEHICLE" --out "$DIR/flight.npz" --val 0 --test "$TEST" \
-    --min-segment "$SEGMENT_S" --segment-length "$SEGMENT_S"
+TRUTH=()
+for ((k = 0; k < FLIGHTS; k++)); do TRUTH+=(--truth-log "$DIR/truth.csv"); done
+"$BIN/auv-import" "$DIR"/sysid_*.tlog --vehicle "$VEHICLE" --profile "$PROFILE" "${TRUTH[@]}" --out "$DIR/flight.npz" \
+    --val 0 --test "$TEST" --min-segment "$SEGMENT_S" --segment-length "$SEGMENT_S"
 # shellcheck disable=SC2086  # TRAIN_ARGS is a list of options
-"$BIN/auv-train" "$DIR/flight.npz" --variant attitude $TRAIN_ARGS --no-progress --out "$MODEL.pt"
+"$BIN/auv-train" "$DIR/flight.npz" --variant "$VARIANT" $TRAIN_ARGS --no-progress --out "$MODEL.pt"
 "$BIN/auv-eval" "$MODEL.pt" "$DIR/flight.npz" --out "$DIR/eval.json"
 "$BIN/auv-export" "$MODEL.pt" --dataset "$DIR/flight.npz" --out-dir "$DIR"
-"$BIN/auv-closed-loop" "$MODEL.rollout.onnx" --vehicle "$VEHICLE" --mission zigzag --duration "$CLOSED_LOOP_S" \
+"$BIN/auv-closed-loop" "$MODEL.rollout.onnx" --vehicle "$VEHICLE" --mission "$MISSION" --duration "$CLOSED_LOOP_S" \
     --speed "$SPEED" --out-dir "$DIR/closed_loop"
 echo "flight: tlogs, dataset, model and closed loop in $DIR"

@@ -721,14 +721,15 @@ def run_segments(run: RawRun, vehicle: Vehicle, dt: float, report: SourceReport,
 
 
 def _check_body_frame(vel: np.ndarray, path: Path) -> None:
-    """FlightLogError for velocities that cannot be the body frame's: a moving AUV's sway (and heave) stay below its
-    surge; velocities in NED (or another fixed frame) put the speed into v whenever the vehicle heads east or west."""
+    """FlightLogError for velocities that cannot be the body frame's: a moving AUV's sway and heave stay below its mean
+    surge; velocities in NED (or another fixed frame) put the speed into v when it heads east or west, and average
+    u out when it turns."""
     if vel.shape[0] < 2 or float(np.linalg.norm(vel, axis=1).mean()) < SPEED_FOR_FRAME_CHECK_M_S:
         return
-    rms = np.sqrt((vel**2).mean(0))
-    if max(rms[1], rms[2]) > rms[0]:
+    surge, rms = abs(float(vel[:, 0].mean())), np.sqrt((vel**2).mean(0))
+    if max(rms[1], rms[2]) > surge:
         raise FlightLogError(f"{path}: velocities not in the body frame (u forward, v starboard, w down): sway RMS "
-                             f"{rms[1]:.2f} m/s and heave RMS {rms[2]:.2f} m/s against surge RMS {rms[0]:.2f} m/s "
+                             f"{rms[1]:.2f} m/s, heave RMS {rms[2]:.2f} m/s against a mean surge of {surge:.2f} m/s "
                              "(NED velocities given as u, v, w?)")  # fmt: skip
 
 
