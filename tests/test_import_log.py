@@ -557,6 +557,11 @@ def test_cli_refuses_in_one_line_before_any_work(tmp_path: Path, capsys: pytest.
         ([str(log), "--out", out, "--vehicle", "nosuch"], "no such vehicle file"),
         ([str(tmp_path / "folder.npz"), "--out", out], "folder.npz: a folder; give the log files in it"),
         ([str(log), "--out", out], "no segment of at least --min-segment 60 s"),
+        ([str(log), "--out", out, "--profile", "dvl"], "f.tlog: no body velocities (LOCAL_POSITION_NED or ODOMETRY"),
+        ([str(log), "--out", out, "--truth-log", str(tmp_path / "none.csv")], "--truth-log " + str(tmp_path)),
+        ([str(log), "--out", out, "--truth-log", str(log), "--truth-log", str(log), "--min-segment", "10"],
+         "--truth-log: 2 given for 1 logs"),
+        ([str(log), "--out", out, "--truth-log", str(log), "--min-segment", "10"], "not a truth log of auv-board"),
     ]
     for argv, message in cases:
         argv = ["--vehicle", "remus100", *argv]

@@ -739,6 +739,10 @@ def _dvl_arrays(field: dict[str, np.ndarray], tk: np.ndarray, t_v: np.ndarray, v
     line fit as the gyro (value and slope at t_k over t_k ± dt/2); north, east from the log where it has them
     (interpolated), else dead-reckoned from the velocities (rotated with the attitude at each reading) from 0."""
     uvw, uvw_dot = line_fit(t_v, vel, tk, dt / 2)
+    lo = np.searchsorted(t_v, tk - dt / 2 - 1e-9, "left")
+    hi = np.searchsorted(t_v, tk + dt / 2 + 1e-9, "right")
+    sum_tau2 = [float(((t_v[a:b] - t_v[a:b].mean()) ** 2).sum()) if b - a > 1 else math.nan
+                for a, b in zip(lo, hi, strict=True)]  # fmt: skip
     inside = (t_v >= tk[0] - dt) & (t_v <= tk[-1] + dt)
     tv, vv, pv = t_v[inside], vel[inside], pos[inside]
     if np.isfinite(pv).all() and tv.size:
@@ -753,7 +757,8 @@ def _dvl_arrays(field: dict[str, np.ndarray], tk: np.ndarray, t_v: np.ndarray, v
     eta = np.concatenate([ne, field["depth"][:, None], field["att"]], 1)
     out = {k: v for k, v in field.items() if k not in ("att", "rates", "rates_dot", "depth")}
     return {**out, "eta": eta, "nu": np.concatenate([uvw, field["rates"]], 1),
-            "nu_dot": np.concatenate([uvw_dot, field["rates_dot"]], 1)}
+            "nu_dot": np.concatenate([uvw_dot, field["rates_dot"]], 1),
+            "_dvl_readings": (hi - lo).astype(float), "_dvl_sum_tau2": np.array(sum_tau2)}
 
 
 def _state_stretches(states: list[tuple[float, str | None, int]]) -> list[tuple[float, float, str]]:
@@ -929,7 +934,17 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
         seg_records.append({"source": g.source, "run": g.run, "t_start_board_s": g.t_start_board_s,
                             "duration_s": g.n * dt, "trajectories": list(range(first, len(pieces))),
                             "split": split_of[j]})  # fmt: skip
+    stats = {k: np.concatenate([p.pop(k) for p in pieces]) for k in ("_dvl_readings", "_dvl_sum_tau2")
+             if k in pieces[0]}  # fmt: skip
     arrays = {k: np.stack([p[k] for p in pieces]) for k in pieces[0]}
+    velocity_noise = None
+    if stats:
+        n_med, s2 = float(np.median(stats["_dvl_readings"])), float(np.nanmedian(stats["_dvl_sum_tau2"]))
+        velocity_noise = {
+            "readings_per_sample_median": n_med, "sum_tau2_s2_median": s2,
+            "u_v_w": f"σ/√n: {1 / math.sqrt(n_med):.3g} σ for the median n = {n_med:g} readings of white DVL noise σ",
+            "u_v_w_dot": f"σ/√Σ(τ − τ̄)²: {1 / math.sqrt(s2):.3g} σ per s for the median Σ(τ − τ̄)² = {s2:.3g} s²",
+            "bias": "a constant DVL bias passes whole into u, v, w and not into their slopes"}  # fmt: skip
 
     def total(attr: str) -> dict[str, int]:
         c: Counter[str] = Counter()
@@ -948,7 +963,7 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
                      else "the shortest kept segment", "val": cfg.n_val, "test": cfg.n_test,
                      "profile": profile, "profile_rule": "--profile" if cfg.profile != "auto" else
                      "from the logs: dvl where every log has body velocities, else field",
-                     "truth_logs": [str(p) for p in cfg.truth_logs],
+                     "truth_logs": [str(p) for p in cfg.truth_logs], "velocity_noise": velocity_noise,
                      "filter": f"rates: line fit over t_k ± {dt / 2:g} s of the gyro (value and slope at t_k); "
                                "angles, depth and fins interpolated at t_k; action: the command's mean over "
                                "[t_k, t_k + dt)" + (f"; u, v, w: line fit over t_k ± {dt / 2:g} s of the DVL's "
