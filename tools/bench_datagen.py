@@ -13,7 +13,8 @@ from tools.datagen import GeneratorConfig, generate
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(prog="auv-bench-datagen", description=first_paragraph(__doc__))
     parser.add_argument("--repeats", type=int_arg(1, 100), default=3, help="timed repeats (median reported)")
-    parser.add_argument("--profile", choices=("simulation", "field"), default="simulation", help="dataset profile")
+    parser.add_argument("--profile", choices=("simulation", "field", "dvl"), default="simulation",
+                        help="dataset profile")
     args = parser.parse_args(argv)
     cfg = GeneratorConfig.default(args.profile)
     times = []

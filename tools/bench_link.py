@@ -73,7 +73,8 @@ def _wait_first_record(link: RuntimeLink) -> None:
 
 
 def throughput(seconds: float, baud: int, profile: str) -> None:
-    with _board("--profile", profile, "--baud", str(baud)) as (_, path):
+    deep = ["--initial-depth", "10"] if profile == "dvl" else []  # below the DVL's surface blank
+    with _board("--profile", profile, "--baud", str(baud), *deep) as (_, path):
         with RuntimeLink(LinkConfig(port=path, baud=baud)) as link:
             _wait_first_record(link)
             s0, t0 = link.stats(), time.perf_counter()
@@ -161,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int_arg(1, 100_000), default=200, help="commands timed for the latency")
     p.add_argument("--corruption", type=float_arg(0.0, 0.5), default=0.01, help="byte corruption rate")
     p.add_argument("--baud", type=int_arg(50, 4_000_000), default=115200, help="baud rate of the line")
-    p.add_argument("--profile", choices=["simulation", "field"], default="simulation", help="the board's sensors")
+    p.add_argument("--profile", choices=["simulation", "field", "dvl"], default="simulation",
+                   help="the board's sensors")
     args = p.parse_args(argv)
 
     def body() -> int:
