@@ -51,11 +51,41 @@ def parser_of(target: str, monkeypatch: pytest.MonkeyPatch) -> argparse.Argument
     return caught.value.args[0]
 
 
-SCRIPTS = console_scripts()
+ALL_SCRIPTS = console_scripts()
+SCRIPTS = {name: target for name, target in ALL_SCRIPTS.items() if name != "auv"}  # the tools; `auv` runs them
 
 
 def test_every_tool_is_a_console_script_with_the_auv_prefix() -> None:
     assert len(SCRIPTS) >= 15 and all(name.startswith("auv-") for name in SCRIPTS)
+    assert ALL_SCRIPTS["auv"] == "tools.auv:main"
+
+
+def test_auv_runs_every_tool_as_a_subcommand_in_the_workflows_order(capsys: pytest.CaptureFixture[str]) -> None:
+    """Every auv-* console script is one `auv` subcommand (same module and function, the torch tools' behind
+    tools.launch's guard), and nothing else is; `auv --help` lists the workflow first, in its order."""
+    from tools import auv, launch
+
+    entries = [*auv.WORKFLOW, *(e for _, (_, group) in auv.GROUPS.items() for e in group)]
+    guarded = {f"tools.launch:{name}": target for name, (_, target) in launch.GUARDED.items()}
+    assert sorted(alias for _, alias, _, _ in entries) == sorted(SCRIPTS)
+    for _, alias, target, line in entries:
+        assert guarded.get(SCRIPTS[alias], SCRIPTS[alias]) == target, alias
+        assert line and len(line) < 70
+    assert auv.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    order = [text.index(f"  {name} ") for name in ("datagen", "import", "train", "eval", "export", "board",
+                                                  "runtime", "fly")]  # fmt: skip
+    assert order == sorted(order) and "  bench link " in text and "  study ablation " in text
+    for argv, message in ((["nope"], "auv: error: 'nope' is not a subcommand: expected one of vehicle, datagen"),
+                          (["bench"], "auv: error: auv bench nothing: expected one of datagen"),
+                          ([], "auv: error: a subcommand is needed")):  # fmt: skip
+        assert auv.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(message) and err.count("\n") == 1, err
+    # a subcommand is the tool: its options, its errors, its exit status
+    run = subprocess.run([sys.executable, "-m", "tools.auv", "datagen", "--profile", "nope", "--out", "x.npz"],
+                         capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+    assert run.returncode == 2 and run.stderr.startswith("auv-datagen: error: --profile invalid choice"), run.stderr
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))

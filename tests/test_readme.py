@@ -49,7 +49,7 @@ def console_scripts() -> dict[str, str]:
     return scripts
 
 
-SCRIPTS = console_scripts()
+SCRIPTS = {name: target for name, target in console_scripts().items() if name != "auv"}  # auv: their subcommands
 DISTRIBUTION = _setup_cfg()["metadata"]["name"]
 
 

@@ -32,13 +32,18 @@ def _entry(prog: str, target: str) -> Callable[[list[str] | None], int]:
     return entry
 
 
-# setup.cfg's console_scripts point here
-train = _entry("auv-train", "tools.train:main")
-evaluate = _entry("auv-eval", "tools.evaluate:main")
-ablation = _entry("auv-ablation", "tools.ablation:main")
-sweep = _entry("auv-sweep", "tools.sweep:main")
-export = _entry("auv-export", "export.export_model:main")
-bench_inference = _entry("auv-bench-inference", "tools.bench_inference:main")
-bench_robustness = _entry("auv-bench-robustness", "tools.bench_robustness:main")
-bench_train = _entry("auv-bench-train", "tools.bench_train:main")
-horizon_error = _entry("auv-horizon-error", "tools.horizon_error:main")
+# setup.cfg's console_scripts point here: entry name -> (the tool, module:function)
+GUARDED = {
+    "train": ("auv-train", "tools.train:main"),
+    "evaluate": ("auv-eval", "tools.evaluate:main"),
+    "ablation": ("auv-ablation", "tools.ablation:main"),
+    "sweep": ("auv-sweep", "tools.sweep:main"),
+    "export": ("auv-export", "export.export_model:main"),
+    "bench_inference": ("auv-bench-inference", "tools.bench_inference:main"),
+    "bench_robustness": ("auv-bench-robustness", "tools.bench_robustness:main"),
+    "bench_train": ("auv-bench-train", "tools.bench_train:main"),
+    "horizon_error": ("auv-horizon-error", "tools.horizon_error:main"),
+}
+train, evaluate, ablation, sweep, export, bench_inference, bench_robustness, bench_train, horizon_error = (
+    _entry(*GUARDED[name]) for name in ("train", "evaluate", "ablation", "sweep", "export", "bench_inference",
+                                        "bench_robustness", "bench_train", "horizon_error"))  # fmt: skip
