@@ -12,6 +12,7 @@ service's executable). The tools are imported only when run, inside the Ctrl-C g
 
 from __future__ import annotations
 
+import os
 import sys
 
 from tools.launch import launch
@@ -88,7 +89,10 @@ def resolve(argv: list[str]) -> tuple[str, str, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if args[:1] in (["-h"], ["--help"]):
-        print(usage())
+        try:
+            print(usage(), flush=True)
+        except BrokenPipeError:  # `auv --help | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     try:
         alias, target, rest = resolve(args)
