@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -127,10 +127,10 @@ class ActuatorLimits:
         name: the vehicle it belongs to (a board or runtime set for one vehicle refuses another's).
     """
 
-    thrust: Actuator = field(default_factory=lambda: Actuator("thrust", "N", 30.0, 3, time_constant_s=0.2))
-    elevator: Actuator = field(default_factory=lambda: _default_fin("elevator", 1))
-    rudder: Actuator = field(default_factory=lambda: _default_fin("rudder", 2))
-    name: str = "micro_auv"
+    thrust: Actuator
+    elevator: Actuator
+    rudder: Actuator
+    name: str = "vehicle"
 
     def __post_init__(self) -> None:
         channels = [a.channel for a in self.actuators]
@@ -221,13 +221,3 @@ class ActuatorLimits:
         n = np.where(p >= mid, (p - mid) / (hi - mid), (p - mid) / (mid - lo))
         return self.to_physical(sign * n)
 
-
-def _default_fin(name: str, channel: int) -> Actuator:
-    return Actuator(name, "rad", math.radians(40.0), channel, slew_per_s=math.radians(10.0), time_constant_s=0.15,
-                    rate_max_per_s=math.radians(30.0))  # fmt: skip
-
-
-# The built-in micro-AUV's actuators, as its vehicle file (runtime/vehicles/micro_auv.toml) states them; a test
-# holds the two equal. Only the link's and the board's defaults use it: every stage that knows its vehicle
-# takes the vehicle's ActuatorLimits.
-MICRO_AUV_ACTUATORS = ActuatorLimits()

@@ -59,7 +59,7 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
+from firmware_bridge.actuators import ActuatorLimits
 from firmware_bridge.endpoint import LinkCounters, MavEndpoint, SigningState
 from firmware_bridge.messages import (
     BOARD_COMPONENT_ID,
@@ -149,7 +149,7 @@ class BoardConfig:
     statustext_per_s: float = 5.0
     system_id: int = BOARD_SYSTEM_ID
     component_id: int = BOARD_COMPONENT_ID
-    limits: ActuatorLimits = MICRO_AUV_ACTUATORS
+    limits: ActuatorLimits = field(kw_only=True)  # the vehicle's (its file's [actuators]): no default vehicle
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     dvl: DvlConfig = field(default_factory=DvlConfig)
     vehicle_uid: int = 0

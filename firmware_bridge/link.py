@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
+from firmware_bridge.actuators import ActuatorLimits
 from firmware_bridge.endpoint import SIGNING_KEY_BYTES, LinkCounters, MavEndpoint
 from firmware_bridge.messages import (
     BOARD_COMPONENT_ID,
@@ -81,7 +81,7 @@ class LinkConfig:
     reconnect_initial_s: float = 0.1
     reconnect_max_s: float = 2.0
     signing_key: bytes | None = field(default=None, repr=False)
-    limits: ActuatorLimits = MICRO_AUV_ACTUATORS
+    limits: ActuatorLimits = field(kw_only=True)  # the vehicle's (its file's [actuators]): no default vehicle
 
     def __post_init__(self) -> None:
         if not self.port:

@@ -49,6 +49,7 @@ from firmware_bridge.actuators import ActuatorLimits
 from runtime.cost import CostWeights, CostWeightsError
 from runtime.mppi import MppiConfig
 from runtime.state import N_ATT_STATE, N_STATE
+from runtime.vehicle import tuned_on
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -65,6 +66,11 @@ _GCS_URL = re.compile(r"^(udpin|udpout):([A-Za-z0-9._-]+):(\d{1,5})$")
 
 # Q_s of eq (24) per model variant when [controller] q_s is not set (the daemon's default_weights; a test holds them
 # equal): attitude [φ, θ, ψ (1/rad²), p, q, r (s²/rad²)]; 6dof [x, y, z (1/m²), φ, θ, ψ, u, v, w, p, q, r].
+def tuned_fin_max_rad() -> float:
+    """The fin range the default weights and noise were tuned for (`runtime.vehicle.tuned_on`'s)."""
+    return float(tuned_on().actuators.fin_max_rad.min())
+
+
 DEFAULT_Q_S = {
     "attitude": (2.0, 20.0, 20.0, 0.0, 5.0, 5.0),
     "6dof": (0.0, 0.0, 2.0, 2.0, 5.0, 20.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0),
@@ -330,30 +336,32 @@ class ControllerSettings(_Section):
                                      "running mean of the applied commands) or zero (eq 24 as written)")
     trim_time_constant_s: float = _setting(20.0, _Float(0.1, 3600.0), "time constant of the trim estimate, s")
 
-    def noise_std(self, actuators: ActuatorLimits | None = None) -> tuple[float, float, float]:
+    def noise_std(self, actuators: ActuatorLimits) -> tuple[float, float, float]:
         """σ of MppiConfig: (thrust in its unit, elevator rad, rudder rad); an unset fin σ is 15 % of the fin's range
-        (of a ±40° fin without `actuators`)."""
-        fin = actuators.fin_max_rad if actuators is not None else (math.radians(40.0), math.radians(40.0))
+        (the vehicle's actuators)."""
+        fin = actuators.fin_max_rad
         e = math.radians(self.noise_elevator_deg) if self.noise_elevator_deg is not None else 0.15 * float(fin[0])
         r = math.radians(self.noise_rudder_deg) if self.noise_rudder_deg is not None else 0.15 * float(fin[1])
         return (self.noise_thrust, e, r)
 
-    def mppi_config(self, actuators: ActuatorLimits | None = None) -> MppiConfig:
+    def mppi_config(self, actuators: ActuatorLimits) -> MppiConfig:
         """MPPI's settings of this section (noise σ as noise_std gives it)."""
         return MppiConfig(samples=self.samples, temperature=self.temperature, seed=self.seed,
                           noise_std=self.noise_std(actuators), noise_smoothing=self.noise_smoothing,
                           noise_scales=self.noise_scales, antithetic=self.antithetic)  # fmt: skip
 
-    def weights(self, variant: str, actuators: ActuatorLimits | None = None) -> CostWeights:
-        """The cost weights for a model variant: q_s as set (its length must fit the variant) or the variant's;
-        q_a, q_v as set, or per rad² of a ±40° fin scaled by (40° / the vehicle's fin range)²."""
+    def weights(self, variant: str, actuators: ActuatorLimits) -> CostWeights:
+        """The cost weights for a model variant: q_s as set (its length must fit the variant) or the variant's
+        (DEFAULT_Q_S); q_a, q_v as set, or (0, 0.5, 0.5) and (0, 2, 2) per rad² of the fin range they were tuned
+        for (`tuned_fin_max_rad`), scaled by (that range / the vehicle's fin range)², so that a full deflection
+        costs the same on every vehicle."""
         if variant not in DEFAULT_Q_S:
             raise ConfigFileError(f"model variant {variant!r}: expected one of {', '.join(VARIANTS)}")
         q_s = self.q_s if self.q_s is not None else DEFAULT_Q_S[variant]
         if len(q_s) != len(DEFAULT_Q_S[variant]):
             raise ConfigFileError(f"controller.q_s={show(q_s)}: {len(q_s)} weights, the {variant} model's state has "
                                   f"{len(DEFAULT_Q_S[variant])}", "controller.q_s", q_s)  # fmt: skip
-        k = (math.radians(40.0) / actuators.fin_max_rad) ** 2 if actuators is not None else (1.0, 1.0)
+        k = (tuned_fin_max_rad() / actuators.fin_max_rad) ** 2
         q_a = self.q_a if self.q_a is not None else (0.0, 0.5 * float(k[0]), 0.5 * float(k[1]))
         q_v = self.q_v if self.q_v is not None else (0.0, 2.0 * float(k[0]), 2.0 * float(k[1]))
         try:

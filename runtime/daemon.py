@@ -53,7 +53,7 @@ from runtime.cli import (
     int_arg,
     open_output,
 )
-from runtime.config import ControllerKind, RuntimeConfig, load_config, to_toml
+from runtime.config import ControllerKind, ControllerSettings, RuntimeConfig, load_config, to_toml
 from runtime.cost import CostWeights
 from runtime.disturbance import DisturbanceObserver, ObserverConfig, TrimEstimate
 from runtime.gcs import GcsCommand, GroundStation, Targets
@@ -154,22 +154,12 @@ def reference_of(mission: Setpoints, variant: str, t: np.ndarray, x: np.ndarray)
     return np.where(np.isnan(ref), x[None], ref)
 
 
-REFERENCE_FIN_MAX_RAD = math.radians(40.0)  # the fin range the default weights and noise were tuned for
 DEFAULT_THRUST_SHARE = 14.0 / 30.0  # the thrust held by default: this share of the vehicle's largest thrust
 
 
-def default_weights(variant: str, limits: ActuatorLimits | None = None) -> CostWeights:
-    """Q_s on heading and pitch or depth and their rates, small Q_A, Q_V on the fins (thrust held).
-
-    The fin weights are per rad² for a ±40° fin; with `limits`, they scale by (40° / the vehicle's fin range)², so
-    that a full deflection costs the same on every vehicle."""
-    q_s: tuple[float, ...]
-    if variant == "attitude":
-        q_s = (2.0, 20.0, 20.0, 0.0, 5.0, 5.0)  # φ, θ, ψ (1/rad²), p, q, r (s²/rad²)
-    else:
-        q_s = (0.0, 0.0, 2.0, 2.0, 5.0, 20.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0)  # depth 1/m², then φ θ ψ, rates
-    k = (REFERENCE_FIN_MAX_RAD / limits.fin_max_rad) ** 2 if limits is not None else np.ones(2)
-    return CostWeights(q_s=q_s, q_a=(0.0, 0.5 * k[0], 0.5 * k[1]), q_v=(0.0, 2.0 * k[0], 2.0 * k[1]))
+def default_weights(variant: str, limits: ActuatorLimits) -> CostWeights:
+    """The default cost weights of a variant on a vehicle (`runtime.config.ControllerSettings.weights` unset)."""
+    return ControllerSettings().weights(variant, limits)
 
 
 def default_thrust(limits: ActuatorLimits) -> float:
@@ -660,7 +650,7 @@ def build(cfg: RuntimeConfig) -> Setup:
         horizon = model.metadata.horizon
         assert horizon is not None
         mppi_cfg = c.mppi_config(limits)
-        weights = c.weights(variant, limits) if c.q_s or c.q_a or c.q_v else default_weights(variant, limits)
+        weights = c.weights(variant, limits)
         check_offset_free(c, model)
         observer, trim = offset_free_parts(c, model.metadata.fields, dt_s, model.predict)
         controller = Mppi(model.score, horizon, weights, dt_s, limits, config=mppi_cfg, observer=observer,

@@ -63,6 +63,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from firmware_bridge.actuators import ActuatorLimits
+from runtime.vehicle import tuned_on
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -75,7 +76,6 @@ BUILTIN = ("zigzag", "helix", "steps")
 SYSID = "sysid"
 COLUMNS = ("t_s", "heading_deg", "pitch_deg", "depth_m", "thrust", "mode")
 REQUIRED_COLUMNS = ("t_s", "heading_deg", "thrust")
-PAPER_FIN_MAX_RAD = 40 * DEG  # Table 4: the fin range the field runs' amplitudes were flown with
 _HEADING_REF = re.compile(r"^#\s*heading_ref\s*[=:]\s*\"?([A-Za-z]+)\"?\s*$")
 
 
@@ -503,7 +503,7 @@ def sysid_plan(actuators: ActuatorLimits, *, seed: int = 0, duration_s: float = 
     root = actuators.thrust.unit == "rpm"
     thrusts = [(math.sqrt(f) if root else f) * actuators.thrust_max for f in (rng.uniform(*s) for s in strata)]
     thrusts = [thrusts[i] for i in rng.permutation(n_seg)]
-    authority = min(1.0, float(min(actuators.fin_max_rad)) / PAPER_FIN_MAX_RAD)
+    authority = min(1.0, float(min(actuators.fin_max_rad)) / float(min(tuned_on().actuators.fin_max_rad)))
     t_all = np.arange(0.0, duration_s + 1e-9, dt_s)
     heading = np.zeros_like(t_all)
     pitch = np.zeros_like(t_all)

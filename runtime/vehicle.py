@@ -40,8 +40,8 @@ class VehicleConstants:
     """Rigid-body constants used by the simulator, the physics loss (eq 12-18, 22) and the model metadata.
 
     Attributes:
-        mass_kg: m of eq 8 (the micro-AUV of §4.1 weighs 22.5 kg).
-        length_m: L of eq 22 (1.43 m, §4.1).
+        mass_kg: m of eq 8.
+        length_m: L of eq 22.
         diameter_m: hull diameter (the surface model's draught, the vehicle's envelope).
         inertia_kg_m2: (I_xx, I_yy, I_zz) about the centre of gravity, principal axes (eq 9).
         cg_m, cb_m: centres of gravity and buoyancy in the body frame, from any reference point (m). The body
@@ -51,15 +51,15 @@ class VehicleConstants:
         speed_ref_m_s: characteristic speed V of eq 22, also the reference speed of Table 2's linear terms.
     """
 
-    mass_kg: float = 22.5
-    length_m: float = 1.43
-    diameter_m: float = 0.1398
-    inertia_kg_m2: tuple[float, float, float] = (0.055, 3.86, 3.86)
-    cg_m: tuple[float, float, float] = (0.0, 0.0, 0.02)
-    cb_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mass_kg: float
+    length_m: float
+    diameter_m: float
+    inertia_kg_m2: tuple[float, float, float]
+    cg_m: tuple[float, float, float]
+    cb_m: tuple[float, float, float]
+    speed_ref_m_s: float
     buoyancy_n: float | None = None
     rho_kg_m3: float = RHO_SEAWATER_KG_M3
-    speed_ref_m_s: float = 1.5
     gravity_m_s2: float = GRAVITY_M_S2
 
     def __post_init__(self) -> None:
@@ -147,7 +147,7 @@ class VehicleConstants:
         unknown = sorted(set(d) - known)
         if unknown:
             raise VehicleFileError(f"rigid_body.{unknown[0]}: unknown key (known: {', '.join(sorted(known))})")
-        for key in ("mass_kg", "length_m", "diameter_m", "inertia_kg_m2"):
+        for key in ("mass_kg", "length_m", "diameter_m", "inertia_kg_m2", "cg_m", "cb_m", "speed_ref_m_s"):
             if key not in d:
                 raise VehicleFileError(f"rigid_body.{key}: missing")
         values: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k != "weight_n"}
@@ -282,10 +282,21 @@ def load_vehicle(path_or_name: str | Path) -> Vehicle:
     return Vehicle.from_dict(d, source=str(p))
 
 
-def builtin(name: str = "micro_auv") -> Vehicle:
+def builtin(name: str) -> Vehicle:
     """A vehicle shipped with the package."""
     return load_vehicle(BUILTIN_DIR / f"{name}.toml")
 
 
-# The built-in micro-AUV's rigid body, as runtime/vehicles/micro_auv.toml states it (a test holds them equal).
-MICRO_AUV = VehicleConstants()
+TUNED_ON = "micro_auv"  # the paper's vehicle: the package's defaults were tuned on it (see tuned_on)
+_TUNED: Vehicle | None = None
+
+
+def tuned_on() -> Vehicle:
+    """The built-in vehicle the package's defaults were tuned on, from its file: MPPI's fin weights and noise, the
+    sysid mission's amplitudes and auv-datagen's references scale from its fin range and largest thrust to
+    another vehicle's."""
+    global _TUNED
+    if _TUNED is None:
+        _TUNED = builtin(TUNED_ON)
+    return _TUNED
+

@@ -18,7 +18,6 @@ import pytest
 import serial
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.board import PLANT_FAULT_TEXT, Board, BoardConfig
 from firmware_bridge.budget import budget_table, line_bytes_per_s, link_budget
 from firmware_bridge.endpoint import SEQUENCE_RESTART_SILENCE_S, MavEndpoint, load_signing_state
@@ -36,6 +35,7 @@ from firmware_bridge.messages import (
 from firmware_bridge.port import SerialPort
 from runtime.vehicle import builtin, builtin_vehicles, load_vehicle
 from tests.board_fixtures import ROOT, RawClient, running_board, thrust_controls, wait_for
+from tests.vehicles import MICRO_LIMITS
 from tools import board_emulator
 from tools.board_emulator import PtyPort, warn_if_unstable
 from tools.fault_port import FaultConfig, FaultyPort
@@ -132,7 +132,8 @@ def test_a_plant_state_beyond_float32_is_a_plant_fault_not_a_crash(name: str, va
     port = PtyPort()
     try:
         with RawClient(port.path) as listener:
-            board = Board(BoardConfig(speed=10.0), _ExplodingPlant(name, value), MavEndpoint(port, 1, 1))
+            config = BoardConfig(speed=10.0, limits=MICRO_LIMITS)
+            board = Board(config, _ExplodingPlant(name, value), MavEndpoint(port, 1, 1))
             end = time.monotonic() + 0.5
             board.run(lambda: time.monotonic() >= end)  # raised OverflowError from HIGHRES_IMU before the fix
             seen = listener.receive(0.3, {"STATUSTEXT", "HEARTBEAT"})
@@ -175,7 +176,7 @@ def test_corrupted_link_keeps_a_live_controller_and_fails_safe_once_it_falls_sil
     with running_board(*args) as board:
         port = FaultyPort(SerialPort(board.path), faults)
         controller = MavEndpoint(port.inner, RUNTIME_SYSTEM_ID, RUNTIME_COMPONENT_ID)
-        controls = command_to_controls(ActuatorCommand(10.0, 0.0, 0.0), MICRO_AUV_ACTUATORS)
+        controls = command_to_controls(ActuatorCommand(10.0, 0.0, 0.0), MICRO_LIMITS)
         heartbeat = controller.mav.heartbeat_encode(
             mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE
         )

@@ -27,6 +27,7 @@ from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import ActuatorCommand, BoardState, SensorProfile
 from firmware_bridge.port import open_serial
 from tests.board_fixtures import ROOT, RawClient, running_board, thrust_controls, wait_for
+from tests.vehicles import MICRO_LIMITS
 from tools.fault_port import FaultConfig, faulty_factory
 
 SPEED = 10.0
@@ -45,7 +46,9 @@ print(json.dumps({"type": hb.type, "autopilot": hb.autopilot, "att_ms": att.time
 
 
 def _link(path: str, **kwargs: object) -> RuntimeLink:
-    return RuntimeLink(LinkConfig(port=path, reconnect_initial_s=0.05, reconnect_max_s=0.4, **kwargs))  # type: ignore[arg-type]
+    config = LinkConfig(limits=MICRO_LIMITS, port=path, reconnect_initial_s=0.05, reconnect_max_s=0.4,
+                        **kwargs)  # type: ignore[arg-type]  # fmt: skip
+    return RuntimeLink(config)
 
 
 def _pump(link: RuntimeLink) -> None:
@@ -289,7 +292,8 @@ def test_corrupted_link_rejects_counts_and_never_applies_a_corrupted_command(tmp
     factory, opened = faulty_factory(faults, open_serial)
     sent: list[ActuatorCommand] = []
     with running_board("--speed", str(SPEED), "--failsafe-timeout", "100", "--log", str(log)) as board:
-        with RuntimeLink(LinkConfig(port=board.path, heartbeat_period_s=0.2), port_factory=factory) as link:
+        config = LinkConfig(limits=MICRO_LIMITS, port=board.path, heartbeat_period_s=0.2)
+        with RuntimeLink(config, port_factory=factory) as link:
             end = time.monotonic() + 2.0
             k = 0
             while time.monotonic() < end:
@@ -361,7 +365,8 @@ def test_field_profile_on_a_given_port_has_no_velocity_and_noisy_sensors() -> No
     try:
         args = ("--port", os.ttyname(slave), "--profile", "field", "--speed", str(SPEED), "--seed", "4")
         with running_board(*args) as board:
-            with RuntimeLink(LinkConfig(port="test-pty"), port_factory=lambda url, baud: _MasterPort(master)) as link:
+            config = LinkConfig(limits=MICRO_LIMITS, port="test-pty")
+            with RuntimeLink(config, port_factory=lambda url, baud: _MasterPort(master)) as link:
                 records = []
                 wait_for(lambda: len(records) >= 10, 10.0, lambda: records.extend(link.poll(0.01)))
             stats = board.stop()

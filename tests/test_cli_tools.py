@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from runtime.cli import atomic_output, run_main
+from tests.vehicles import MICRO
 from tools import closed_loop, datagen, eigen, plot_dataset, traps
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -177,7 +178,7 @@ def test_traps_names_the_profile_it_needs(tmp_path: Path, capsys) -> None:  # ty
     from tools.datagen import GeneratorConfig, generate
 
     field = save_dataset(generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=10.0, n_train=1,
-                                                  seed=1)), tmp_path / "field.npz")  # fmt: skip
+                                                  seed=1), MICRO), tmp_path / "field.npz")  # fmt: skip
     assert traps.main([str(field)]) == 2
     err = capsys.readouterr().err
     assert "field.npz: profile 'field', expected 'simulation'" in err and "model" not in err

@@ -19,6 +19,7 @@ from export.model import Pinn, PinnConfig
 from export.training import TrainConfig, Trainer
 from runtime.dataset import Dataset, save_dataset
 from runtime.vehicle import builtin
+from tests.vehicles import MICRO
 from tools import ablation, evaluate, sweep, train
 from tools.datagen import GeneratorConfig, generate
 
@@ -32,8 +33,8 @@ TOOLS: dict[str, Callable[[list[str] | None], int]] = {"auv-train": train.main, 
 def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Inputs good and bad: datasets, checkpoints, a text file under each suffix, a folder, a plain file."""
     d = tmp_path_factory.mktemp("inputs")
-    sim = generate(GeneratorConfig(n_trajectories=4, duration_s=20.0, n_train=2, n_val=1, seed=4))
-    field = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=20.0, n_train=2, seed=4))
+    sim = generate(GeneratorConfig(n_trajectories=4, duration_s=20.0, n_train=2, n_val=1, seed=4), MICRO)
+    field = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=20.0, n_train=2, seed=4), MICRO)
     paths = {"sim": save_dataset(sim, d / "sim.npz"), "field": save_dataset(field, d / "field.npz")}
     header = {**field.header, "generator": {k: v for k, v in field.header["generator"].items()
                                             if k != "derivative_window_s"}}  # fmt: skip

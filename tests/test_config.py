@@ -18,6 +18,7 @@ from runtime.config import (
 )
 from runtime.daemon import build_parser, default_weights
 from runtime.vehicle import builtin
+from tests.vehicles import MICRO_LIMITS
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "deploy" / "runtime.example.toml"
@@ -45,7 +46,7 @@ def test_the_daemon_with_no_options_runs_on_the_config_defaults() -> None:
         assert shown and float(shown.group(1)) == value, (option, shown and shown.group(0))
     c = cfg.controller
     assert c.kind is ControllerKind.MPPI and cfg.mission.name == "zigzag" and cfg.mission.thrust is None
-    assert c.noise_std() == pytest.approx((0.0, math.radians(6), math.radians(6)))  # 15 % of a ±40° fin
+    assert c.noise_std(MICRO_LIMITS) == pytest.approx((0.0, math.radians(6), math.radians(6)))  # 15 % of a ±40° fin
     micro = builtin("micro_auv").actuators
     for variant in ("attitude", "6dof"):
         assert c.weights(variant, micro) == default_weights(variant, micro)
@@ -130,9 +131,9 @@ def test_vehicle_thrust_range() -> None:
 
 def test_weights_must_fit_the_variant() -> None:
     cfg = RuntimeConfig().merged({"controller.q_s": [1.0] * 6})
-    assert cfg.controller.weights("attitude").q_s == (1.0,) * 6
+    assert cfg.controller.weights("attitude", MICRO_LIMITS).q_s == (1.0,) * 6
     with pytest.raises(ConfigFileError, match=r"^controller\.q_s=.*6 weights, the 6dof model's state has 12$"):
-        cfg.controller.weights("6dof")
+        cfg.controller.weights("6dof", MICRO_LIMITS)
 
 
 BAD_FILES = [

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from runtime.dataset import HEADER_KEY, Dataset, DatasetError, content_hash, load_dataset, save_dataset
+from tests.vehicles import MICRO, MICRO_HYDRO
 from tools.datagen import GeneratorConfig, generate
 
 DEG = math.pi / 180
@@ -21,17 +22,17 @@ DEG = math.pi / 180
 
 @pytest.fixture(scope="module")
 def sim_ds():  # type: ignore[no-untyped-def]
-    return generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=3))
+    return generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=3), MICRO)
 
 
 @pytest.fixture(scope="module")
 def field_ds():  # type: ignore[no-untyped-def]
-    return generate(GeneratorConfig(profile="field", n_trajectories=5, duration_s=40.0, n_train=2, seed=3))
+    return generate(GeneratorConfig(profile="field", n_trajectories=5, duration_s=40.0, n_train=2, seed=3), MICRO)
 
 
 def test_generation_is_seeded(sim_ds) -> None:  # type: ignore[no-untyped-def]
-    again = generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=3))
-    other = generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=4))
+    again = generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=3), MICRO)
+    other = generate(GeneratorConfig(n_trajectories=6, duration_s=60.0, n_train=3, seed=4), MICRO)
     assert again.content_sha256 == sim_ds.content_sha256
     assert other.content_sha256 != sim_ds.content_sha256
     assert sim_ds.header["generator"]["seed"] == 3
@@ -56,7 +57,7 @@ def test_simulation_dataset_content(sim_ds) -> None:  # type: ignore[no-untyped-
     assert np.sqrt(np.mean(err**2)) < 20 * DEG
     # ν̇ and τ are the plant's at the stored state, fins and thrust of the same instant.
     from tools.sim import dynamics
-    from tools.sim.params import MICRO_AUV_HYDRO as hp
+    hp = MICRO_HYDRO
 
     eta, nu = sim_ds["eta"].reshape(-1, 6), sim_ds["nu"].reshape(-1, 6)
     n_prop = dynamics.propeller_speed_for_thrust(sim_ds["thrust"].ravel(), hp)
@@ -85,8 +86,8 @@ def test_field_dataset_measures_what_the_micro_auv_measures(field_ds) -> None:  
     # And carries gyro noise: it is not the simulator's smooth truth. The 20 Hz gyro's white noise is averaged
     # over the 21 readings of the ±0.5 s window (anti-alias decimation), so σ/√21 of it reaches the samples.
     base = GeneratorConfig(profile="field", n_trajectories=5, duration_s=40.0, n_train=2, seed=3)
-    clean = generate(dataclasses.replace(base, gyro_noise_rad_s=0.0, gyro_bias_rad_s=0.0))
-    white = generate(dataclasses.replace(base, gyro_noise_rad_s=0.005, gyro_bias_rad_s=0.0))
+    clean = generate(dataclasses.replace(base, gyro_noise_rad_s=0.0, gyro_bias_rad_s=0.0), MICRO)
+    white = generate(dataclasses.replace(base, gyro_noise_rad_s=0.005, gyro_bias_rad_s=0.0), MICRO)
     np.testing.assert_allclose(clean["rates_true"], field_ds["rates_true"])  # the truth is the same plant
     # The window's line fit smooths the truth a little (rms, rad/s) — far less than the noise it removes.
     assert np.sqrt(np.mean((clean["rates"] - clean["rates_true"]) ** 2)) < 1.5e-3
@@ -98,13 +99,14 @@ def test_field_dataset_measures_what_the_micro_auv_measures(field_ds) -> None:  
 
 def test_validation_split_is_separate_and_seeded() -> None:
     cfg = GeneratorConfig(n_trajectories=7, duration_s=20.0, n_train=3, n_val=2, seed=3)
-    ds = generate(cfg)
+    ds = generate(cfg, MICRO)
     split = ds.header["split"]
     assert [len(split[k]) for k in ("train", "val", "test")] == [3, 2, 2]
     assert sorted(split["train"] + split["val"] + split["test"]) == list(range(7))
     assert ds.split("val")["nu"].shape[0] == 2
-    assert generate(cfg).header["split"] == split
-    field = generate(GeneratorConfig(profile="field", n_trajectories=6, duration_s=20.0, n_train=2, n_val=1, seed=3))
+    assert generate(cfg, MICRO).header["split"] == split
+    field = generate(GeneratorConfig(profile="field", n_trajectories=6, duration_s=20.0, n_train=2, n_val=1, seed=3),
+                     MICRO)  # fmt: skip
     assert field.header["split"] == {"train": [0, 1], "val": [5], "test": [2, 3, 4]}  # val after test: the
     assert field.header["families"] == ["sine", "sine", "ladder", "polyline", "fast_sine", "sine"]  # others as without
     default = GeneratorConfig.default("simulation")
@@ -190,17 +192,16 @@ def test_refuses_depths_above_the_surface(sim_ds, field_ds, tmp_path: Path, prof
 
 def test_default_field_runs_stay_under_water() -> None:
     from tools.sim.dynamics import steady_surge
-    from tools.sim.params import MICRO_AUV_HYDRO
     from tools.sim.references import predicted_depth
 
     cfg = GeneratorConfig.default("field")
-    ds = generate(cfg)
+    ds = generate(cfg, MICRO)
     assert ds.header["families"][7] == "ladder"  # the ladder test run that climbed to −1.9 m before the envelope
     gen = ds.header["generator"]
     assert (gen["min_depth_m"], gen["max_depth_m"], gen["free_surface"]) == (1.0, 30.0, True)
     t, ref = ds["t"][0], ds["reference"]
     for i in range(ds.n_trajectories):
-        z = predicted_depth(ref[i, :, 1], t, float(steady_surge(ref[i, 0, 2], MICRO_AUV_HYDRO)), cfg.depth0_m)
+        z = predicted_depth(ref[i, :, 1], t, float(steady_surge(ref[i, 0, 2], MICRO_HYDRO)), cfg.depth0_m)
         assert cfg.min_depth_m <= z.min() and z.max() <= cfg.max_depth_m, i
     # The plan is conservative (the PID flies less pitch than it is asked): the runs keep well clear of the surface.
     assert ds["depth"].min() > cfg.min_depth_m

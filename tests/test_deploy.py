@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from runtime.config import load_config
+from tests.vehicles import MICRO_LIMITS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -98,5 +99,5 @@ def test_the_k100_configuration_loads_as_documented() -> None:
     c = load_config(DEPLOY / "runtime.k100.toml").controller
     assert (c.samples, c.temperature, c.antithetic, c.noise_elevator_deg, c.noise_rudder_deg) == (100, 0.5, True,
                                                                                                   3.0, 3.0)  # fmt: skip
-    cfg = c.mppi_config()
+    cfg = c.mppi_config(MICRO_LIMITS)
     assert cfg.samples == 100 and cfg.noise_std[1:] == pytest.approx((math.radians(3.0), math.radians(3.0)))

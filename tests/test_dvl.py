@@ -26,6 +26,7 @@ from firmware_bridge.sensors import Dvl, DvlConfig, NoiseConfig, SensorModel
 from runtime.disturbance import sensor_noise
 from runtime.kinematics import rotation_body_to_ned
 from tests.board_fixtures import RawClient, running_board
+from tests.vehicles import MICRO
 from tools.datagen import GeneratorConfig, generate
 
 TRUTH = TelemetryRecord(
@@ -159,7 +160,7 @@ def test_the_dvl_budget_adds_its_messages_at_its_rate() -> None:
 
 def test_datagen_dvl_profile_draws_the_boards_dvl() -> None:
     cfg = replace(GeneratorConfig.default("dvl"), n_trajectories=4, n_train=2, n_val=1, duration_s=60.0)
-    ds = generate(cfg)
+    ds = generate(cfg, MICRO)
     assert ds.profile == "dvl" and {"eta_true", "nu_true", "eta", "nu", "nu_dot"} <= set(ds.arrays)
     err = ds["nu"][..., :3] - ds["nu_true"][..., :3]
     # 1 cm/s per reading, 5 readings in the fit's window: about 0.45 cm/s; what noise_levels gives the loss floor
@@ -175,5 +176,5 @@ def test_datagen_dvl_profile_draws_the_boards_dvl() -> None:
     header = {"profile": "dvl", "generator": ds.header["generator"]}
     assert sensor_noise(header, "6dof") == (0.01,) * 3 + (cfg.gyro_noise_rad_s,) * 3
     # the same seed, the same data: the board's --seed, datagen's --seed
-    again = generate(cfg)
+    again = generate(cfg, MICRO)
     np.testing.assert_array_equal(again["nu"], ds["nu"])

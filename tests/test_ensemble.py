@@ -16,6 +16,7 @@ from export.export_model import ExportConfig, Provenance, export_graph, verify_g
 from export.model import ConfigError, Pinn, PinnConfig, PinnEnsemble
 from export.training import trajectories
 from runtime.dataset import save_dataset
+from tests.vehicles import MICRO
 from tools import evaluate as eval_cli
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate
@@ -69,7 +70,7 @@ def test_ensemble_exports_and_verifies(tmp_path: Path, layout: str) -> None:
 
 
 def test_train_cli_ensemble(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    ds = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5))
+    ds = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5), MICRO)
     data = save_dataset(ds, tmp_path / "f.npz")
     argv = [str(data), "--variant", "attitude", "--out", str(tmp_path / "e.pt"), "--hidden-layers", "2", "--width",
             "8", "--epochs", "2", "--steps", "2", "--no-progress", "--ensemble", "2", "--workers", "1"]  # fmt: skip
@@ -96,7 +97,7 @@ def test_train_cli_ensemble(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 def test_the_spread_grows_where_the_error_grows() -> None:
     """Members that disagree more the further they forecast: the spread ranks with the error, and the top quintile
     of the spread holds the largest errors."""
-    ds = generate(GeneratorConfig(profile="field", n_trajectories=4, duration_s=60.0, n_train=2, seed=3))
+    ds = generate(GeneratorConfig(profile="field", n_trajectories=4, duration_s=60.0, n_train=2, seed=3), MICRO)
     test = trajectories(ds, "test", "attitude")
     ens = PinnEnsemble(members(4))
     pred = forecast(ens.step, test.x[:, 0], test.a, test.a_prev)

@@ -12,13 +12,14 @@ import torch
 from export.evaluation import forecast, noise_levels, r2, score
 from export.model import Pinn, PinnConfig
 from export.training import trajectories
+from tests.vehicles import MICRO
 from tools import evaluate as eval_cli
 from tools.datagen import GeneratorConfig, generate
 
 
 @pytest.fixture(scope="module")
 def sim_ds():
-    return generate(GeneratorConfig(n_trajectories=4, duration_s=60.0, n_train=2, seed=2))
+    return generate(GeneratorConfig(n_trajectories=4, duration_s=60.0, n_train=2, seed=2), MICRO)
 
 
 def oracle(test):

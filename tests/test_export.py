@@ -32,6 +32,7 @@ from runtime.cost import CostWeights, angle_mask, rollout_cost
 from runtime.dataset import save_dataset
 from runtime.onnx_model import Expectation, open_model
 from runtime.rollout import RolloutSpec, score
+from tests.vehicles import MICRO
 from tools.datagen import GeneratorConfig, generate
 
 H = 3
@@ -48,7 +49,7 @@ def random_pinn(variant: str, seed: int = 0, **overrides: object) -> Pinn:
 
 @pytest.fixture(scope="module")
 def dataset_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=20.0, n_train=1, seed=3))
+    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=20.0, n_train=1, seed=3), MICRO)
     return save_dataset(ds, tmp_path_factory.mktemp("data") / "sim.npz")
 
 

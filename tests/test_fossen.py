@@ -12,6 +12,7 @@ from export.training import fit_scaling, trajectories
 from runtime.kinematics import attitude_rate, eta_rate
 from runtime.restoring import potential, restoring_rows
 from runtime.vehicle import builtin
+from tests.vehicles import MICRO
 from tools.datagen import GeneratorConfig, generate
 from tools.sim.dynamics import restoring
 from tools.sim.params import HydroParams
@@ -21,7 +22,7 @@ VARIANTS = ("6dof", "attitude")
 
 @pytest.fixture(scope="module")
 def sim_ds():
-    return generate(GeneratorConfig(n_trajectories=3, duration_s=60.0, n_train=2, seed=5))
+    return generate(GeneratorConfig(n_trajectories=3, duration_s=60.0, n_train=2, seed=5), MICRO)
 
 
 def random_model(variant: str, ds, seed: int, substeps: int = 2, gain: float = 1.0) -> Pinn:

@@ -16,7 +16,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge import board as board_module
 from firmware_bridge import endpoint as endpoint_module
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.board import ActuatorDrive, BoardConfig, BoardConfigError, RejectReason
 from firmware_bridge.endpoint import (
     MavEndpoint,
@@ -47,11 +46,12 @@ from firmware_bridge.messages import (
 from firmware_bridge.port import SerialPort
 from firmware_bridge.sensors import NoiseConfig, SensorModel
 from runtime import vehicle
+from tests.vehicles import MICRO_HYDRO, MICRO_LIMITS
 from tools.board_emulator import SimulatorPlant
 from tools.fault_port import FaultConfig, FaultyPort
 from tools.sim.simulator import Simulator
 
-LIMITS = MICRO_AUV_ACTUATORS
+LIMITS = MICRO_LIMITS
 RECORD = TelemetryRecord(
     time_boot_ms=12_350, roll_rad=0.1, pitch_rad=-0.2, yaw_rad=5.5, roll_rate_rad_s=0.01, pitch_rate_rad_s=-0.02,
     yaw_rate_rad_s=0.03, depth_m=4.2, accel_x_m_s2=0.3, accel_y_m_s2=-0.1, accel_z_m_s2=-9.7, north_m=12.0,
@@ -160,26 +160,26 @@ def test_slew_limit_moves_fins_at_the_limit_and_thrust_at_once() -> None:
 )  # fmt: skip
 def test_board_config_names_the_bad_value(kwargs: dict[str, float], needle: str) -> None:
     with pytest.raises(BoardConfigError, match=needle.replace("(", r"\(")):
-        BoardConfig(**kwargs)  # type: ignore[arg-type]
+        BoardConfig(**kwargs, limits=MICRO_LIMITS)  # type: ignore[arg-type]
 
 
 def test_telemetry_rate_must_divide_the_plant_rate() -> None:
-    assert BoardConfig(telemetry_rate_hz=5.0).telemetry_every(0.05) == 4
+    assert BoardConfig(telemetry_rate_hz=5.0, limits=MICRO_LIMITS).telemetry_every(0.05) == 4
     with pytest.raises(BoardConfigError, match="telemetry_rate_hz=7"):
-        BoardConfig(telemetry_rate_hz=7.0).telemetry_every(0.05)
+        BoardConfig(telemetry_rate_hz=7.0, limits=MICRO_LIMITS).telemetry_every(0.05)
 
 
 def test_link_config_validation() -> None:
     with pytest.raises(LinkConfigError, match="baud=12"):
-        LinkConfig(port="loop://", baud=12)
+        LinkConfig(limits=MICRO_LIMITS, port="loop://", baud=12)
     with pytest.raises(LinkConfigError, match="signing_key of 3 bytes"):
-        LinkConfig(port="loop://", signing_key=b"abc")
-    assert "signing_key" not in repr(LinkConfig(port="loop://", signing_key=bytes(32)))
+        LinkConfig(limits=MICRO_LIMITS, port="loop://", signing_key=b"abc")
+    assert "signing_key" not in repr(LinkConfig(limits=MICRO_LIMITS, port="loop://", signing_key=bytes(32)))
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_runtime_never_sends_a_non_finite_command(bad: float) -> None:
-    with RuntimeLink(LinkConfig(port="loop://")) as link:
+    with RuntimeLink(LinkConfig(limits=MICRO_LIMITS, port="loop://")) as link:
         before = link.stats()
         with pytest.raises(CommandError, match="must be finite"):
             link.send_actuators(ActuatorCommand(1.0, bad, 0.0))
@@ -348,7 +348,7 @@ def test_telemetry_outside_float32_is_flagged(name: str, value: float) -> None:
 
 
 def test_simulator_plant_reads_gravity_at_rest() -> None:
-    plant = SimulatorPlant(Simulator())
+    plant = SimulatorPlant(Simulator(MICRO_HYDRO, MICRO_LIMITS))
     plant.advance(ActuatorCommand(0.0, 0.0, 0.0), 0.5)
     rec = plant.sample(500)
     assert (rec.accel_x_m_s2, rec.accel_y_m_s2) == pytest.approx((0.0, 0.0), abs=1e-9)

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.cost import CostWeights, angle_mask, rollout_cost
 from runtime.mppi import Mppi, MppiConfig, MppiError
+from tests.vehicles import MICRO_LIMITS
 
 H, DT = 10, 1.0
 MASK = angle_mask(6)
@@ -47,7 +47,7 @@ WEIGHTS = CostWeights(q_s=(0, 20.0, 20.0, 0, 0, 0), q_a=(0, 0.1, 0.1), q_v=(0, 1
 
 
 def test_mppi_tracks_heading_and_pitch_within_the_limits() -> None:
-    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, config=MppiConfig(samples=400, temperature=0.5, seed=1))
+    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, config=MppiConfig(samples=400, temperature=0.5, seed=1))
     ctl.reset(np.array([15.0, 0.0, 0.0]))
     x = np.zeros(6)
     target = np.array([0.0, 0.1, 0.6, 0, 0, 0])
@@ -59,7 +59,7 @@ def test_mppi_tracks_heading_and_pitch_within_the_limits() -> None:
         x = plant(x, step.action)
     commands = np.array(commands)
     assert abs(x[2] - 0.6) < 0.03 and abs(x[1] - 0.1) < 0.02, x
-    lim = MICRO_AUV_ACTUATORS
+    lim = MICRO_LIMITS
     assert np.abs(commands[:, 1:]).max() <= lim.fin_max_rad.max() + 1e-12
     fin_steps = np.abs(np.diff(np.vstack([[15.0, 0, 0], commands])[:, 1:], axis=0))
     assert fin_steps.max() <= lim.fin_slew_rad_s.max() * DT + 1e-9  # 10° per 1 s step, as Table 4
@@ -67,7 +67,7 @@ def test_mppi_tracks_heading_and_pitch_within_the_limits() -> None:
 
 
 def test_feasible_clips_ranges_and_slew() -> None:
-    ctl = Mppi(score, 3, WEIGHTS, DT, MICRO_AUV_ACTUATORS)
+    ctl = Mppi(score, 3, WEIGHTS, DT, MICRO_LIMITS)
     wild = np.array([[[100.0, 1.0, -1.0], [-100.0, -1.0, 1.0], [0.0, 0.0, 0.0]]])
     out = ctl.feasible(wild, np.zeros(3))
     step = math.radians(10.0)
@@ -82,7 +82,7 @@ def test_non_finite_costs_are_ignored_and_all_non_finite_holds_the_last_command(
         c[1::2] = np.nan
         return c
 
-    ctl = Mppi(half_nan, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, config=MppiConfig(samples=50))
+    ctl = Mppi(half_nan, H, WEIGHTS, DT, MICRO_LIMITS, config=MppiConfig(samples=50))
     step = ctl.command(np.zeros(6), np.zeros((H, 6)))
     assert step.ok and step.finite_samples == 25 and np.isfinite(step.action).all()
     held = step.action
@@ -97,7 +97,7 @@ def test_bad_settings_and_inputs_are_refused_in_one_line() -> None:
         MppiConfig(samples=1)
     with pytest.raises(MppiError, match="temperature=0"):
         MppiConfig(temperature=0.0)
-    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, config=MppiConfig(samples=8))
+    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, config=MppiConfig(samples=8))
     with pytest.raises(MppiError, match=r"state holds a non-finite value at index \(3,\)"):
         ctl.command(np.array([0, 0, 0, np.nan, 0, 0]), np.zeros((H, 6)))
     with pytest.raises(MppiError, match=r"reference has shape \(9, 6\)"):
@@ -111,7 +111,7 @@ def test_warm_start_shifts_by_the_elapsed_steps_and_slew_counts_from_the_applied
         seen.append((actions[0].copy(), a_prev.copy()))  # sample 0 is the (feasible) warm start itself
         return np.zeros(actions.shape[0])
 
-    ctl = Mppi(record, 4, WEIGHTS, DT, MICRO_AUV_ACTUATORS, config=MppiConfig(samples=4, noise_std=(0.0, 0.0, 0.0)))
+    ctl = Mppi(record, 4, WEIGHTS, DT, MICRO_LIMITS, config=MppiConfig(samples=4, noise_std=(0.0, 0.0, 0.0)))
     ctl.nominal = np.array([[10.0, 0.00, 0.0], [10.0, 0.05, 0.0], [10.0, 0.10, 0.0], [10.0, 0.15, 0.0]])
     ctl.a_prev = ctl.nominal[0].copy()
     ctl.command(np.zeros(6), np.zeros((4, 6)), elapsed_steps=2)
@@ -129,10 +129,10 @@ def test_smoothed_noise_keeps_sigma_and_correlates_steps() -> None:
     β = 0 with independent draws is plain white noise (the seed's standard normals times σ)."""
     w = WEIGHTS
     sigma = np.array(MppiConfig().noise_std)
-    white = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3, antithetic=False)).sample_noise(20000, H)
+    white = Mppi(score, H, w, 1.0, MICRO_LIMITS, MppiConfig(seed=3, antithetic=False)).sample_noise(20000, H)
     np.testing.assert_array_equal(white, np.random.default_rng(3).standard_normal((20000, H, 3)) * sigma)
     for beta in (0.5, 0.9):
-        m = Mppi(score, H, w, 1.0, MICRO_AUV_ACTUATORS, MppiConfig(seed=3, noise_smoothing=beta, antithetic=False))
+        m = Mppi(score, H, w, 1.0, MICRO_LIMITS, MppiConfig(seed=3, noise_smoothing=beta, antithetic=False))
         e = m.sample_noise(20000, H) / sigma
         np.testing.assert_allclose(e.std(axis=0), 1.0, atol=0.03)
         lag1 = np.mean(e[:, 1:] * e[:, :-1], axis=(0, 1))
@@ -146,17 +146,17 @@ def test_antithetic_noise_comes_in_pairs_around_the_nominal() -> None:
     """antithetic: sample 0 is the nominal (zero perturbation), then pairs ε, −ε; for an odd K the perturbations'
     mean is exactly zero, an even K has one unpaired draw; σ per step is kept."""
     for k in (101, 100, 2):
-        m = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, MppiConfig(samples=k, antithetic=True, seed=1))
+        m = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, MppiConfig(samples=k, antithetic=True, seed=1))
         e = m.sample_noise(k, H)
         pairs = (k - 1) // 2
         assert e.shape == (k, H, 3) and not e[0].any()
         np.testing.assert_array_equal(e[1 : 1 + pairs], -e[1 + pairs : 1 + 2 * pairs])
         if k % 2:
             np.testing.assert_allclose(e.mean(axis=0), 0.0, atol=1e-15)
-    e = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, MppiConfig(antithetic=True)).sample_noise(40001, H)
+    e = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, MppiConfig(antithetic=True)).sample_noise(40001, H)
     np.testing.assert_allclose(e[1:].std(axis=0) / np.array(MppiConfig().noise_std), 1.0, atol=0.03)
     # the controller still keeps the limits and the slew with paired noise
-    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS, MppiConfig(samples=101, antithetic=True, seed=2))
+    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, MppiConfig(samples=101, antithetic=True, seed=2))
     step = ctl.command(np.zeros(6), np.tile([0, 0, 0.5, 0, 0, 0], (H, 1)))
     assert step.ok and np.all(np.abs(step.nominal) <= ctl.max + 1e-12)
     assert np.all(np.abs(np.diff(np.vstack([np.zeros(3), step.nominal]), axis=0)) <= ctl.max_step + 1e-12)
@@ -166,11 +166,11 @@ def test_noise_scales_are_given_to_the_samples_in_turn() -> None:
     """noise_scales (1, 0.25): every second sample's perturbation is drawn at σ/4 (the antithetic pairs share one
     scale); bad scales are refused."""
     sigma = np.array(MppiConfig().noise_std)
-    e = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS,
+    e = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS,
              MppiConfig(seed=4, noise_scales=(1.0, 0.25), antithetic=False)).sample_noise(20000, H) / sigma  # fmt: skip
     np.testing.assert_allclose(e[0::2].std(axis=(0, 1)), 1.0, atol=0.03)
     np.testing.assert_allclose(e[1::2].std(axis=(0, 1)), 0.25, atol=0.01)
-    a = Mppi(score, H, WEIGHTS, DT, MICRO_AUV_ACTUATORS,
+    a = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS,
              MppiConfig(seed=4, noise_scales=(1.0, 0.25), antithetic=True)).sample_noise(201, H)  # fmt: skip
     np.testing.assert_array_equal(a[1:101], -a[101:201])
     np.testing.assert_allclose(np.abs(a[2:101:2]).mean() / np.abs(a[1:101:2]).mean(), 0.25, rtol=0.15)

@@ -12,9 +12,9 @@ from export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from export.model import ConfigError, Pinn, PinnConfig
 from export.physics import implied_tau, physics_loss, residual, residual_scale
 from runtime.vehicle import builtin
+from tests.vehicles import MICRO, MICRO_HYDRO, MICRO_LIMITS
 from tools.datagen import GeneratorConfig, generate
 from tools.sim.dynamics import control_forces, nu_dot, propeller_speed_for_thrust
-from tools.sim.params import MICRO_AUV_HYDRO
 from tools.sim.simulator import Simulator
 
 BODY = builtin("micro_auv").body
@@ -22,7 +22,7 @@ BODY = builtin("micro_auv").body
 
 @pytest.fixture(scope="module")
 def sim_ds():
-    return generate(GeneratorConfig(n_trajectories=2, duration_s=40.0, n_train=1, seed=3))
+    return generate(GeneratorConfig(n_trajectories=2, duration_s=40.0, n_train=1, seed=3), MICRO)
 
 
 def test_residual_zero_on_simulator_samples_with_true_tau(sim_ds):
@@ -49,21 +49,21 @@ class SimulatorFieldPinn(Pinn):
         eta = np.zeros((f.shape[0], 6))
         eta[:, 3] = np.arctan2(f[:, 9], f[:, 10])
         eta[:, 4] = np.arctan2(f[:, 11], f[:, 12])
-        n_prop = propeller_speed_for_thrust(f[:, 6], MICRO_AUV_HYDRO)
-        tau = control_forces(f[:, 0:6], f[:, 7:9], n_prop, MICRO_AUV_HYDRO)
-        out = np.concatenate([nu_dot(eta, f[:, 0:6], tau, MICRO_AUV_HYDRO), np.zeros((f.shape[0], 6))], -1)
+        n_prop = propeller_speed_for_thrust(f[:, 6], MICRO_HYDRO)
+        tau = control_forces(f[:, 0:6], f[:, 7:9], n_prop, MICRO_HYDRO)
+        out = np.concatenate([nu_dot(eta, f[:, 0:6], tau, MICRO_HYDRO), np.zeros((f.shape[0], 6))], -1)
         return torch.as_tensor(out, dtype=features.dtype)
 
 
 @pytest.mark.parametrize("substeps", [1, 4])
 def test_torch_rk4_rollout_matches_numpy_simulator(substeps):
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     rng = np.random.default_rng(0)
     b = 3
     cmd = np.stack([rng.uniform(8, 25, b), rng.uniform(-0.2, 0.2, b), rng.uniform(-0.3, 0.3, b)], -1)
     s = sim.initial_state(b, u_m_s=1.2)
     s[:, 12:14] = cmd[:, 1:3]  # fins at the command and the propeller at speed: both stay put
-    s[:, 14] = propeller_speed_for_thrust(cmd[:, 0], MICRO_AUV_HYDRO)
+    s[:, 14] = propeller_speed_for_thrust(cmd[:, 0], MICRO_HYDRO)
     s[:, 3:6] = rng.uniform(-0.2, 0.2, (b, 3))
     model = SimulatorFieldPinn(PinnConfig(substeps=substeps)).double()
     x = torch.as_tensor(s[:, 0:12].copy())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.vehicles import MICRO, MICRO_HYDRO
 from tools import ablation, eigen, evaluate, sweep, train, traps
 from tools.datagen import GeneratorConfig, generate
 
@@ -12,18 +13,18 @@ from tools.datagen import GeneratorConfig, generate
 def test_rk4_amplification_and_cruise_eigenvalues():
     assert abs(eigen.rk4_amplification(-2.785)) == pytest.approx(1.0, abs=2e-3)
     assert abs(eigen.rk4_amplification(2.8j)) < 1.0 < abs(eigen.rk4_amplification(2.9j))
-    lam, modes = eigen.analyse(15.0, 1.0, (1, 4))
+    lam, modes = eigen.analyse(15.0, 1.0, (1, 4), MICRO_HYDRO)
     assert np.all(lam.real < 0)  # a straight, level cruise is a stable equilibrium of the plant
     assert max(m.abs_h_lambda for m in modes[4]) == pytest.approx(max(m.abs_h_lambda for m in modes[1]) / 4)
 
 
 def test_exact_field_forecast_is_good_with_substeps():
-    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=30.0, n_train=1, seed=1))
+    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=30.0, n_train=1, seed=1), MICRO)
     from export.evaluation import score
     from export.training import trajectories
 
     test = trajectories(ds, "test", "6dof")
-    pred = traps.exact_forecast(test.x[:, 0], test.a[..., 1:3], test.a[..., 0], 1.0, 4)
+    pred = traps.exact_forecast(test.x[:, 0], test.a[..., 1:3], test.a[..., 0], 1.0, 4, MICRO_HYDRO)
     s = score("6dof", test.x, pred, test.angle_index)
     assert s.r2_pooled[6] > 0.99  # u from the exact vector field
 

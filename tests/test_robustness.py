@@ -8,6 +8,7 @@ import pytest
 
 from runtime.dataset import Dataset
 from runtime.vehicle import builtin
+from tests.vehicles import MICRO
 from tools import bench_robustness as bench
 from tools.datagen import GeneratorConfig, generate
 from tools.eigen import fewest_stable_substeps
@@ -46,7 +47,7 @@ def test_substeps_keep_every_decaying_mode_stable_and_faithful(lam, expected):
 
 
 def test_plant_modes_from_the_vehicle_file_or_a_linear_fit():
-    ds = generate(GeneratorConfig(n_trajectories=3, duration_s=30.0, n_train=2, seed=1))
+    ds = generate(GeneratorConfig(n_trajectories=3, duration_s=30.0, n_train=2, seed=1), MICRO)
     lam, source = plant_modes(ds)
     assert "vehicle file micro_auv" in source and lam.size == 8 * 60 + 8
     assert choose_substeps(lam, ds.dt_s) == 2
@@ -76,7 +77,7 @@ def test_bench_prints_one_table(monkeypatch, capsys, tmp_path):
 
 
 def test_the_envelope_split_tests_on_the_faster_runs():
-    ds = generate(GeneratorConfig(n_trajectories=6, duration_s=10.0, n_train=3, n_val=1, seed=2))
+    ds = generate(GeneratorConfig(n_trajectories=6, duration_s=10.0, n_train=3, n_val=1, seed=2), MICRO)
     out = bench.envelope_split(ds)
     thrust = ds["action"][..., 0].mean(1)
     split = out.header["split"]

@@ -16,13 +16,13 @@ import torch
 
 from export.export_model import ExportConfig, Provenance, export_graph
 from export.model import Pinn, PinnConfig
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
 from runtime.daemon import ControlLimits, LoopStats, MissionError, default_weights, run_loop, state_of
 from runtime.mppi import Mppi, MppiConfig
 from runtime.vehicle import builtin
 from tests.board_fixtures import ROOT, running_board
 from tests.test_onnx_model import version_2
+from tests.vehicles import MICRO_LIMITS
 
 DEG = math.pi / 180
 
@@ -75,7 +75,7 @@ def test_runtime_drives_the_board_over_a_pty(tmp_path: Path) -> None:
     # what the controller decided is what the board applied (float32 on the wire), the neutral command last
     np.testing.assert_allclose(applied[:-1], sent, atol=1e-6)
     np.testing.assert_allclose(applied[-1], 0.0, atol=1e-9)
-    lim = MICRO_AUV_ACTUATORS
+    lim = MICRO_LIMITS
     assert np.isfinite(sent).all() and np.abs(sent[:, 1:]).max() <= lim.fin_max_rad.max()
     np.testing.assert_allclose(sent[:, 0], 14.0, atol=1e-6)  # thrust held at --thrust
     assert np.abs(np.diff(sent[:, 1:], axis=0)).max() <= lim.fin_slew_rad_s.max() * 1.0 + 1e-6
@@ -134,7 +134,7 @@ def test_loop_skips_non_finite_telemetry_and_never_sends_nan() -> None:
         return (actions[..., 2] ** 2).sum(-1) + (reference[None, :, 2] - x0[2]).sum()
 
     link = StubLink(8)
-    ctl = Mppi(score, 10, default_weights("attitude"), 1.0, MICRO_AUV_ACTUATORS, config=MppiConfig(samples=16))
+    ctl = Mppi(score, 10, default_weights("attitude", MICRO_LIMITS), 1.0, MICRO_LIMITS, config=MppiConfig(samples=16))
     n = len(link.records)
     stats = run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0,  # type: ignore[arg-type]
                      stop=lambda: not link.records)  # fmt: skip
@@ -149,7 +149,8 @@ def score_fins(x0, actions, reference, a_prev, w):  # type: ignore[no-untyped-de
 
 
 def test_loop_stops_when_telemetry_stops_or_the_board_restarts() -> None:
-    ctl = Mppi(score_fins, 10, default_weights("attitude"), 1.0, MICRO_AUV_ACTUATORS, config=MppiConfig(samples=8))
+    ctl = Mppi(score_fins, 10, default_weights("attitude", MICRO_LIMITS), 1.0, MICRO_LIMITS,
+               config=MppiConfig(samples=8))  # fmt: skip
     link = StubLink(3)  # then silence: the line is lost
     with pytest.raises(MissionError, match="no telemetry for 0.2 s"):
         run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0, stop=lambda: False,  # type: ignore[arg-type]

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from runtime import kinematics
+from tests.vehicles import MICRO_HYDRO, MICRO_LIMITS
 from tools.sim import dynamics
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP
-from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
+from tools.sim.params import HydroParams
 from tools.sim.simulator import SimulationError, Simulator
 
 DEG = math.pi / 180
@@ -25,7 +26,7 @@ def run(sim: Simulator, s: np.ndarray, cmd: np.ndarray, seconds: int) -> np.ndar
 
 
 def test_neutral_actuators_at_rest_stay_at_rest() -> None:
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s0 = sim.initial_state(4)
     s0[:, 2] = 5.0
     s = run(sim, s0, np.zeros((4, 3)), 60)
@@ -33,7 +34,7 @@ def test_neutral_actuators_at_rest_stay_at_rest() -> None:
 
 
 def test_constant_thrust_settles_to_steady_surge() -> None:
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     thrust = np.array([12.0, 15.0, 25.0])
     cmd = np.stack([thrust, 0 * thrust, 0 * thrust], -1)
     s = run(sim, sim.initial_state(3), cmd, 120)
@@ -43,13 +44,13 @@ def test_constant_thrust_settles_to_steady_surge() -> None:
     # Settled: the surge acceleration has died out.
     assert np.all(np.abs(sim.outputs(s).nu_dot[:, 0]) < 1e-4)
     # And the balance is Table 2's surge damping: T = d1 u + d2 u².
-    d1, d2 = MICRO_AUV_HYDRO.linear_damping[0], MICRO_AUV_HYDRO.quadratic_damping[0]
+    d1, d2 = MICRO_HYDRO.linear_damping[0], MICRO_HYDRO.quadratic_damping[0]
     np.testing.assert_allclose(d1 * u + d2 * u * u, thrust, rtol=1e-3)
 
 
-@pytest.mark.parametrize("hydro", [MICRO_AUV_HYDRO, dataclasses.replace(MICRO_AUV_HYDRO, k_q=1e-12)])
+@pytest.mark.parametrize("hydro", [MICRO_HYDRO, dataclasses.replace(MICRO_HYDRO, k_q=1e-12)])
 def test_rudder_turns_with_documented_sign_and_mirror(hydro: HydroParams) -> None:
-    sim = Simulator(hydro)
+    sim = Simulator(hydro, MICRO_LIMITS)
     cmd = np.array([[15.0, 0.0, 10 * DEG], [15.0, 0.0, -10 * DEG]])
     s0 = sim.initial_state(2, u_m_s=1.3, thrust_n=15.0)
     s = run(sim, s0, cmd, 60)
@@ -66,7 +67,7 @@ def test_rudder_turns_with_documented_sign_and_mirror(hydro: HydroParams) -> Non
 
 
 def test_elevator_sign_nose_up() -> None:
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s0 = sim.initial_state(2, u_m_s=1.3, thrust_n=15.0)
     s0[:, 2] = 10.0
     s = run(sim, s0, np.array([[15.0, 5 * DEG, 0.0], [15.0, -5 * DEG, 0.0]]), 30)
@@ -85,22 +86,22 @@ def mechanical_energy(s: np.ndarray, hp: HydroParams) -> np.ndarray:
 
 def test_thrust_off_energy_decays() -> None:
     rng = np.random.default_rng(1)
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s = sim.initial_state(16)
     s[:, S_NU] = rng.normal(0, [1.0, 0.3, 0.3, 0.3, 0.2, 0.3], size=(16, 6))
     s[:, 3:5] = rng.normal(0, 0.3, size=(16, 2))
     cmd = np.zeros((16, 3))
-    e = [mechanical_energy(s, MICRO_AUV_HYDRO)]
+    e = [mechanical_energy(s, MICRO_HYDRO)]
     for _ in range(400):
         s = sim.step(s, cmd)
-        e.append(mechanical_energy(s, MICRO_AUV_HYDRO))
+        e.append(mechanical_energy(s, MICRO_HYDRO))
     e_arr = np.array(e)
     assert np.all(np.diff(e_arr, axis=0) <= 1e-9 * e_arr[0]), "damping and fin cross-flow never inject energy"
     assert np.all(e_arr[-1] < 0.2 * e_arr[0])
 
 
 def test_rk4_is_fourth_order() -> None:
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s0 = sim.initial_state(1, u_m_s=1.3, thrust_n=15.0)
     s0[0, S_NU] = [1.3, 0.2, 0.15, 0.1, 0.1, 0.2]
     s0[0, S_FINS] = [5 * DEG, -8 * DEG]
@@ -119,7 +120,7 @@ def test_rk4_is_fourth_order() -> None:
 
 
 def test_euler_bounds_hold_or_state_is_flagged() -> None:
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s = sim.initial_state(3, u_m_s=1.3, thrust_n=15.0)
     s[0, 5] = 2 * math.pi - 0.01  # turning to starboard across north: ψ wraps to [0, 2π)
     s[1, 3] = math.pi - 0.01
@@ -135,17 +136,17 @@ def test_euler_bounds_hold_or_state_is_flagged() -> None:
 
 def test_rigid_body_part_satisfies_eq_8_9() -> None:
     rng = np.random.default_rng(2)
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s = sim.initial_state(64)
     s[:, S_ETA] = rng.normal(0, 0.5, size=(64, 6))
     s[:, S_NU] = rng.normal(0, 0.5, size=(64, 6)) + [1.2, 0, 0, 0, 0, 0]
     s[:, S_FINS] = rng.uniform(-0.6, 0.6, size=(64, 2))
     s[:, S_PROP] = rng.uniform(0, 20, size=64)
     o = sim.outputs(s)
-    lhs = dynamics.rigid_body_tau(s[:, S_NU], o.nu_dot, MICRO_AUV_HYDRO)
+    lhs = dynamics.rigid_body_tau(s[:, S_NU], o.nu_dot, MICRO_HYDRO)
     # eq (8)-(9) written out, the paper's notation.
-    m = MICRO_AUV_HYDRO.vehicle.mass_kg
-    ixx, iyy, izz = MICRO_AUV_HYDRO.vehicle.inertia_kg_m2
+    m = MICRO_HYDRO.vehicle.mass_kg
+    ixx, iyy, izz = MICRO_HYDRO.vehicle.inertia_kg_m2
     u, v, w, p, q, r = s[:, S_NU].T
     ud, vd, wd, pd, qd, rd = o.nu_dot.T
     eq = np.stack(
@@ -165,7 +166,7 @@ def test_rigid_body_part_satisfies_eq_8_9() -> None:
 
 
 def test_simulator_refuses_bad_input() -> None:
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s = sim.initial_state(2)
     with pytest.raises(SimulationError, match="not finite"):
         sim.advance(s, np.array([[np.nan, 0, 0], [0, 0, 0]]), 1.0)
@@ -174,11 +175,11 @@ def test_simulator_refuses_bad_input() -> None:
     with pytest.raises(SimulationError, match="multiple"):
         sim.advance(s, np.zeros((2, 3)), 0.07)
     with pytest.raises(SimulationError, match="dt_plant_s"):
-        Simulator(dt_plant_s=0.0)
+        Simulator(MICRO_HYDRO, MICRO_LIMITS, dt_plant_s=0.0)
 
 
 def test_commands_are_clamped_to_actuator_ranges() -> None:
-    sim = Simulator()
+    sim = Simulator(MICRO_HYDRO, MICRO_LIMITS)
     s = sim.initial_state(1, u_m_s=1.0, thrust_n=10.0)
     s_hi, _ = sim.advance(s, np.array([[1e3, 0.0, 10.0]]), 5.0)
     s_ok, _ = sim.advance(s, np.array([[30.0, 0.0, 40 * DEG]]), 5.0)

@@ -10,6 +10,7 @@ import torch
 
 from export.checkpoint import load_checkpoint
 from runtime.dataset import save_dataset
+from tests.vehicles import MICRO
 from tools import tasks
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate
@@ -40,7 +41,7 @@ def test_ray_ensemble_equals_the_sequential_one(tmp_path: Path, capsys: pytest.C
     """`auv-train --ensemble 2` as two Ray tasks on a local instance of 2 workers gives the members of the
     sequential run, bit for bit; a task's error comes back as the error itself."""
     pytest.importorskip("ray")
-    ds = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5))
+    ds = generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5), MICRO)
     data = save_dataset(ds, tmp_path / "f.npz")
     base = [str(data), "--variant", "attitude", "--hidden-layers", "2", "--width", "8", "--epochs", "3", "--steps",
             "2", "--no-progress", "--ensemble", "2", "--seed", "4"]  # fmt: skip

@@ -12,6 +12,7 @@ from export.checkpoint import CheckpointError, load_checkpoint
 from export.model import PinnConfig
 from export.training import TrainConfig, TrainConfigError, Trainer, TrainingDataError, trajectories
 from runtime.dataset import Dataset, save_dataset
+from tests.vehicles import MICRO
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate
 
@@ -20,12 +21,12 @@ SMALL = PinnConfig(hidden_layers=2, width=16)
 
 @pytest.fixture(scope="module")
 def sim_ds():
-    return generate(GeneratorConfig(n_trajectories=3, duration_s=40.0, n_train=2, seed=5))
+    return generate(GeneratorConfig(n_trajectories=3, duration_s=40.0, n_train=2, seed=5), MICRO)
 
 
 @pytest.fixture(scope="module")
 def field_ds():
-    return generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5))
+    return generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=30.0, n_train=2, seed=5), MICRO)
 
 
 def test_tiny_training_run_lowers_the_loss(sim_ds, tmp_path):
@@ -61,7 +62,7 @@ def test_resume_refuses_other_dataset_or_variant(sim_ds, field_ds, tmp_path):
     tc = TrainConfig(steps=2, epochs=1, batch_size=64)
     Trainer(SMALL, tc, sim_ds).run(tmp_path / "m.pt", progress=False)
     ck = load_checkpoint(tmp_path / "m.pt")
-    other = generate(GeneratorConfig(n_trajectories=3, duration_s=40.0, n_train=2, seed=6))
+    other = generate(GeneratorConfig(n_trajectories=3, duration_s=40.0, n_train=2, seed=6), MICRO)
     with pytest.raises(CheckpointError, match="trained on dataset"):
         Trainer(SMALL, tc, other, resume=ck)
     with pytest.raises(CheckpointError, match="'6dof' model"):
@@ -148,7 +149,7 @@ def test_a_diverged_validation_forecast_never_selects(sim_ds):
 
 
 def test_train_cli_selects_on_the_validation_split(tmp_path, capsys):
-    ds = generate(GeneratorConfig(n_trajectories=4, duration_s=30.0, n_train=2, n_val=1, seed=5))
+    ds = generate(GeneratorConfig(n_trajectories=4, duration_s=30.0, n_train=2, n_val=1, seed=5), MICRO)
     path = save_dataset(ds, tmp_path / "d.npz")
     argv = [str(path), "--out", str(tmp_path / "m.pt"), "--hidden-layers", "2", "--width", "16", "--epochs", "4",
             "--steps", "2", "--monitor-every", "2", "--no-progress"]  # fmt: skip
@@ -206,7 +207,7 @@ def test_gradient_norms_are_recorded_and_clipped(sim_ds, monkeypatch):
 def test_a_validation_split_is_carved_by_trajectory_seeded_and_recorded(tmp_path):
     from export.training import carve_validation
 
-    ds = generate(GeneratorConfig(n_trajectories=7, duration_s=20.0, n_train=5, seed=3))
+    ds = generate(GeneratorConfig(n_trajectories=7, duration_s=20.0, n_train=5, seed=3), MICRO)
     carved, val = carve_validation(ds, 0.2, seed=0)
     assert len(val) == 1 and val == carve_validation(ds, 0.2, seed=0)[1]
     assert set(val) <= set(ds.header["split"]["train"]) and carved.header["split"]["val"] == val
@@ -256,7 +257,7 @@ def test_guard_settings_validated():
 
 
 def test_train_cli_picks_the_substeps_from_the_vehicle_and_records_them(tmp_path, capsys):
-    ds = generate(GeneratorConfig(n_trajectories=4, duration_s=20.0, n_train=2, n_val=1, seed=5))
+    ds = generate(GeneratorConfig(n_trajectories=4, duration_s=20.0, n_train=2, n_val=1, seed=5), MICRO)
     path = save_dataset(ds, tmp_path / "d.npz")
     argv = [str(path), "--out", str(tmp_path / "m.pt"), "--hidden-layers", "1", "--width", "8", "--epochs", "1",
             "--steps", "2", "--no-progress"]  # fmt: skip

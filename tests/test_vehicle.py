@@ -10,11 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.dataset import DatasetError, load_dataset, save_dataset
-from runtime.vehicle import BUILTIN_DIR, MICRO_AUV, Vehicle, VehicleFileError, builtin, builtin_vehicles, load_vehicle
+from runtime.vehicle import BUILTIN_DIR, Vehicle, VehicleFileError, builtin, builtin_vehicles, load_vehicle
 from tools.datagen import GeneratorConfig, generate
-from tools.sim.params import TABLE2, HydroParams, _scaled
+from tools.sim.params import HydroParams, _scaled
+
+# [paper] Table 2, non-dimensional (primes): what runtime/vehicles/micro_auv.toml must hold
+TABLE2 = {
+    "X_udot": -0.000418, "X_u": -0.00574, "X_uu": -0.00188,
+    "Y_vdot": -0.004584, "Y_v": -0.01648, "Y_vv": -0.02683,
+    "Z_wdot": -0.004339, "Z_w": -0.016897, "Z_ww": -0.09094,
+    "K_pdot": -0.00584, "K_p": -0.001914, "K_pp": -0.01241,
+    "M_qdot": -0.002042, "M_q": -0.005209, "M_qq": -0.00251,
+    "N_rdot": -0.002061, "N_r": -0.001832, "N_rr": -0.00281,
+}  # fmt: skip
 
 MICRO = (BUILTIN_DIR / "micro_auv.toml").read_text()
 
@@ -22,10 +31,16 @@ MICRO = (BUILTIN_DIR / "micro_auv.toml").read_text()
 def test_builtin_vehicles_load_and_the_micro_auv_file_is_the_paper_vehicle() -> None:
     assert builtin_vehicles() == ["micro_auv", "remus100"]
     micro = builtin("micro_auv")
-    assert micro.body == MICRO_AUV and micro.actuators == MICRO_AUV_ACTUATORS
+    body, act = micro.body, micro.actuators
+    # §4.1: 1.43 m, 22.5 kg; Table 4: fins ±40° at 10°/s (the protective slew limit); a 30 N thruster
+    assert (body.mass_kg, body.length_m) == (22.5, 1.43)
+    assert act.fin_max_rad.tolist() == [math.radians(40.0)] * 2 and act.thrust_max == 30.0
+    assert act.fin_slew_rad_s.tolist() == [math.radians(10.0)] * 2
+    assert {k: micro.hydrodynamics[k] for k in TABLE2} == TABLE2  # type: ignore[index]
     hp = HydroParams.from_vehicle(micro)
-    assert hp.added_mass == _scaled(MICRO_AUV, "dot", TABLE2) and hp.thrust_unit == "N"
-    assert hp == dataclasses.replace(HydroParams(), name="micro_auv")
+    for kind, name in (("dot", "added_mass"), ("lin", "linear_damping"), ("quad", "quadratic_damping")):
+        assert getattr(hp, name) == _scaled(body, kind, TABLE2)
+    assert hp.thrust_unit == "N" and hp.name == "micro_auv"
     assert load_vehicle("micro_auv") == micro  # a bare name picks the built-in file
 
 

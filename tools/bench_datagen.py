@@ -7,6 +7,7 @@ import sys
 import time
 
 from runtime.cli import OneLineParser, first_paragraph, int_arg
+from runtime.vehicle import load_vehicle
 from tools.datagen import GeneratorConfig, generate
 
 
@@ -15,12 +16,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int_arg(1, 100), default=3, help="timed repeats (median reported)")
     parser.add_argument("--profile", choices=("simulation", "field", "dvl"), default="simulation",
                         help="dataset profile")
+    parser.add_argument("--vehicle", default="micro_auv", help="vehicle file (.toml) or a built-in name")
     args = parser.parse_args(argv)
+    vehicle = load_vehicle(args.vehicle)
     cfg = GeneratorConfig.default(args.profile)
     times = []
     for _ in range(args.repeats):
         start = time.perf_counter()
-        ds = generate(cfg)
+        ds = generate(cfg, vehicle)
         times.append(time.perf_counter() - start)
     plant_steps = cfg.n_trajectories * cfg.duration_s / cfg.dt_plant_s
     med = statistics.median(times)

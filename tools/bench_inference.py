@@ -38,7 +38,6 @@ from export.checkpoint import load_checkpoint
 from export.export_model import ExportConfig, Provenance, export_graph, relative_error, rollout_cases
 from export.model import Pinn, PinnConfig
 from export.onnx_graphs import FoldedNet, RolloutGraph
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from runtime.cli import OneLineParser, fail, first_paragraph, int_arg
 from runtime.cost import CostWeights, angle_mask, wrap_errors
 from runtime.disturbance import DisturbanceObserver, ObserverConfig, TrimEstimate
@@ -85,7 +84,7 @@ def _pytorch_mppi(pinn: Pinn, feeds: dict[str, np.ndarray], k: int, horizon: int
         dv = u - s[:, n + 3 :]
         return 0.5 * ((err**2 * t["q_s"]).sum(-1) + (u**2 * t["q_a"]).sum(-1) + (dv**2 * t["q_v"]).sum(-1))
 
-    scale = torch.as_tensor(MICRO_AUV_ACTUATORS.scale, dtype=torch.float32)
+    scale = torch.as_tensor(pinn.vehicle.actuators.scale, dtype=torch.float32)
     mppi = MPPI(dynamics, running_cost, n + 6, noise_sigma=torch.diag(0.1 * scale**2), num_samples=k, horizon=horizon,
                 lambda_=1.0, u_min=-scale, u_max=scale, step_dependent_dynamics=True)  # fmt: skip
     s0 = torch.cat([t["x0"], t["a_prev"], t["a_prev"]])
@@ -108,7 +107,9 @@ def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
     from export.training import VELOCITY_PROFILES, fit_scaling, trajectories
     from tools.datagen import GeneratorConfig, generate
 
-    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=60.0, n_train=1, seed=0))
+    # the checkpoint's vehicle, or the built-in micro-AUV for a random model
+    vehicle = load_checkpoint(checkpoint).model.vehicle if checkpoint else load_vehicle("micro_auv")
+    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=60.0, n_train=1, seed=0), vehicle)
     if checkpoint:
         pinn = load_checkpoint(checkpoint).model
     else:

@@ -28,13 +28,16 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS
 from firmware_bridge.budget import budget_table
 from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import ActuatorCommand, command_to_controls, encode_servo_output
 from firmware_bridge.port import open_serial
 from runtime.cli import OneLineParser, float_arg, int_arg, run_main
+from runtime.vehicle import builtin
 from tools.fault_port import FaultConfig, faulty_factory
+
+VEHICLE = "micro_auv"  # the vehicle file the board flies and the runtime's link maps (a built-in one)
+BOARD_VEHICLE = builtin(VEHICLE)
 
 
 class BenchError(RuntimeError):
@@ -43,7 +46,7 @@ class BenchError(RuntimeError):
 
 @contextmanager
 def _board(*args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
-    cmd = [sys.executable, "-m", "tools.board_emulator", "--exit-after", "300", *args]
+    cmd = [sys.executable, "-m", "tools.board_emulator", "--exit-after", "300", "--vehicle", VEHICLE, *args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
@@ -75,7 +78,7 @@ def _wait_first_record(link: RuntimeLink) -> None:
 def throughput(seconds: float, baud: int, profile: str) -> None:
     deep = ["--initial-depth", "10"] if profile == "dvl" else []  # below the DVL's surface blank
     with _board("--profile", profile, "--baud", str(baud), *deep) as (_, path):
-        with RuntimeLink(LinkConfig(port=path, baud=baud)) as link:
+        with RuntimeLink(LinkConfig(port=path, baud=baud, limits=BOARD_VEHICLE.actuators)) as link:
             _wait_first_record(link)
             s0, t0 = link.stats(), time.perf_counter()
             while time.perf_counter() - t0 < seconds:
@@ -93,15 +96,15 @@ def _frame_bytes() -> int:
     """Bytes of one SET_ACTUATOR_CONTROL_TARGET and one SERVO_OUTPUT_RAW frame as the link sends them."""
     mav = mavlink2.MAVLink(None, 1, 1)
     command = mav.set_actuator_control_target_encode(
-        2**40, 0, 1, 1, command_to_controls(ActuatorCommand(9, 0.1, 0.1), MICRO_AUV_ACTUATORS)
+        2**40, 0, 1, 1, command_to_controls(ActuatorCommand(9, 0.1, 0.1), BOARD_VEHICLE.actuators)
     )
-    servo = encode_servo_output(mav, 2**31, ActuatorCommand(9, 0.1, 0.1), MICRO_AUV_ACTUATORS)
+    servo = encode_servo_output(mav, 2**31, ActuatorCommand(9, 0.1, 0.1), BOARD_VEHICLE.actuators)
     return len(command.pack(mav)) + len(servo.pack(mav))
 
 
 def latency(samples: int, baud: int) -> None:
     with _board("--baud", str(baud), "--failsafe-timeout", "100") as (_, path):
-        with RuntimeLink(LinkConfig(port=path, baud=baud)) as link:
+        with RuntimeLink(LinkConfig(port=path, baud=baud, limits=BOARD_VEHICLE.actuators)) as link:
             _wait_first_record(link)
             delays_ms = []
             for i in range(samples):
@@ -132,7 +135,8 @@ def corruption(seconds: float, rate: float, baud: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "applied.csv"
         with _board("--baud", str(baud), "--failsafe-timeout", "100", "--log", str(log)) as (proc, path):
-            with RuntimeLink(LinkConfig(port=path, baud=baud), port_factory=factory) as link:
+            config = LinkConfig(port=path, baud=baud, limits=BOARD_VEHICLE.actuators)
+            with RuntimeLink(config, port_factory=factory) as link:
                 _wait_first_record(link)
                 t0, k = time.perf_counter(), 0
                 while time.perf_counter() - t0 < seconds:

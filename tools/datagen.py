@@ -42,7 +42,7 @@ from runtime.cli import (
 from runtime.dataset import Dataset, DatasetError, make_dataset, save_dataset
 from runtime.kinematics import pitch_out_of_bounds, wrap_angles, wrap_pi
 from runtime.pid import AttitudePid, PidGains, PidMode
-from runtime.vehicle import Vehicle, builtin, load_vehicle
+from runtime.vehicle import Vehicle, load_vehicle, tuned_on
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust, steady_surge
 from tools.sim.params import HydroParams
 from tools.sim.references import FIELD_THRUST_N, Family, field_reference, simulation_reference
@@ -50,8 +50,13 @@ from tools.sim.simulator import Simulator
 
 log = logging.getLogger(__name__)
 
-BUILTIN_THRUST_MAX_N = 30.0  # the references were drawn for the built-in vehicle's propeller ...
-BUILTIN_FIN_MAX_RAD = math.radians(40.0)  # ... and fins
+def _drawn_for() -> tuple[float, float]:
+    """(largest thrust, N; smallest fin range, rad) of the vehicle the references' figures were drawn for
+    (`runtime.vehicle.tuned_on`, the paper's), from its vehicle file."""
+    vehicle = tuned_on()
+    limits = vehicle.actuators
+    return HydroParams.from_vehicle(vehicle).thrust_force_max_n(limits.thrust_max), float(limits.fin_max_rad.min())
+
 FIELD_TEST_FAMILIES = (Family.LADDER, Family.POLYLINE, Family.FAST_SINE)
 
 
@@ -158,23 +163,23 @@ def _split(cfg: GeneratorConfig, rng: np.random.Generator) -> dict[str, list[int
             "test": list(range(cfg.n_train, n_test_end))}  # fmt: skip
 
 
-def generate(cfg: GeneratorConfig, vehicle: Vehicle | None = None,
+def generate(cfg: GeneratorConfig, vehicle: Vehicle,
              progress: Callable[[int, int], None] | None = None) -> Dataset:  # fmt: skip
-    """Run the PID-tracked trajectories of cfg on the vehicle (default: the built-in micro-AUV) in one batch and
-    return the validated dataset; `progress(k, n)` is called after each of the n samples.
+    """Run the PID-tracked trajectories of cfg on the vehicle in one batch and return the validated dataset;
+    `progress(k, n)` is called after each of the n samples.
 
     The references scale with the vehicle: thrusts are drawn as shares of its largest thrust (the built-in
-    vehicle's 8-22 N and 10-18 N of 30 N), the turn-rate cap by its fin range over the built-in 40°, and the
+    vehicle's 8-22 N and 10-18 N of its 30 N), the turn-rate cap by its fin range over the tuned-on vehicle's, and the
     thrust command is in the vehicle's unit (N, or the rpm that gives the drawn thrust). The PID's gains (fin
     radians per radian of error) carry over unscaled, the vehicle's fin range clamps them: on the REMUS 100 file
     (±13.6°) that tracks pitch to 4.1° RMS on the field runs with the fins at a stop 0.2 % of the time, against
     10.3° RMS with the gains scaled down by the fin ranges' ratio (never at a stop).
     """
-    vehicle = vehicle or builtin("micro_auv")
     limits = vehicle.actuators
     hydro = HydroParams.from_vehicle(vehicle)
-    thrust_scale = hydro.thrust_force_max_n(limits.thrust_max) / BUILTIN_THRUST_MAX_N
-    fin_scale = float(limits.fin_max_rad.min()) / BUILTIN_FIN_MAX_RAD
+    drawn_thrust_n, drawn_fin_rad = _drawn_for()
+    thrust_scale = hydro.thrust_force_max_n(limits.thrust_max) / drawn_thrust_n
+    fin_scale = float(limits.fin_max_rad.min()) / drawn_fin_rad
     seq = np.random.SeedSequence(cfg.seed)
     split_rng, ref_seed, noise_seed = (np.random.default_rng(s) for s in seq.spawn(3))
     families = _families(cfg)
@@ -206,7 +211,7 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle | None = None,
         ranges += [(lo, hi)] * (b - cfg.n_train)
         refs = np.stack(
             [
-                field_reference(f, r, t, rg, cfg.depth0_m, envelope, hydro)
+                field_reference(f, r, t, hydro, rg, cfg.depth0_m, envelope)
                 for f, r, rg in zip(families, ref_rngs, ranges, strict=True)
             ],
             1,

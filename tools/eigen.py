@@ -24,7 +24,7 @@ from runtime.cli import OneLineParser, first_paragraph, float_arg, int_arg, run_
 from runtime.dataset import Dataset, load_dataset
 from runtime.vehicle import builtin, load_vehicle
 from tools.sim.dynamics import N_PLANT, S_PROP, plant_rate, propeller_speed_for_thrust
-from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
+from tools.sim.params import HydroParams
 
 # Plant-state indices linearised: φ, θ, u, v, w, p, q, r.
 LINEARISED = (3, 4, 6, 7, 8, 9, 10, 11)
@@ -67,7 +67,7 @@ def fewest_stable_substeps(lam: np.ndarray, dt_s: float) -> int | None:
     return None
 
 
-def cruise_state(thrust_n: float, hp: HydroParams = MICRO_AUV_HYDRO) -> np.ndarray:
+def cruise_state(thrust_n: float, hp: HydroParams) -> np.ndarray:
     """(15,) plant state in steady straight, level flight at the given thrust (fins neutral)."""
     d1, d2 = hp.linear_damping[0], hp.quadratic_damping[0]
     u = (-d1 + math.sqrt(d1 * d1 + 4 * d2 * thrust_n)) / (2 * d2)
@@ -77,7 +77,7 @@ def cruise_state(thrust_n: float, hp: HydroParams = MICRO_AUV_HYDRO) -> np.ndarr
     return s
 
 
-def jacobian(s0: np.ndarray, cmd: np.ndarray, hp: HydroParams = MICRO_AUV_HYDRO, eps: float = 1e-6) -> np.ndarray:
+def jacobian(s0: np.ndarray, cmd: np.ndarray, hp: HydroParams, eps: float = 1e-6) -> np.ndarray:
     """(8, 8) ∂ṡ/∂s over LINEARISED at s0 with the command held, by central differences."""
     idx = list(LINEARISED)
     n = len(idx)
@@ -92,7 +92,7 @@ def jacobian(s0: np.ndarray, cmd: np.ndarray, hp: HydroParams = MICRO_AUV_HYDRO,
 
 
 def analyse(thrust_n: float, dt_s: float, substeps: tuple[int, ...],
-            hp: HydroParams = MICRO_AUV_HYDRO) -> tuple[np.ndarray, dict[int, list[Mode]]]:  # fmt: skip
+            hp: HydroParams) -> tuple[np.ndarray, dict[int, list[Mode]]]:  # fmt: skip
     s0 = cruise_state(thrust_n, hp)
     cmd = np.array([float(hp.command_for_thrust(np.array(thrust_n))), 0.0, 0.0])
     lam = np.linalg.eigvals(jacobian(s0, cmd, hp))
@@ -100,7 +100,7 @@ def analyse(thrust_n: float, dt_s: float, substeps: tuple[int, ...],
     return lam, {k: [Mode(complex(v), dt_s / k) for v in lam] for k in substeps}
 
 
-def jacobians(s: np.ndarray, cmd: np.ndarray, hp: HydroParams = MICRO_AUV_HYDRO, eps: float = 1e-6) -> np.ndarray:
+def jacobians(s: np.ndarray, cmd: np.ndarray, hp: HydroParams, eps: float = 1e-6) -> np.ndarray:
     """(B, 8, 8) ∂ṡ/∂s over LINEARISED at each of the (B, 15) states with its (B, 3) command."""
     idx = list(LINEARISED)
     n, b = len(idx), s.shape[0]

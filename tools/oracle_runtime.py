@@ -143,8 +143,7 @@ def oracle_setup(args: argparse.Namespace, cfg: daemon.RuntimeConfig) -> daemon.
     setup = daemon.build(cfg.merged({"controller.kind": "pid"}))  # no model: the vehicle and variant are given
     limits = setup.vehicle.actuators
     c = cfg.controller
-    weights = c.weights(setup.variant, limits) if c.q_s or c.q_a or c.q_v else daemon.default_weights(
-        setup.variant, limits)  # fmt: skip
+    weights = c.weights(setup.variant, limits)
     sim = Simulator.for_vehicle(setup.vehicle, dt_plant_s=1.0 / args.plant_rate)
     score = OracleScore(sim, setup.variant, setup.dt_s, limits)
     score.steady_speed(setup.thrust)  # before the link opens, not in the first control step

@@ -24,12 +24,12 @@ from runtime.dataset import DatasetError, load_dataset
 from runtime.integrators import rk4_step
 from runtime.kinematics import eta_rate
 from tools.sim.dynamics import control_forces, nu_dot
-from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
+from tools.sim.params import HydroParams
 
 log = logging.getLogger(__name__)
 
 
-def exact_rate(x: np.ndarray, a: np.ndarray, hp: HydroParams = MICRO_AUV_HYDRO) -> np.ndarray:
+def exact_rate(x: np.ndarray, a: np.ndarray, hp: HydroParams) -> np.ndarray:
     """(B, 12) [η, ν] and (B, 3) [thrust command, elevator, rudder] with the fins there -> (B, 12) ẋ of eq (1), (3),
     (25), the propeller at the speed its command asks for."""
     eta, nu = x[:, 0:6], x[:, 6:12]
@@ -38,7 +38,7 @@ def exact_rate(x: np.ndarray, a: np.ndarray, hp: HydroParams = MICRO_AUV_HYDRO) 
 
 
 def exact_forecast(x0: np.ndarray, fins_by_step: np.ndarray, thrust: np.ndarray, dt_s: float,
-                   substeps: int, hp: HydroParams = MICRO_AUV_HYDRO) -> np.ndarray:  # fmt: skip
+                   substeps: int, hp: HydroParams) -> np.ndarray:  # fmt: skip
     """Open-loop forecast with the exact vector field of the vehicle hp: (B, T, 2) fins and (B, T) thrust commands
     per interval -> (B, T, 12)."""
     import torch

@@ -24,23 +24,15 @@ from the file's `[actuators]` tables, so the plant and the board use the same nu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.vehicle import MICRO_AUV, Vehicle, VehicleConstants, VehicleFileError, builtin
+from runtime.vehicle import Vehicle, VehicleConstants, VehicleFileError
 
-# Table 2, non-dimensional (primes).
-TABLE2 = {
-    "X_udot": -0.000418, "X_u": -0.00574, "X_uu": -0.00188,
-    "Y_vdot": -0.004584, "Y_v": -0.01648, "Y_vv": -0.02683,
-    "Z_wdot": -0.004339, "Z_w": -0.016897, "Z_ww": -0.09094,
-    "K_pdot": -0.00584, "K_p": -0.001914, "K_pp": -0.01241,
-    "M_qdot": -0.002042, "M_q": -0.005209, "M_qq": -0.00251,
-    "N_rdot": -0.002061, "N_r": -0.001832, "N_rr": -0.00281,
-}  # fmt: skip
-
-REMUS_LENGTH_M = 1.33
+# The primes of the sname_nondimensional convention (Table 2's rows); their values are the vehicle file's.
+PRIMES = ("X_udot", "X_u", "X_uu", "Y_vdot", "Y_v", "Y_vv", "Z_wdot", "Z_w", "Z_ww",
+          "K_pdot", "K_p", "K_pp", "M_qdot", "M_q", "M_qq", "N_rdot", "N_r", "N_rr")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -51,37 +43,33 @@ class HydroParams:
         added_mass: −(X_u̇, Y_v̇, Z_ẇ, K_ṗ, M_q̇, N_ṙ), > 0 (kg, kg m²).
         linear_damping: −(X_u, Y_v, Z_w, K_p, M_q, N_r), > 0.
         quadratic_damping: −(X_uu, Y_vv, Z_ww, K_pp, M_qq, N_rr), > 0.
-        fin_lift_kg_m: ρ c_Lα S_fin of one fin pair (Prestero's Y_uuδr = 9.64 kg/(m rad), area-scaled).
-        fin_x_m: fin pair position aft of the centre of mass (Prestero's x_fin = −0.638 m, length-scaled).
+        fin_lift_kg_m: ρ c_Lα S_fin of one fin pair, kg/(m rad) (Prestero's Y_uuδr).
+        fin_x_m: fin pair position aft of the centre of mass, m (< 0; Prestero's x_fin).
         prop_diameter_m, k_t, k_q: eq (26)-(27) (REMUS-class 3-bladed propeller at bollard conditions).
         prop_time_constant_s: first-order lag of the propeller speed behind its command.
         servo_time_constant_s, servo_rate_rad_s: (elevator, rudder) servos, first-order lag saturated at a
-            maximum speed (the micro-AUV's sealed geared servos: 0.15 s, 30°/s).
+            maximum speed (the file's [actuators] time_constant_s and rate_max_per_s).
         thrust_unit: what the thrust command is: "N" (a thrust, turned into a propeller speed by eq 26) or
             "rpm" (the propeller speed itself).
         name: the vehicle's name.
     """
 
-    vehicle: VehicleConstants = MICRO_AUV
-    added_mass: tuple[float, ...] = field(default=())
-    linear_damping: tuple[float, ...] = field(default=())
-    quadratic_damping: tuple[float, ...] = field(default=())
-    fin_lift_kg_m: float = 9.64 * (MICRO_AUV.length_m / REMUS_LENGTH_M) ** 2
-    fin_x_m: float = -0.638 * MICRO_AUV.length_m / REMUS_LENGTH_M
-    prop_diameter_m: float = 0.12
-    k_t: float = 0.30
-    k_q: float = 0.05
-    prop_time_constant_s: float = 0.2
-    servo_time_constant_s: tuple[float, float] = (0.15, 0.15)
-    servo_rate_rad_s: tuple[float, float] = (math.radians(30.0), math.radians(30.0))
-    thrust_unit: str = "N"
-    name: str = "micro_auv"
+    vehicle: VehicleConstants
+    added_mass: tuple[float, ...]
+    linear_damping: tuple[float, ...]
+    quadratic_damping: tuple[float, ...]
+    fin_lift_kg_m: float
+    fin_x_m: float
+    prop_diameter_m: float
+    k_t: float
+    k_q: float
+    prop_time_constant_s: float
+    servo_time_constant_s: tuple[float, float]
+    servo_rate_rad_s: tuple[float, float]
+    thrust_unit: str
+    name: str
 
     def __post_init__(self) -> None:
-        if not self.added_mass:
-            object.__setattr__(self, "added_mass", _scaled(self.vehicle, "dot"))
-            object.__setattr__(self, "linear_damping", _scaled(self.vehicle, "lin"))
-            object.__setattr__(self, "quadratic_damping", _scaled(self.vehicle, "quad"))
         for name in ("added_mass", "linear_damping", "quadratic_damping"):
             values = getattr(self, name)
             if len(values) != 6 or not all(math.isfinite(v) and v >= 0 for v in values):
@@ -118,7 +106,7 @@ class HydroParams:
             values[key] = h.pop(key)
         primes: dict[str, float] = {}
         if convention == "sname_nondimensional":
-            for key in TABLE2:
+            for key in PRIMES:
                 if not isinstance(h.get(key), int | float):
                     raise VehicleFileError(f"{where}: hydrodynamics.{key}={h.get(key)!r}: expected a number")
                 primes[key] = float(h.pop(key))
@@ -176,7 +164,6 @@ class HydroParams:
     def as_dict(self) -> dict[str, object]:
         """Plain-JSON form for dataset headers."""
         return {
-            "table2_nondimensional": TABLE2,
             "added_mass": list(self.added_mass),
             "linear_damping": list(self.linear_damping),
             "quadratic_damping": list(self.quadratic_damping),
@@ -229,7 +216,7 @@ def _check_plausible(where: str, vehicle: Vehicle, values: dict[str, object], pr
                                    f"[{lo:g}, {hi:.4g}]{' ' + unit if unit else ''}")  # fmt: skip
 
 
-def _scaled(vehicle: VehicleConstants, kind: str, table: dict[str, float] = TABLE2) -> tuple[float, ...]:
+def _scaled(vehicle: VehicleConstants, kind: str, table: dict[str, float]) -> tuple[float, ...]:
     half_rho = 0.5 * vehicle.rho_kg_m3
     length, speed = vehicle.length_m, vehicle.speed_ref_m_s
     names = {
@@ -244,7 +231,3 @@ def _scaled(vehicle: VehicleConstants, kind: str, table: dict[str, float] = TABL
     }[kind]
     return tuple(-table[n] * (scale_translation if i < 3 else scale_rotation) for i, n in enumerate(names))
 
-
-# The built-in vehicle's parameters, from its file (runtime/vehicles/micro_auv.toml); a test holds them equal to
-# Table 2's scaling above.
-MICRO_AUV_HYDRO = HydroParams.from_vehicle(builtin("micro_auv"))

@@ -14,7 +14,7 @@ import numpy as np
 
 from runtime.missions import composite_sine
 from tools.sim.dynamics import steady_surge
-from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
+from tools.sim.params import HydroParams
 
 DEPTH_ENVELOPE_M = (1.0, 30.0)  # shallowest and deepest depth references (m): seven hull diameters under the surface
 
@@ -147,10 +147,9 @@ def plan_pitch_in_envelope(theta: np.ndarray, t: np.ndarray, speed_m_s: float, d
     return scale_ok * base
 
 
-def field_reference(family: Family, rng: np.random.Generator, t: np.ndarray,
+def field_reference(family: Family, rng: np.random.Generator, t: np.ndarray, hydro: HydroParams,
                     thrust_range: tuple[float, float] = FIELD_THRUST_N, depth0_m: float = 6.0,
-                    depth_envelope_m: tuple[float, float] = DEPTH_ENVELOPE_M,
-                    hydro: HydroParams = MICRO_AUV_HYDRO) -> np.ndarray:  # fmt: skip
+                    depth_envelope_m: tuple[float, float] = DEPTH_ENVELOPE_M) -> np.ndarray:  # fmt: skip
     """(T, 3) heading, pitch and thrust references of a field-profile (towing-tank) run.
 
     The run's constant thrust is drawn from thrust_range (the data generator gives each training run its own

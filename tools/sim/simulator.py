@@ -12,13 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_bridge.actuators import MICRO_AUV_ACTUATORS, ActuatorLimits
+from firmware_bridge.actuators import ActuatorLimits
 from runtime.integrators import rk4_step
 from runtime.kinematics import pitch_out_of_bounds, wrap_angles
 from runtime.vehicle import Vehicle
 from tools.sim import dynamics
 from tools.sim.dynamics import N_PLANT, S_ETA, S_FINS, S_NU, S_PROP
-from tools.sim.params import MICRO_AUV_HYDRO, HydroParams
+from tools.sim.params import HydroParams
 
 
 class SimulationError(ValueError):
@@ -58,8 +58,8 @@ class Simulator:
 
     def __init__(
         self,
-        hydro: HydroParams = MICRO_AUV_HYDRO,
-        limits: ActuatorLimits = MICRO_AUV_ACTUATORS,
+        hydro: HydroParams,
+        limits: ActuatorLimits,
         dt_plant_s: float = 0.05,
         free_surface: bool = False,
     ) -> None:
