@@ -43,6 +43,7 @@ def daemon(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[
 
 def test_sysid_flights_import_train_export_and_fly_mppi_on_the_remus(tmp_path: Path) -> None:
     tlogs = [tmp_path / f"sysid_{k}.tlog" for k in range(2)]
+    sent = 0
     with board_at_depth("--profile", "field", "--vehicle", "remus100", "--speed", str(SPEED)) as board:
         for seed, tlog in enumerate(tlogs):  # two flights, two segments: one to train on, one to test
             config = tmp_path / f"sysid_{seed}.toml"
@@ -50,9 +51,11 @@ def test_sysid_flights_import_train_export_and_fly_mppi_on_the_remus(tmp_path: P
             run = daemon("--config", str(config), "--controller", "pid", "--vehicle", "remus100", "--mission",
                          "sysid", "--duration", str(FLIGHT_S), "--port", board.path, "--tlog", str(tlog))  # fmt: skip
             assert run.returncode == 0, run.stderr
-            assert json.loads(run.stdout.splitlines()[-1])["failsafe_entries"] == 0
+            summary = json.loads(run.stdout.splitlines()[-1])
+            assert summary["failsafe_entries"] == 0 and summary["steps"] >= 0.9 * FLIGHT_S
+            sent += summary["commands_sent"]
         stats = board.stop()
-    assert stats["commands_applied"] >= 2 * FLIGHT_S
+    assert stats["commands_applied"] == sent  # every command the runtimes sent, a step a board second
 
     data = tmp_path / "flight.npz"
     assert import_log.main([*map(str, tlogs), "--vehicle", "remus100", "--out", str(data), "--val", "0", "--test",
