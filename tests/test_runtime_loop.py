@@ -223,7 +223,7 @@ def test_closed_loop_writes_a_valid_run_and_keeps_it_through_an_invalid_one(tmp_
 
     model = attitude_model(tmp_path)
     (tmp_path / "link.key").write_text(secrets.token_hex(32) + "\n")
-    cmd = [sys.executable, "-m", "tools.closed_loop", model.name, "--duration", "6", "--samples", "50",
+    cmd = [sys.executable, "-m", "tools.closed_loop", model.name, "--duration", "12", "--samples", "50",
            "--out-dir", "cl"]  # fmt: skip
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert run.returncode == 0, run.stderr
