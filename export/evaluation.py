@@ -84,8 +84,8 @@ def noise_levels(header: dict[str, Any]) -> dict[str, float]:
         for n in ("p", "q", "r"):
             noise[n] = sigma
     if header.get("profile") == "dvl" and _number(g.get("dvl_noise_m_s"), 0.0):
-        # the DVL's readings in the window of the line fit (5 at 5 Hz over 1 s), its bias whole
-        window, rate = g.get("derivative_window_s", 1.0), g.get("dvl_rate_hz", 5.0)
+        # the DVL's readings in the line fit's window, t_k ± dt/2 (5 at 5 Hz and dt 1 s), its bias whole
+        window, rate = header.get("dt_s", g.get("dt_s", 1.0)), g.get("dvl_rate_hz", 5.0)
         n_avg = 2 * int(window * rate / 2) + 1 if _number(window, 0.0) and _number(rate, 1e-9) else 1
         sigma = math.hypot(g["dvl_noise_m_s"] / math.sqrt(n_avg), g.get("dvl_bias_m_s", 0.0))
         for n in ("u", "v", "w"):

@@ -42,7 +42,7 @@ from export.fossen import FossenField
 from runtime.integrators import rk4_step
 from runtime.kinematics import attitude_rate, eta_rate
 from runtime.state import ACTION_NAMES, NU_NAMES, TAU_NAMES
-from runtime.vehicle import Vehicle, builtin
+from runtime.vehicle import Vehicle
 
 VARIANTS = ("6dof", "attitude")
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU, "silu": nn.SiLU, "softplus": nn.Softplus}
@@ -180,7 +180,9 @@ class Pinn(nn.Module):
     ) -> None:
         super().__init__()
         self.config = config
-        self.vehicle = vehicle or builtin("micro_auv")
+        if vehicle is None:
+            raise ValueError("Pinn: vehicle: required (the vehicle file the model is of; no default vehicle)")
+        self.vehicle = vehicle
         self.body = self.vehicle.body
         c = config
         self.net: nn.Sequential | None = None

@@ -54,7 +54,7 @@ from export.checkpoint import Checkpoint, CheckpointError, save_checkpoint
 from export.model import Pinn, PinnConfig
 from export.physics import implied_tau, physics_loss
 from runtime.cli import Progress
-from runtime.dataset import Dataset
+from runtime.dataset import VELOCITY_PROFILES, Dataset
 from runtime.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
@@ -199,9 +199,6 @@ class Trajectories:
     nu_dot: np.ndarray
     angle_index: tuple[int, ...]
     x_true: np.ndarray | None = None
-
-
-VELOCITY_PROFILES = ("simulation", "dvl")  # datasets with u, v, w: a 6dof model trains on them
 
 
 def trajectories(ds: Dataset, split: str, variant: str) -> Trajectories:

@@ -1,6 +1,6 @@
 """The runtime's side of the link to the actuator board: telemetry records in, actuator commands out.
 
-    with RuntimeLink(LinkConfig(port="/dev/ttyS1")) as link:
+    with RuntimeLink(LinkConfig(port="/dev/ttyS1", limits=vehicle.actuators)) as link:
         while True:
             record = link.read_state(timeout_s=0.2)      # TelemetryRecord or None
             ...

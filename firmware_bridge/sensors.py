@@ -85,9 +85,10 @@ class Dvl:
     """The DVL of n vehicles at once (the board has one, auv-datagen a batch), read every `config.period_s`.
 
     Each `read` draws the same random numbers whatever the readings' validity (a dropout does not shift the
-    stream), so a seed gives the same noise on the board and offline. The dead-reckoned position integrates
-    the last valid velocity, rotated to NED with the attitude the INS gave at its reading, over the time to the
-    next reading (held through a dropout: there the drift grows).
+    stream): a seed gives the same readings for the same vehicles read at the same times (one model, the same
+    statistics on the board and offline; the draws themselves differ between a batch of n and a single vehicle).
+    The dead-reckoned position integrates the last valid velocity, rotated to NED with the attitude the INS gave
+    at its reading, over the time to the next reading (held through a dropout: there the drift grows).
     """
 
     def __init__(self, config: DvlConfig, n: int = 1) -> None:

@@ -64,17 +64,19 @@ ACTION_REFERENCES = ("trim", "zero")
 UINT32_MAX = 2**32 - 1
 _GCS_URL = re.compile(r"^(udpin|udpout):([A-Za-z0-9._-]+):(\d{1,5})$")
 
-# Q_s of eq (24) per model variant when [controller] q_s is not set (the daemon's default_weights; a test holds them
-# equal): attitude [φ, θ, ψ (1/rad²), p, q, r (s²/rad²)]; 6dof [x, y, z (1/m²), φ, θ, ψ, u, v, w, p, q, r].
-def tuned_fin_max_rad() -> float:
-    """The fin range the default weights and noise were tuned for (`runtime.vehicle.tuned_on`'s)."""
-    return float(tuned_on().actuators.fin_max_rad.min())
-
-
+# Q_s of eq (24) per model variant when [controller] q_s is not set (the daemon's default_weights calls
+# ControllerSettings.weights): attitude [φ, θ, ψ (1/rad²), p, q, r (s²/rad²)]; 6dof [x, y, z (1/m²), φ, θ, ψ, u, v,
+# w, p, q, r].
 DEFAULT_Q_S = {
     "attitude": (2.0, 20.0, 20.0, 0.0, 5.0, 5.0),
     "6dof": (0.0, 0.0, 2.0, 2.0, 5.0, 20.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0),
 }
+
+
+def tuned_fin_max_rad() -> float:
+    """The fin range the default weights and noise were tuned for (`runtime.vehicle.tuned_on`'s)."""
+    return float(tuned_on().actuators.fin_max_rad.min())
+
 
 
 class ConfigFileError(ValueError):

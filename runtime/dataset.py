@@ -119,6 +119,7 @@ SPLITS = ("train", "val", "test")  # val: validation trajectories for model sele
 # A vehicle at the surface has its centre within a hull radius (0.07 m) of it, and the depth gauge's noise is a few
 # cm; a depth above −0.5 m (a third of the hull's length out of the water) is a plant that flew, not a measurement.
 SURFACE_TOLERANCE_M = 0.5
+VELOCITY_PROFILES = ("simulation", "dvl")  # the profiles with u, v, w (a 6dof model trains on them)
 # where each profile keeps depth z (m)
 DEPTH_FIELD = {"simulation": ("eta", 2), "dvl": ("eta", 2), "field": ("depth", None)}
 

@@ -18,6 +18,7 @@ from runtime.daemon import STEP_LOG_FIELDS, default_weights
 from runtime.mppi import Mppi, MppiConfig
 from runtime.vehicle import builtin, load_vehicle
 from tests.board_fixtures import ROOT
+from tests.vehicles import MICRO
 from tools.closed_loop import metrics, read_csv_columns, true_states
 from tools.oracle_runtime import OracleScore
 from tools.sim.simulator import Simulator
@@ -138,7 +139,8 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
     from tools import horizon_error
 
     torch.manual_seed(0)
-    ckpt = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8)),
+    ckpt = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8),
+                                                   vehicle=MICRO),
                            dataset={}, train_config={}, epoch=0)  # fmt: skip
     out = tmp_path / "h.json"
     assert horizon_error.main([str(tmp_path / "cl"), str(ckpt), "--horizon", "3", "--out", str(out)]) == 0
@@ -149,7 +151,8 @@ def test_the_baselines_fly_without_a_model_and_say_what_they_need(tmp_path: Path
     # a model of another variant, or (by the run.json auv-closed-loop wrote) of another vehicle: refused in one line
     flew = json.loads((tmp_path / "cl" / "run.json").read_text())
     assert flew["vehicle"] == "micro_auv" and flew["controller"] == "pid" and flew["seed"] == 0
-    six = save_checkpoint(tmp_path / "six.pt", Pinn(PinnConfig(variant="6dof", hidden_layers=1, width=8)),
+    six = save_checkpoint(tmp_path / "six.pt", Pinn(PinnConfig(variant="6dof", hidden_layers=1, width=8),
+                                                    vehicle=MICRO),
                           dataset={}, train_config={}, epoch=0)  # fmt: skip
     remus = save_checkpoint(tmp_path / "remus.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8),
                                                         vehicle=builtin("remus100")), dataset={}, train_config={},

@@ -43,6 +43,7 @@ from tools.fault_port import FaultConfig, FaultyPort
 # The options and inputs the issue found taken, or crashing, or failing only after the pty path was printed.
 BAD_OPTIONS = [
     (["--initial-speed", "1000"], "--initial-speed 1000: expected"),
+    (["--profile", "dvl", "--dvl-rate", "0.5"], "--dvl-rate 0.5: fewer than one reading in the 1 board s"),
     (["--initial-speed", "1e20"], "--initial-speed 1e20: expected"),
     (["--initial-speed=-1e9"], "--initial-speed -1e9: expected"),
     (["--initial-thrust", "1e6"], "--initial-thrust 1e6: expected"),

@@ -76,6 +76,7 @@ def test_auv_runs_every_tool_as_a_subcommand_in_the_workflows_order(capsys: pyte
     order = [text.index(f"  {name} ") for name in ("datagen", "import", "train", "eval", "export", "board",
                                                   "runtime", "fly")]  # fmt: skip
     assert order == sorted(order) and "  bench link " in text and "  study ablation " in text
+    assert auv.main(["bench", "--help"]) == 0 and "  link " in capsys.readouterr().out  # a group lists its own
     for argv, message in ((["nope"], "auv: error: 'nope' is not a subcommand: expected one of vehicle, datagen"),
                           (["bench"], "auv: error: auv bench nothing: expected one of datagen"),
                           ([], "auv: error: a subcommand is needed")):  # fmt: skip

@@ -141,7 +141,7 @@ def test_eigen_linearises_a_trained_model(small_dataset: Path, tmp_path: Path, c
     from export.model import Pinn, PinnConfig
 
     torch.manual_seed(0)
-    ckpt = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8)), dataset={},
+    ckpt = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8), vehicle=MICRO), dataset={},
                            train_config={}, epoch=0)  # fmt: skip
     assert eigen.main([str(small_dataset), str(ckpt), "--substeps", "1"]) == 0
     out = capsys.readouterr().out

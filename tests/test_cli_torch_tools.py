@@ -45,7 +45,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     no_test = {**sim.header, "split": {**sim.header["split"], "test": []}}
     paths["no_test"] = save_dataset(Dataset(header=no_test, arrays=sim.arrays), d / "no_test.npz")
     torch.manual_seed(0)
-    paths["ckpt"] = save_checkpoint(d / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8)),
+    paths["ckpt"] = save_checkpoint(d / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8), vehicle=MICRO),
                                     dataset={"sha256": sim.content_sha256}, train_config={}, epoch=3)  # fmt: skip
     for suffix in ("pt", "npz"):
         paths[f"text_{suffix}"] = d / f"text.{suffix}"
@@ -319,7 +319,8 @@ def test_eval_failure_leaves_good_scores_and_plots(files: dict[str, Path], tmp_p
     assert evaluate.main([str(files["text_pt"]), *argv[1:]]) == 2
     assert listing(tmp_path) == good
     monkeypatch.undo()
-    attitude = save_checkpoint(tmp_path / "att.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8)),
+    attitude = save_checkpoint(tmp_path / "att.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8),
+                                                         vehicle=MICRO),
                                dataset={}, train_config={}, epoch=0)  # fmt: skip
     with caplog.at_level("WARNING"):  # a header with gyro noise but no derivative_window_s (a KeyError before)
         assert evaluate.main([str(attitude), str(files["no_window"])]) == 0

@@ -30,7 +30,7 @@ def members(n: int, config: PinnConfig = CFG) -> list[Pinn]:
         torch.manual_seed(seed)
         out.append(Pinn(config, in_mean=0.1 * torch.randn(config.n_in), in_std=0.5 + torch.rand(config.n_in),
                         out_mean=0.01 * torch.randn(config.n_out),
-                        out_std=0.01 + 0.05 * torch.rand(config.n_out)).eval())  # fmt: skip
+                        out_std=0.01 + 0.05 * torch.rand(config.n_out), vehicle=MICRO).eval())  # fmt: skip
     return out
 
 
@@ -42,7 +42,7 @@ def test_ensemble_is_the_mean_of_its_members() -> None:
         torch.testing.assert_close(e.rate(x, a, a), torch.stack([m.rate(x, a, a) for m in ms]).mean(0))
         assert not torch.allclose(e.step(x, a, a), ms[0].step(x, a, a))
     with pytest.raises(ConfigError, match="member 1 has another configuration"):
-        PinnEnsemble([ms[0], Pinn(PinnConfig(variant="attitude", hidden_layers=3, width=16))])
+        PinnEnsemble([ms[0], Pinn(PinnConfig(variant="attitude", hidden_layers=3, width=16), vehicle=MICRO)])
 
 
 def test_ensemble_checkpoint_round_trip(tmp_path: Path) -> None:

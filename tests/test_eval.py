@@ -90,7 +90,8 @@ def test_eval_cli_runs_and_plots(sim_ds, tmp_path, capsys):
 
     path = save_dataset(sim_ds, tmp_path / "sim.npz")
     torch.manual_seed(0)
-    ck = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8)), dataset={}, train_config={},
+    ck = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8),
+                                                 vehicle=MICRO), dataset={}, train_config={},
                          epoch=0)  # fmt: skip
     argv = [str(ck), str(path), "--out-dir", str(tmp_path / "plots"), "--out", str(tmp_path / "s.json")]
     assert eval_cli.main(argv) == 0
@@ -151,7 +152,8 @@ def test_eval_cli_reports_ran_away_and_envelope(sim_ds, tmp_path, capsys):
 
     path = save_dataset(sim_ds, tmp_path / "sim.npz")
     torch.manual_seed(0)
-    ck = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8)), dataset={}, train_config={},
+    ck = save_checkpoint(tmp_path / "m.pt", Pinn(PinnConfig(hidden_layers=1, width=8),
+                                                 vehicle=MICRO), dataset={}, train_config={},
                          epoch=0)  # fmt: skip
     assert eval_cli.main([str(ck), str(path), "--out", str(tmp_path / "s.json")]) == 0
     out = capsys.readouterr().out

@@ -43,7 +43,8 @@ def random_pinn(variant: str, seed: int = 0, **overrides: object) -> Pinn:
     torch.manual_seed(seed)
     c = PinnConfig(variant=variant, hidden_layers=2, width=16, **overrides)  # type: ignore[arg-type]
     pinn = Pinn(c, in_mean=0.1 * torch.randn(c.n_in), in_std=0.5 + torch.rand(c.n_in),
-                out_mean=0.01 * torch.randn(c.n_out), out_std=0.01 + 0.1 * torch.rand(c.n_out))  # fmt: skip
+                out_mean=0.01 * torch.randn(c.n_out), out_std=0.01 + 0.1 * torch.rand(c.n_out),
+                    vehicle=MICRO)  # fmt: skip
     return pinn.eval()
 
 
@@ -235,7 +236,7 @@ def test_channel_layout_is_as_precise_as_torch_with_trained_like_scaling(dataset
     for name in ("cos_phi", "cos_theta"):  # σ at fit_scaling's floor, as a longer run of small roll and pitch gives
         i = config.input_names.index(name)
         in_mean[i], in_std[i] = 0.9995, 1e-3
-    pinn = Pinn(config, in_mean, in_std, out_mean, out_std).eval()
+    pinn = Pinn(config, in_mean, in_std, out_mean, out_std, vehicle=MICRO).eval()
     path = export_graph(pinn, "rollout", tmp_path / "r.onnx", ExportConfig(horizon=6), PROVENANCE)
     errors = verify_graph(pinn, "rollout", path, ExportConfig(horizon=6), recorded_samples(dataset_path, "6dof"))
     assert errors["dataset/states"] <= 1e-5 and errors["dataset/costs"] <= 1e-5, errors

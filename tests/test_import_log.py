@@ -472,7 +472,11 @@ def test_dvl_velocities_in_a_tlog_import_to_the_truth(tmp_path: Path, remus: Veh
         run([tmp_path / "lpn.tlog", plain], remus)
     odd = write_flight(tmp_path / "odd.tlog", remus, Flight(duration_s=60.0, dvl="odometry-frame"))
     with pytest.raises(FlightLogError, match=r"odd.tlog: ODOMETRY velocities in frame 20 \(child_frame_id\)"):
-        run([odd], remus)
+        run([odd], remus, profile="dvl")
+    for profile in ("auto", "field"):  # the attitude of such a log still imports; its velocities are not used
+        res = run([odd], remus, profile=profile)
+        assert res.dataset.profile == "field"
+    assert any("ODOMETRY velocities in frame 20" in n for n in run([odd], remus).dataset.header["import"]["notes"])
 
 
 def test_a_dvl_dropout_cuts_the_segment(tmp_path: Path, remus: Vehicle) -> None:
@@ -628,3 +632,21 @@ def test_a_recorded_board_flight_imports(tmp_path: Path) -> None:
     # the board announced its vehicle (AUTOPILOT_VERSION uid) in the log: another --vehicle is refused
     with pytest.raises(FlightLogError, match="flown by a board set for another vehicle .* than --vehicle remus100"):
         import_logs([path], builtin("remus100"), ImportConfig(min_segment_s=5.0, n_val=0, n_test=1))
+
+
+def test_a_truth_log_gives_the_true_state_and_an_ambiguous_one_is_refused(tmp_path: Path, remus: Vehicle) -> None:
+    from tools.board_emulator import TRUTH_COLUMNS
+
+    log = write_flight(tmp_path / "f.tlog", remus, Flight(duration_s=100.0, dvl="lpn"))
+    t = np.arange(0.0, 100.0, 0.05)
+    x = truth(t)
+    rows = np.column_stack([t, 0.1 * t, np.zeros_like(t), x[:, 6], x[:, :3], body_velocity(t), x[:, 3:6]])
+    once, twice = tmp_path / "truth.csv", tmp_path / "truth2.csv"
+    for path, table in ((once, rows), (twice, np.vstack([rows, rows]))):  # twice: a restarted board appended
+        np.savetxt(path, table, delimiter=",", header=",".join(TRUTH_COLUMNS), comments="", fmt="%.9g")
+    ds = run([log], remus, truth_logs=(once,)).dataset
+    tb = board_times(run([log], remus))
+    np.testing.assert_allclose(ds["nu_true"].reshape(-1, 6)[:, :3], body_velocity(tb), atol=1e-6)
+    np.testing.assert_allclose(ds["eta_true"].reshape(-1, 6)[:, 2], truth(tb)[:, 6], atol=1e-6)
+    with pytest.raises(FlightLogError, match=r"--truth-log .*truth2.csv: 2 stretches of it .* cover board time"):
+        run([log], remus, truth_logs=(twice,))

@@ -28,6 +28,7 @@ from runtime.onnx_model import (
     SessionConfig,
     open_model,
 )
+from tests.vehicles import MICRO
 
 H = 2
 
@@ -35,7 +36,7 @@ H = 2
 @pytest.fixture(scope="module")
 def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     torch.manual_seed(0)
-    pinn = Pinn(PinnConfig(variant="attitude", hidden_layers=2, width=8)).eval()
+    pinn = Pinn(PinnConfig(variant="attitude", hidden_layers=2, width=8), vehicle=MICRO).eval()
     out = tmp_path_factory.mktemp("models")
     cfg = ExportConfig(horizon=H)
     return {k: export_graph(pinn, k, out / f"{k}.onnx", cfg, Provenance()) for k in ("dynamics", "rollout")}
@@ -129,7 +130,8 @@ def test_config_validation() -> None:
 
 def test_shards_score_like_one_session(files: dict[str, Path]) -> None:
     torch.manual_seed(0)
-    pinn = Pinn(PinnConfig(variant="attitude", hidden_layers=2, width=8)).eval()  # the model of the fixture
+    pinn = Pinn(PinnConfig(variant="attitude", hidden_layers=2, width=8),
+                vehicle=MICRO).eval()  # the model of the fixture
     c = rollout_cases(pinn, H, 37, seed=1, recorded=None)[0].feeds
     w = CostWeights(tuple(c["q_s"].tolist()), tuple(c["q_a"].tolist()), tuple(c["q_v"].tolist()))
     args = (c["x0"], c["actions"], c["reference"], c["a_prev"], w)

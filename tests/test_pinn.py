@@ -65,7 +65,7 @@ def test_torch_rk4_rollout_matches_numpy_simulator(substeps):
     s[:, 12:14] = cmd[:, 1:3]  # fins at the command and the propeller at speed: both stay put
     s[:, 14] = propeller_speed_for_thrust(cmd[:, 0], MICRO_HYDRO)
     s[:, 3:6] = rng.uniform(-0.2, 0.2, (b, 3))
-    model = SimulatorFieldPinn(PinnConfig(substeps=substeps)).double()
+    model = SimulatorFieldPinn(PinnConfig(substeps=substeps), vehicle=MICRO).double()
     x = torch.as_tensor(s[:, 0:12].copy())
     a = torch.as_tensor(cmd)
     for _ in range(20):
@@ -78,7 +78,7 @@ def test_torch_rk4_rollout_matches_numpy_simulator(substeps):
 
 def test_attitude_variant_rate_uses_eq3():
     torch.manual_seed(0)
-    m = Pinn(PinnConfig(variant="attitude"))
+    m = Pinn(PinnConfig(variant="attitude"), vehicle=MICRO)
     x = torch.tensor([[0.1, -0.2, 1.0, 0.05, -0.02, 0.1]])
     a = torch.tensor([[15.0, 0.1, -0.1]])
     xdot = m.rate(x, a, a)
@@ -91,7 +91,7 @@ def test_attitude_variant_rate_uses_eq3():
 
 def test_nu_dot_from_tau_satisfies_eq_8_9_by_construction():
     torch.manual_seed(0)
-    m = Pinn(PinnConfig(nu_dot_from_tau=True), out_std=torch.full((12,), 3.0))
+    m = Pinn(PinnConfig(nu_dot_from_tau=True), out_std=torch.full((12,), 3.0), vehicle=MICRO)
     x = torch.randn(16, 12) * 0.3
     a = torch.randn(16, 3)
     with torch.no_grad():
@@ -116,7 +116,8 @@ def test_config_validation_and_names():
 
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(1)
-    m = Pinn(PinnConfig(hidden_layers=2, width=8), in_mean=torch.arange(16.0), in_std=torch.full((16,), 2.0))
+    m = Pinn(PinnConfig(hidden_layers=2, width=8), in_mean=torch.arange(16.0), in_std=torch.full((16,), 2.0),
+             vehicle=MICRO)
     path = save_checkpoint(tmp_path / "m.pt", m, dataset={"sha256": "abc"}, train_config={"epochs": 3}, epoch=3,
                            history=[{"loss": 1.0}])  # fmt: skip
     ck = load_checkpoint(path, variant="6dof")
@@ -127,7 +128,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 
 def test_corrupt_or_wrong_checkpoint_refused(tmp_path):
-    m = Pinn(PinnConfig(hidden_layers=1, width=4))
+    m = Pinn(PinnConfig(hidden_layers=1, width=4), vehicle=MICRO)
     good = save_checkpoint(tmp_path / "m.pt", m, dataset={}, train_config={}, epoch=0)
     truncated = tmp_path / "trunc.pt"
     truncated.write_bytes(good.read_bytes()[:200])

@@ -22,7 +22,7 @@ from runtime.mppi import Mppi, MppiConfig
 from runtime.vehicle import builtin
 from tests.board_fixtures import ROOT, running_board
 from tests.test_onnx_model import version_2
-from tests.vehicles import MICRO_LIMITS
+from tests.vehicles import MICRO, MICRO_LIMITS
 
 DEG = math.pi / 180
 
@@ -32,7 +32,7 @@ def attitude_model(tmp_path: Path) -> Path:
     torch.manual_seed(0)
     c = PinnConfig(variant="attitude", hidden_layers=2, width=16)
     pinn = Pinn(c, in_mean=torch.zeros(c.n_in), in_std=torch.ones(c.n_in), out_mean=torch.zeros(c.n_out),
-                out_std=torch.full((c.n_out,), 1e-3)).eval()  # fmt: skip
+                out_std=torch.full((c.n_out,), 1e-3), vehicle=MICRO).eval()  # fmt: skip
     return export_graph(pinn, "rollout", tmp_path / "att.rollout.onnx", ExportConfig(horizon=10), Provenance())
 
 

@@ -57,6 +57,10 @@ GROUPS = {
 EXIT_USAGE = 2
 
 
+class _GroupHelp(Exception):
+    """`auv GROUP --help`: the group's subcommands are listed."""
+
+
 def usage() -> str:
     names = [name for name, *_ in WORKFLOW] + [f"{g} {name}" for g, (_, entries) in GROUPS.items()
                                                 for name, *_ in entries]  # fmt: skip
@@ -79,6 +83,8 @@ def resolve(argv: list[str]) -> tuple[str, str, list[str]]:
         return (*table[head], rest)
     if head in GROUPS:
         entries = {name: (alias, target) for name, alias, target, _ in GROUPS[head][1]}
+        if rest[:1] in (["-h"], ["--help"]):
+            raise _GroupHelp(head)
         if not rest or rest[0] not in entries:
             what = f"'{rest[0]}'" if rest else "nothing"
             raise ValueError(f"auv {head} {what}: expected one of {', '.join(entries)}")
@@ -96,6 +102,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         alias, target, rest = resolve(args)
+    except _GroupHelp as group:
+        title, entries = GROUPS[str(group)]
+        print(f"usage: auv {group} NAME [OPTIONS]: {title}")
+        for name, alias, _, line in entries:
+            print(f"  {name:<12}{line}  ({alias})")
+        return 0
     except ValueError as exc:
         print(f"auv: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -115,7 +115,8 @@ def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
     else:
         torch.manual_seed(0)
         config = PinnConfig()
-        pinn = Pinn(config, *fit_scaling(config, trajectories(ds, "train", config.variant), ds.vehicle)).eval()
+        pinn = Pinn(config, *fit_scaling(config, trajectories(ds, "train", config.variant), ds.vehicle),
+                    vehicle=ds.vehicle).eval()  # fmt: skip
     profile_ok = pinn.config.variant == "attitude" or ds.profile in VELOCITY_PROFILES
     tr = trajectories(ds, "test", pinn.config.variant) if profile_ok else None
     recorded = {"x": tr.x[0], "a": tr.a[0], "a_prev": tr.a_prev[0]} if tr is not None else {}

@@ -46,7 +46,14 @@ from firmware_bridge.endpoint import (
     load_signing_state,
     save_signing_state,
 )
-from firmware_bridge.messages import ActuatorCommand, SensorProfile, TelemetryRecord, vehicle_uid, wrap_two_pi
+from firmware_bridge.messages import (
+    DVL_HOLD_S,
+    ActuatorCommand,
+    SensorProfile,
+    TelemetryRecord,
+    vehicle_uid,
+    wrap_two_pi,
+)
 from firmware_bridge.port import DEFAULT_BAUD, Port, PortError, SerialPort
 from firmware_bridge.sensors import DvlConfig, NoiseConfig
 from firmware_bridge.tlog import TlogWriter
@@ -368,6 +375,9 @@ def load_board_vehicle(spec: str) -> Vehicle:
 
 
 def _config(args: argparse.Namespace, vehicle: Vehicle) -> BoardConfig:
+    if args.profile == "dvl" and args.dvl_rate * DVL_HOLD_S < 1.0:
+        raise ValueError(f"--dvl-rate {args.dvl_rate:g}: fewer than one reading in the {DVL_HOLD_S:g} board s the "
+                         "runtime holds one for: its state would go stale between readings")  # fmt: skip
     noise = NoiseConfig(
         gyro_noise_rad_s=args.gyro_noise,
         gyro_bias_rad_s=args.gyro_bias,

@@ -43,6 +43,7 @@ from runtime.dataset import Dataset, DatasetError, make_dataset, save_dataset
 from runtime.kinematics import pitch_out_of_bounds, wrap_angles, wrap_pi
 from runtime.pid import AttitudePid, PidGains, PidMode
 from runtime.vehicle import Vehicle, load_vehicle, tuned_on
+from tools.import_log import line_fit  # the import's anti-alias filter: one implementation for flights and data
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust, steady_surge
 from tools.sim.params import HydroParams
 from tools.sim.references import FIELD_THRUST_N, Family, field_reference, simulation_reference
@@ -335,11 +336,10 @@ def _dvl_measurements(cfg: GeneratorConfig, ins: dict[str, np.ndarray], plant_et
     3 readings in the window the 3 nearest are fitted (auv-import cuts there instead: a dataset generated here is
     rectangular). North and east: the dead reckoning at t_k.
     """
-    from tools.import_log import line_fit  # the import's filter, one implementation
-
     b, n = ins["att"].shape[:2]
     every = int(round(1.0 / (cfg.dvl_rate_hz * cfg.dt_plant_s)))
-    idx = np.arange(0, plant_nu.shape[0], every)
+    half_window = int(round(cfg.derivative_window_s / (2 * cfg.dt_plant_s)))
+    idx = np.arange(0, (n - 1) * sub + half_window + 1, every)  # the rows the plant loop filled
     t_read = idx * cfg.dt_plant_s
     att_sigma = np.array([cfg.attitude_noise_rad, cfg.attitude_noise_rad, cfg.heading_noise_rad])
     dvl = Dvl(dataclasses.replace(cfg.dvl(), seed=seed), n=b)

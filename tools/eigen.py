@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.cli import OneLineParser, first_paragraph, float_arg, int_arg, run_main
-from runtime.dataset import Dataset, load_dataset
+from runtime.dataset import VELOCITY_PROFILES, Dataset, load_dataset
 from runtime.vehicle import builtin, load_vehicle
 from tools.sim.dynamics import N_PLANT, S_PROP, plant_rate, propeller_speed_for_thrust
 from tools.sim.params import HydroParams
@@ -205,7 +205,10 @@ def model_modes(ckpt_path: str, ds: Dataset, dt_s: float, eps: float = 1e-4) -> 
 def _run(args: argparse.Namespace) -> int:
     if args.data and args.data.endswith(".pt") and not args.model:
         raise ValueError(f"{args.data}: a checkpoint; give the dataset to linearise at first: auv-eigen DATA MODEL")
-    ds = load_dataset(args.data, profile="simulation") if args.data else None
+    ds = load_dataset(args.data) if args.data else None
+    if ds is not None and ds.profile not in VELOCITY_PROFILES:
+        raise ValueError(f"{args.data}: profile {ds.profile!r}: linearising along the data needs u, v, w "
+                         f"({' or '.join(VELOCITY_PROFILES)})")  # fmt: skip
     vehicle = load_vehicle(args.vehicle) if args.vehicle else (ds.vehicle if ds else builtin("micro_auv"))
     hp = HydroParams.from_vehicle(vehicle)
     thrust_max_n = hp.thrust_force_max_n(vehicle.actuators.thrust_max)

@@ -79,6 +79,7 @@ class SourceReport:
     frames: Counter[str] = field(default_factory=Counter)  # tlog frames / CSV rows, by kind
     samples: Counter[str] = field(default_factory=Counter)  # samples dropped, by reason
     cuts: Counter[str] = field(default_factory=Counter)  # places a segment was cut, by reason
+    readings: Counter[str] = field(default_factory=Counter)  # good readings kept, by stream (the DVL's)
     notes: list[str] = field(default_factory=list)
 
     def note(self, text: str) -> None:
@@ -111,6 +112,7 @@ class RawRun:
     t_vel: np.ndarray | None = None
     vel: np.ndarray | None = None
     pos: np.ndarray | None = None
+    vel_error: str | None = None  # why the log's velocities cannot be used (a frame neither body nor NED)
 
 
 @dataclass(frozen=True)
@@ -408,13 +410,18 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
         if has["HEARTBEAT"]:
             states = [(t, None if m.system_status == mavlink2.MAV_STATE_ACTIVE else _state_name(m.system_status),
                        int(m.custom_mode)) for t, m in streams["HEARTBEAT"][r]]  # fmt: skip
-        t_vel, vel, pos = _tlog_velocities(streams, r, bt[sel], values[sel], path, velocity_kind)
+        try:
+            t_vel, vel, pos = _tlog_velocities(streams, r, bt[sel], values[sel], path, velocity_kind)
+            vel_error = None
+        except FlightLogError as exc:  # refused only where the dvl profile needs the velocities
+            t_vel = vel = pos = None
+            vel_error = str(exc)
         runs.append(RawRun(
             t_att=bt[sel], att=values[sel],
             t_depth=np.array([t for t, _ in dep]), depth=np.array([d for _, d in dep]),
             t_cmd=np.array([t for t, _ in cmd]), cmd=np.array([c for _, c in cmd]).reshape(-1, 3),
             t_fins=None if raw is None else raw[:, 0], fins=run_fins, states=states,
-            t_vel=t_vel, vel=vel, pos=pos,
+            t_vel=t_vel, vel=vel, pos=pos, vel_error=vel_error,
         ))  # fmt: skip
     return runs
 
@@ -680,7 +687,7 @@ def run_segments(run: RawRun, vehicle: Vehicle, dt: float, report: SourceReport,
                                            (np.abs(v_raw) > MAX_SPEED_M_S).any(1))], report)  # fmt: skip
             t_v, vel = t_raw[v_good], v_raw[v_good]
             pos = run.pos[v_good] if run.pos is not None else np.full((t_v.size, 2), math.nan)
-            report.frames["velocity readings"] += int(t_v.size)
+            report.readings["velocity"] += int(t_v.size)
             _check_body_frame(vel, report.path)
             inv += bad + _gaps(t_v, dt, "DVL velocity missing")
     if run.states is not None:
@@ -890,12 +897,10 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
     for s, (runs, report) in enumerate(zip(sources, reports, strict=True)):
         for r, run in enumerate(runs):
             segments += run_segments(run, vehicle, dt, report, s, r, profile)
-        if profile == "dvl" and not report.frames["velocity readings"]:
+        if profile == "dvl" and not report.readings["velocity"]:
             raise FlightLogError(f"{report.path}: no valid DVL velocity in the whole log "
                                  f"({_velocity_stream(report)}): the DVL dropped out throughout, or its readings are "
                                  "all bad")  # fmt: skip
-    if truths:
-        segments = [_with_truth(g, truths[g.source], cfg.truth_logs[g.source], profile) for g in segments]
     min_n = int(math.ceil(cfg.min_segment_s / dt - 1e-9))
     kept = [g for g in segments if g.n >= min_n]
     dropped: Counter[str] = Counter()
@@ -911,6 +916,8 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
     dropped["shorter than --segment-length"] = len(too_short)
     short_s += dt * sum(g.n for g in too_short)
     kept = [g for g in kept if g.n >= length]
+    if truths:  # the plant's truth for what is kept (a dropped short stretch needs none)
+        kept = [_with_truth(g, truths[g.source], cfg.truth_logs[g.source], profile) for g in kept]
     if not kept:
         raise FlightLogError(f"no segment of at least --segment-length {cfg.segment_length_s:g} s")
     n_fit = cfg.n_val + cfg.n_test
@@ -939,11 +946,15 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
     arrays = {k: np.stack([p[k] for p in pieces]) for k in pieces[0]}
     velocity_noise = None
     if stats:
-        n_med, s2 = float(np.median(stats["_dvl_readings"])), float(np.nanmedian(stats["_dvl_sum_tau2"]))
+        n_med = float(np.median(stats["_dvl_readings"]))
+        finite = stats["_dvl_sum_tau2"][np.isfinite(stats["_dvl_sum_tau2"])]
+        s2 = float(np.median(finite)) if finite.size else None
         velocity_noise = {
             "readings_per_sample_median": n_med, "sum_tau2_s2_median": s2,
-            "u_v_w": f"σ/√n: {1 / math.sqrt(n_med):.3g} σ for the median n = {n_med:g} readings of white DVL noise σ",
-            "u_v_w_dot": f"σ/√Σ(τ − τ̄)²: {1 / math.sqrt(s2):.3g} σ per s for the median Σ(τ − τ̄)² = {s2:.3g} s²",
+            "u_v_w": f"σ/√n: {1 / math.sqrt(max(n_med, 1.0)):.3g} σ for the median n = {n_med:g} readings of white "
+                     "DVL noise σ",
+            "u_v_w_dot": (f"σ/√Σ(τ − τ̄)²: {1 / math.sqrt(s2):.3g} σ per s for the median Σ(τ − τ̄)² = {s2:.3g} s²"
+                          if s2 else "at most one reading a window: the slopes come from the nearest three readings"),
             "bias": "a constant DVL bias passes whole into u, v, w and not into their slopes"}  # fmt: skip
 
     def total(attr: str) -> dict[str, int]:
@@ -957,7 +968,9 @@ def import_logs(paths: Sequence[Path], vehicle: Vehicle, cfg: ImportConfig) -> I
         "sources": [{"file": str(r.path), "sha256": r.sha256, "format": r.format, "bytes": r.path.stat().st_size,
                      "frames": {k: int(v) for k, v in sorted(r.frames.items()) if v},
                      "samples_dropped": {k: int(v) for k, v in sorted(r.samples.items()) if v},
-                     "cuts": {k: int(v) for k, v in sorted(r.cuts.items()) if v}} for r in reports],  # fmt: skip
+                     "cuts": {k: int(v) for k, v in sorted(r.cuts.items()) if v},
+                     "readings": {k: int(v) for k, v in sorted(r.readings.items()) if v}}
+                    for r in reports],  # fmt: skip
         "settings": {"dt_s": dt, "min_segment_s": cfg.min_segment_s, "segment_length_s": length * dt,
                      "segment_length_rule": "--segment-length" if cfg.segment_length_s is not None
                      else "the shortest kept segment", "val": cfg.n_val, "test": cfg.n_test,
@@ -992,11 +1005,17 @@ def _profile_of(paths: Sequence[Path], sources: list[list[RawRun]], reports: lis
     """The dataset's profile: --profile, or dvl where every log holds body velocities (auto); FlightLogError for a
     log that lacks what the profile needs, naming the stream."""
     has = [any(run.vel is not None for run in runs) for runs in sources]
+    errors = [next((run.vel_error for run in runs if run.vel_error), None) for runs in sources]
     if given == "field":
         return "field"
     if given == "auto" and not any(has):
+        for report, error in zip(reports, errors, strict=True):
+            if error:
+                report.note(f"{error.split(': ', 1)[-1]}: velocities not used, imported as the field profile")
         return "field"
-    for path, report, ok in zip(paths, reports, has, strict=True):
+    for path, report, ok, error in zip(paths, reports, has, errors, strict=True):
+        if error:
+            raise FlightLogError(error)
         if not ok:
             why = "--profile dvl needs them" if given == "dvl" else (
                 "the other logs have them; give --profile field to import the attitude only")
@@ -1033,7 +1052,11 @@ def _with_truth(g: Segment, truth: list[tuple[np.ndarray, np.ndarray]], path: Pa
     if not cover:
         raise FlightLogError(f"--truth-log {path}: no stretch of it covers board time {tk[0]:.2f}-{tk[-1]:.2f} s "
                              "(a truth log of another flight?)")  # fmt: skip
-    t, x = cover[-1][0], cover[-1][1].copy()
+    if len(cover) > 1:
+        raise FlightLogError(f"--truth-log {path}: {len(cover)} stretches of it (board restarts appended to one "
+                             f"file) cover board time {tk[0]:.2f}-{tk[-1]:.2f} s: give each board run its own truth "
+                             "log")  # fmt: skip
+    t, x = cover[0][0], cover[0][1].copy()
     x[:, 3:6] = np.unwrap(x[:, 3:6], axis=0)
     at = np.stack([np.interp(tk, t, x[:, i]) for i in range(x.shape[1])], 1)
     at[:, 3], at[:, 5] = wrap_pi(at[:, 3]), _wrap_2pi(at[:, 5])
@@ -1057,7 +1080,9 @@ def _summary(ds: Dataset, record: dict[str, Any], kept: list[Segment], dropped: 
         f = src["frames"]
         what = (f"{f.get('whole', 0)} frames" if src["format"] == "tlog" else f"{f.get('rows', 0)} rows")
         others = {k: v for k, v in f.items() if k not in ("whole", "rows", "truncated bytes")}
-        lines.append(f"{Path(src['file']).name} ({src['format']}): {what}" + (f"; {_counts(others)}" if others else ""))
+        readings = src.get("readings", {})
+        lines.append(f"{Path(src['file']).name} ({src['format']}): {what}" + (f"; {_counts(others)}" if others else "")
+                     + (f"; DVL velocity readings kept {readings['velocity']}" if readings.get("velocity") else ""))
     lines.append(f"cuts: {_counts(record['cuts'])}")
     lines.append(f"samples dropped: {_counts(record['dropped']['samples'])}")
     gone = {k: v for k, v in dropped.items() if v}
@@ -1118,12 +1143,12 @@ def _run(args: argparse.Namespace) -> int:
             raise FlightLogError(f"{p}: {what}")
         if p.resolve() == out.resolve():
             raise FlightLogError(f"--out {out}: is one of the logs")
+        _format_of(p, cfg.format)
     for p in cfg.truth_logs:
         if not p.is_file():
             raise FlightLogError(f"--truth-log {p}: no such file")
         if p.resolve() == out.resolve():
             raise FlightLogError(f"--out {out}: is one of the truth logs")
-        _format_of(p, cfg.format)
     vehicle = load_vehicle(args.vehicle)
     result = import_logs(paths, vehicle, cfg)
     for note in (n for r in result.reports for n in r.notes):

@@ -20,7 +20,7 @@ import numpy as np
 from export.evaluation import forecast, noise_levels, score
 from export.training import TrainingDataError, trajectories
 from runtime.cli import OneLineParser, fail, first_paragraph, int_arg
-from runtime.dataset import DatasetError, load_dataset
+from runtime.dataset import VELOCITY_PROFILES, DatasetError, load_dataset
 from runtime.integrators import rk4_step
 from runtime.kinematics import eta_rate
 from tools.sim.dynamics import control_forces, nu_dot
@@ -63,13 +63,15 @@ def _diverged(flags: np.ndarray, pred: np.ndarray) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(prog="auv-traps", description=first_paragraph(__doc__))
-    parser.add_argument("data", help="simulation-profile dataset (.npz)")
+    parser.add_argument("data", help="dataset with u, v, w (.npz; simulation or dvl profile)")
     parser.add_argument("--substeps", type=int_arg(1, 64), nargs="+", default=[1, 4], help="RK4 sub-steps per dt")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     np.seterr(over="ignore", invalid="ignore")  # a diverging forecast overflows on purpose; it is reported
     try:
-        ds = load_dataset(args.data, profile="simulation")  # the exact vector field needs u, v, w
+        ds = load_dataset(args.data)
+        if ds.profile not in VELOCITY_PROFILES:  # the exact vector field needs u, v, w
+            raise DatasetError(f"{args.data}: profile {ds.profile!r}, expected one of {', '.join(VELOCITY_PROFILES)}")
         test = trajectories(ds, "test", "6dof")
         hp = HydroParams.from_vehicle(ds.vehicle)
     except (DatasetError, TrainingDataError, ValueError, OSError) as exc:
