@@ -181,4 +181,4 @@ def test_traps_names_the_profile_it_needs(tmp_path: Path, capsys) -> None:  # ty
                                                   seed=1), MICRO), tmp_path / "field.npz")  # fmt: skip
     assert traps.main([str(field)]) == 2
     err = capsys.readouterr().err
-    assert "field.npz: profile 'field', expected 'simulation'" in err and "model" not in err
+    assert "field.npz: profile 'field', expected one of simulation, dvl" in err and "model" not in err
