@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from export.model import Pinn
-from export.training import Trajectories
+from export.trajectories import Trajectories
 
 log = logging.getLogger(__name__)
 

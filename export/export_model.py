@@ -50,6 +50,7 @@ import torch
 from export.checkpoint import load_checkpoint
 from export.model import Pinn
 from export.onnx_graphs import LAYOUTS, DynamicsGraph, LayoutError, RolloutGraph, rollout_graph
+from export.trajectories import TrainingDataError, trajectories
 from runtime.cli import OneLineParser, atomic_output, check_output_dir, int_arg, run_main
 from runtime.cost import angle_mask
 from runtime.dataset import load_dataset
@@ -416,8 +417,6 @@ def recorded_samples(dataset_path: str | Path, variant: str) -> dict[str, np.nda
     Only contiguous windows within one trajectory are used for rollouts: the first test trajectory is returned for
     those ("x", "a", "a_prev" of shape (T, ·)); the dynamics cases sample rows of it too.
     """
-    from export.training import TrainingDataError, trajectories  # training pulls the physics module; needed only here
-
     try:
         tr = trajectories(load_dataset(dataset_path), "test", variant)
     except TrainingDataError as exc:

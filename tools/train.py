@@ -30,14 +30,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from export.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from export.evaluation import evaluate, noise_levels
 from export.model import ACTIVATIONS, MODELS, Pinn, PinnConfig, PinnEnsemble
 from export.training import (
-    VELOCITY_PROFILES,
     TrainConfig,
     TrainConfigError,
     Trainer,
@@ -51,16 +49,13 @@ from export.training import (
 from runtime.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
 from runtime.dataset import Dataset, load_dataset
 from runtime.vehicle import check_pair
-from tools.eigen import analyse, jacobians, rk4_amplification
-from tools.sim.dynamics import N_PLANT, S_PROP, propeller_speed_for_thrust
+from tools.eigen import SUBSTEP_TOLERANCE, auto_substeps, choose_substeps, plant_modes  # noqa: F401 (re-exported)
 from tools.sim.params import HydroParams
 from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
 SHORT_EPOCHS = {"6dof": 60, "attitude": 150}
-SUBSTEP_TOLERANCE = 0.1
-MAX_AUTO_SUBSTEPS = 32
 
 
 def substeps_arg(text: str) -> str | int:
@@ -69,73 +64,6 @@ def substeps_arg(text: str) -> str | int:
 
 
 substeps_arg.__name__ = "'auto' or integer"
-
-
-def plant_modes(ds: Dataset) -> tuple[np.ndarray, str]:
-    """Eigenvalues (1/s, any shape) of the plant's modes, and where they came from.
-
-    From the vehicle file's [hydrodynamics] (the simulator linearised by tools.eigen) at every recorded train
-    sample of a simulation-profile dataset and at the cruise point (a field-profile one: the cruise point only);
-    without [hydrodynamics], from a least-squares fit ν̇ ≈ A ν + B (sin φ, sin θ, a, 1) over the train split: the
-    eigenvalues of A.
-    """
-    vehicle = ds.vehicle
-    if vehicle.hydrodynamics:
-        hp = HydroParams.from_vehicle(vehicle)
-        thrust = 0.5 * hp.thrust_force_max_n(vehicle.actuators.thrust.max)
-        lam_cruise, _ = analyse(thrust, ds.dt_s, (1,), hp)
-        if ds.profile not in VELOCITY_PROFILES:
-            return lam_cruise, f"vehicle file {vehicle.name} linearised at cruise ({thrust:.1f} N)"
-        d = ds.split("train")
-        s = np.zeros((d["t"].size, N_PLANT))
-        s[:, 0:6], s[:, 6:12], s[:, 12:14] = d["eta"].reshape(-1, 6), d["nu"].reshape(-1, 6), d["fins"].reshape(-1, 2)
-        if "thrust" in d:
-            s[:, S_PROP] = propeller_speed_for_thrust(d["thrust"].reshape(-1), hp)
-        else:
-            s[:, S_PROP] = hp.propeller_speed_command(d["action"][..., 0].reshape(-1))
-        lam = np.linalg.eigvals(jacobians(s, d["action"].reshape(-1, 3), hp))
-        return np.concatenate([lam.reshape(-1), lam_cruise]), (
-            f"vehicle file {vehicle.name} linearised at cruise and along {s.shape[0]} train samples")
-    d = ds.split("train")
-    if ds.profile in VELOCITY_PROFILES:
-        nu, nu_dot, att = d["nu"], d["nu_dot"], d["eta"][..., 3:5]
-    else:
-        nu, nu_dot, att = d["rates"], d["rates_dot"], d["att"][..., 0:2]
-    n = nu.shape[-1]
-    x = np.concatenate([nu.reshape(-1, n), np.sin(att).reshape(-1, 2), d["action"].reshape(-1, 3),
-                        np.ones((nu[..., 0].size, 1))], -1)  # fmt: skip
-    coef, *_ = np.linalg.lstsq(x, nu_dot.reshape(-1, n), rcond=None)
-    return np.linalg.eigvals(coef[:n].T), f"a linear fit of ν̇ on (ν, sin φ, sin θ, action) over {x.shape[0]} samples"
-
-
-def choose_substeps(lam: np.ndarray, dt_s: float, tolerance: float = SUBSTEP_TOLERANCE) -> int | None:
-    """The fewest RK4 sub-steps m of dt_s for which every decaying mode (Re λ < 0) of lam is inside RK4's stability
-    region, |R(hλ)| <= 1, and decays over dt_s to within `tolerance` of the exact e^{λ dt}: |R(hλ)^m − e^{λ dt}| <=
-    tolerance (h = dt_s / m); None past MAX_AUTO_SUBSTEPS. A growing mode sets no bound (it grows in any integrator
-    that is right)."""
-    lam = np.asarray(lam).reshape(-1)
-    lam = lam[lam.real < 0]
-    for m in range(1, MAX_AUTO_SUBSTEPS + 1):
-        r = rk4_amplification(dt_s / m * lam)
-        if lam.size == 0 or (np.abs(r).max() <= 1 + 1e-9 and np.abs(r**m - np.exp(lam * dt_s)).max() <= tolerance):
-            return m
-    return None
-
-
-def auto_substeps(ds: Dataset) -> tuple[int, dict[str, Any]]:
-    """`--substeps auto`: the sub-steps choose_substeps gives for the dataset's plant_modes, and the record kept
-    in the checkpoint."""
-    lam, source = plant_modes(ds)
-    m = choose_substeps(lam, ds.dt_s)
-    decaying = lam.reshape(-1)[lam.reshape(-1).real < 0]
-    fastest = complex(decaying[np.argmax(np.abs(decaying))]) if decaying.size else 0j
-    if m is None:
-        raise TrainConfigError(f"--substeps auto: the fastest decaying mode λ = {fastest:.3g} 1/s needs more than "
-                               f"{MAX_AUTO_SUBSTEPS} RK4 sub-steps per {ds.dt_s:g} s; give --substeps N")  # fmt: skip
-    record = {"substeps": m, "substeps_rule": f"auto: stable and |R^m - e^(λ dt)| <= {SUBSTEP_TOLERANCE}",
-              "modes_from": source, "fastest_decaying_mode": [fastest.real, fastest.imag],
-              "max_abs_h_lambda": abs(fastest) * ds.dt_s / m}  # fmt: skip
-    return m, record
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
