@@ -104,7 +104,8 @@ def _pytorch_mppi(pinn: Pinn, feeds: dict[str, np.ndarray], k: int, horizon: int
 def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
     """The model (a checkpoint's, or a random one of the default shape with the scaling fitted on a small simulated
     dataset, so that its outputs are of physical size) and recorded states and actions to roll out from."""
-    from export.training import VELOCITY_PROFILES, fit_scaling, trajectories
+    from export.training import fit_scaling, trajectories
+    from runtime.dataset import VELOCITY_PROFILES
     from tools.datagen import GeneratorConfig, generate
 
     # the checkpoint's vehicle, or the built-in micro-AUV for a random model
