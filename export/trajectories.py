@@ -14,7 +14,6 @@ class TrainingDataError(ValueError):
     """A dataset cannot train or evaluate this model: wrong profile for the variant, non-finite values, too short."""
 
 
-
 @dataclass(frozen=True)
 class Trajectories:
     """Rollout-ready arrays of one split, for one model variant.
@@ -26,8 +25,8 @@ class Trajectories:
             previous sample's action, and a_prev[:, 0] = a[:, 0]).
         nu_dot: (n, T, n_nu) derivative labels (true ν̇, or the rates' derivative from the measured gyro).
         angle_index: indices of x that are angles (wrapped differences).
-        x_true: x with the measured rates replaced by the true ones where the dataset carries them as
-            diagnostics (field profile), else None: for scoring against the truth, never for training.
+        x_true: the truth where the dataset carries it as diagnostics, else None: for scoring, never for training
+            (field profile: x with the measured rates replaced by the true ones; dvl: the true state).
     """
 
     x: np.ndarray

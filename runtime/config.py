@@ -49,7 +49,7 @@ from firmware_bridge.actuators import ActuatorLimits
 from runtime.cost import CostWeights, CostWeightsError
 from runtime.mppi import MppiConfig
 from runtime.state import N_ATT_STATE, N_STATE
-from runtime.vehicle import tuned_on
+from runtime.vehicle import tuned_fin_max_rad
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -71,11 +71,6 @@ DEFAULT_Q_S = {
     "attitude": (2.0, 20.0, 20.0, 0.0, 5.0, 5.0),
     "6dof": (0.0, 0.0, 2.0, 2.0, 5.0, 20.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0),
 }
-
-
-def tuned_fin_max_rad() -> float:
-    """The fin range the default weights and noise were tuned for (`runtime.vehicle.tuned_on`'s)."""
-    return float(tuned_on().actuators.fin_max_rad.min())
 
 
 

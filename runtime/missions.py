@@ -63,7 +63,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from firmware_bridge.actuators import ActuatorLimits
-from runtime.vehicle import tuned_on
+from runtime.vehicle import tuned_fin_max_rad
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -503,7 +503,7 @@ def sysid_plan(actuators: ActuatorLimits, *, seed: int = 0, duration_s: float = 
     root = actuators.thrust.unit == "rpm"
     thrusts = [(math.sqrt(f) if root else f) * actuators.thrust_max for f in (rng.uniform(*s) for s in strata)]
     thrusts = [thrusts[i] for i in rng.permutation(n_seg)]
-    authority = min(1.0, float(min(actuators.fin_max_rad)) / float(min(tuned_on().actuators.fin_max_rad)))
+    authority = min(1.0, float(min(actuators.fin_max_rad)) / tuned_fin_max_rad())
     t_all = np.arange(0.0, duration_s + 1e-9, dt_s)
     heading = np.zeros_like(t_all)
     pitch = np.zeros_like(t_all)

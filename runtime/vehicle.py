@@ -10,6 +10,7 @@ References:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -288,15 +289,17 @@ def builtin(name: str) -> Vehicle:
 
 
 TUNED_ON = "micro_auv"  # the paper's vehicle: the package's defaults were tuned on it (see tuned_on)
-_TUNED: Vehicle | None = None
 
 
+@functools.cache
 def tuned_on() -> Vehicle:
     """The built-in vehicle the package's defaults were tuned on, from its file: MPPI's fin weights and noise, the
     sysid mission's amplitudes and auv-datagen's references scale from its fin range and largest thrust to
     another vehicle's."""
-    global _TUNED
-    if _TUNED is None:
-        _TUNED = builtin(TUNED_ON)
-    return _TUNED
+    return builtin(TUNED_ON)
+
+
+def tuned_fin_max_rad() -> float:
+    """The fin range (the smaller of the two fins') the tuned defaults were tuned for, rad (`tuned_on`'s)."""
+    return float(tuned_on().actuators.fin_max_rad.min())
 

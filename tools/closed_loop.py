@@ -329,11 +329,7 @@ class Flight:
     model: str | None
     dt_s: float
     horizon: int
-    profile: str = ""  # the board's sensor profile: the model's dataset's, else the variant's (field, simulation)
-
-    def __post_init__(self) -> None:
-        if not self.profile:
-            object.__setattr__(self, "profile", "field" if self.variant == "attitude" else "simulation")
+    profile: str  # the board's sensor profile: dvl for a model trained on DVL data, else the variant's
 
 
 def flight_of(args: argparse.Namespace, controller: str) -> Flight:
@@ -358,7 +354,7 @@ def flight_of(args: argparse.Namespace, controller: str) -> Flight:
     horizon = (meta.horizon or 10) if meta is not None else 10
     # a model trained on DVL data flies on the board's dvl profile, the baselines beside it too
     trained_on = ((meta.fields.get("dataset") or {}).get("profile") if meta is not None else None)
-    profile = "dvl" if trained_on == "dvl" else ""
+    profile = "dvl" if trained_on == "dvl" else "field" if variant == "attitude" else "simulation"
     return Flight(controller, variant, vehicle, spec, args.model if controller == "pinn-mppi" else None, dt_s,
                   horizon, profile)  # fmt: skip
 

@@ -42,7 +42,7 @@ from runtime.cli import (
 from runtime.dataset import Dataset, DatasetError, make_dataset, save_dataset
 from runtime.kinematics import pitch_out_of_bounds, wrap_angles, wrap_pi
 from runtime.pid import AttitudePid, PidGains, PidMode
-from runtime.vehicle import Vehicle, load_vehicle, tuned_on
+from runtime.vehicle import Vehicle, load_vehicle, tuned_fin_max_rad, tuned_on
 from tools.import_log import line_fit  # the import's anti-alias filter: one implementation for flights and data
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust, steady_surge
 from tools.sim.params import HydroParams
@@ -55,8 +55,7 @@ def _drawn_for() -> tuple[float, float]:
     """(largest thrust, N; smallest fin range, rad) of the vehicle the references' figures were drawn for
     (`runtime.vehicle.tuned_on`, the paper's), from its vehicle file."""
     vehicle = tuned_on()
-    limits = vehicle.actuators
-    return HydroParams.from_vehicle(vehicle).thrust_force_max_n(limits.thrust_max), float(limits.fin_max_rad.min())
+    return HydroParams.from_vehicle(vehicle).thrust_force_max_n(vehicle.actuators.thrust_max), tuned_fin_max_rad()
 
 FIELD_TEST_FAMILIES = (Family.LADDER, Family.POLYLINE, Family.FAST_SINE)
 
@@ -130,7 +129,7 @@ class GeneratorConfig:
                 raise ValueError(f"{name}={value!r}: must be finite and >= 0")
 
     def dvl(self) -> DvlConfig:
-        """The DVL of the dvl profile (seeded from the dataset's noise stream)."""
+        """The DVL of the dvl profile (its seed: the dataset's, set where it is drawn)."""
         return DvlConfig(rate_hz=self.dvl_rate_hz, noise_m_s=self.dvl_noise_m_s, bias_m_s=self.dvl_bias_m_s,
                          dropouts_per_min=self.dvl_dropouts_per_min, dropout_mean_s=self.dvl_dropout_mean_s,
                          surface_blank_m=self.dvl_surface_blank_m)  # fmt: skip
@@ -233,7 +232,7 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
     sub = int(round(cfg.dt_s / cfg.dt_plant_s))
     half_window = int(round(cfg.derivative_window_s / (2 * cfg.dt_plant_s)))
     plant_nu = np.zeros((n_samples * sub + half_window + 1, b, 6))  # at the plant rate, for the sensors
-    plant_eta = np.zeros_like(plant_nu)
+    plant_eta = np.zeros_like(plant_nu) if cfg.profile == "dvl" else None  # the DVL's depth and INS attitude
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("eta", "nu", "nu_dot", "fins", "thrust", "tau", "action",
                                                         "action_prev")}  # fmt: skip
     valid = np.ones(b, dtype=bool)
@@ -251,7 +250,9 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
         out["action"].append(cmd)
         steps = sub if k < n_samples - 1 else half_window + 1
         for j in range(steps):
-            plant_nu[k * sub + j], plant_eta[k * sub + j] = s[:, S_NU], s[:, S_ETA]
+            plant_nu[k * sub + j] = s[:, S_NU]
+            if plant_eta is not None:
+                plant_eta[k * sub + j] = s[:, S_ETA]
             s = sim.step(s, cmd)
         s = s.copy()
         s[:, S_ETA] = wrap_angles(s[:, S_ETA])
@@ -277,9 +278,8 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
     elif cfg.profile == "field":
         arrays = {**common, **_field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, noise_seed)}
     else:
-        field_rng, dvl_seed = noise_seed, int(cfg.seed)
-        ins = _field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, field_rng)
-        arrays = {**common, **_dvl_measurements(cfg, ins, plant_eta, plant_nu, sub, dvl_seed, field_rng),
+        ins = _field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, noise_seed)
+        arrays = {**common, **_dvl_measurements(cfg, ins, plant_eta, plant_nu, sub, int(cfg.seed), noise_seed),
                   "eta_true": arr["eta"], "nu_true": arr["nu"], "thrust": arr["thrust"]}  # fmt: skip
     meta = {
         "dt_s": cfg.dt_s,

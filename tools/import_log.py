@@ -124,7 +124,7 @@ class Segment:
     run: int
     t_start_board_s: float
     arrays: dict[str, np.ndarray]
-    t_board: np.ndarray | None = None
+    t_board: np.ndarray
 
     @property
     def n(self) -> int:
@@ -1047,7 +1047,7 @@ def read_truth(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def _with_truth(g: Segment, truth: list[tuple[np.ndarray, np.ndarray]], path: Path, profile: str) -> Segment:
     """The segment with the plant's true state at its samples: rates_true (field) or eta_true, nu_true (dvl)."""
-    tk = g.t_board if g.t_board is not None else g.t_start_board_s + g.arrays["t"]
+    tk = g.t_board
     cover = [(t, x) for t, x in truth if t[0] - 1e-6 <= tk[0] and tk[-1] <= t[-1] + 1e-6]
     if not cover:
         raise FlightLogError(f"--truth-log {path}: no stretch of it covers board time {tk[0]:.2f}-{tk[-1]:.2f} s "
