@@ -20,8 +20,8 @@ from typing import Any
 import torch
 
 from export.model import ConfigError, Pinn, PinnConfig, PinnEnsemble
-from runtime.cli import atomic_output
-from runtime.vehicle import Vehicle
+from runtime.core.cli import atomic_output
+from runtime.core.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 

@@ -51,11 +51,20 @@ from export.checkpoint import load_checkpoint
 from export.model import Pinn
 from export.onnx_graphs import LAYOUTS, DynamicsGraph, LayoutError, RolloutGraph, rollout_graph
 from export.trajectories import TrainingDataError, trajectories
-from runtime.cli import OneLineParser, atomic_output, check_output_dir, int_arg, run_main
-from runtime.cost import angle_mask
-from runtime.dataset import load_dataset
-from runtime.kinematics import pitch_out_of_bounds
-from runtime.state import ACTION_NAMES, ACTION_UNITS, ETA_NAMES, ETA_UNITS, NU_DOT_UNITS, NU_NAMES, NU_UNITS, TAU_UNITS
+from runtime.core.cli import OneLineParser, atomic_output, check_output_dir, int_arg, run_main
+from runtime.core.cost import angle_mask
+from runtime.core.dataset import load_dataset
+from runtime.core.kinematics import pitch_out_of_bounds
+from runtime.core.state import (
+    ACTION_NAMES,
+    ACTION_UNITS,
+    ETA_NAMES,
+    ETA_UNITS,
+    NU_DOT_UNITS,
+    NU_NAMES,
+    NU_UNITS,
+    TAU_UNITS,
+)
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +146,7 @@ def _feature_units(name: str) -> str:
 
 
 def state_layout(variant: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """Names and units of the rollout state of a variant (runtime.state)."""
+    """Names and units of the rollout state of a variant (runtime.core.state)."""
     if variant == "6dof":
         return ETA_NAMES + NU_NAMES, ETA_UNITS + NU_UNITS
     return ETA_NAMES[3:] + NU_NAMES[3:], ETA_UNITS[3:] + NU_UNITS[3:]

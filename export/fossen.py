@@ -3,8 +3,8 @@
     M ν̇ + C(ν) ν + D(ν, ·) ν + g(η) = τ(ν, action, previous action)          (Fossen 2021 eq 6.1; paper eq 8-9)
 
 Known, from the vehicle file (exact):
-    M_RB = diag(m, m, m, I_xx, I_yy, I_zz)      origin at the centre of gravity, principal axes (runtime.vehicle)
-    g(η)                                         weight, buoyancy, CG and CB (`runtime.restoring`, Fossen 4.6)
+    M_RB = diag(m, m, m, I_xx, I_yy, I_zz)      origin at the centre of gravity, principal axes (runtime.core.vehicle)
+    g(η)                                         weight, buoyancy, CG and CB (`runtime.core.restoring`, Fossen 4.6)
 Learned, constrained to be physical:
     M_A = diag(softplus(·)) > 0                  added mass, constant (diagonal: a slender body of revolution with
                                                  fore-aft symmetry; the off-diagonal terms are left to D and τ), in
@@ -51,8 +51,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from runtime.restoring import potential, restoring_rows
-from runtime.vehicle import VehicleConstants
+from runtime.core.restoring import potential, restoring_rows
+from runtime.core.vehicle import VehicleConstants
 
 STIFFNESS_LIMIT = 2.5
 # The smallest diagonal linear damping, as a share of its initial value: keeps D positive definite, so that a

@@ -39,10 +39,10 @@ import torch
 from torch import Tensor, nn
 
 from export.fossen import FossenField
-from runtime.integrators import rk4_step
-from runtime.kinematics import attitude_rate, eta_rate
-from runtime.state import ACTION_NAMES, NU_NAMES, TAU_NAMES
-from runtime.vehicle import Vehicle
+from runtime.core.integrators import rk4_step
+from runtime.core.kinematics import attitude_rate, eta_rate
+from runtime.core.state import ACTION_NAMES, NU_NAMES, TAU_NAMES
+from runtime.core.vehicle import Vehicle
 
 VARIANTS = ("6dof", "attitude")
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU, "silu": nn.SiLU, "softplus": nn.Softplus}

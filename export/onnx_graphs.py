@@ -9,7 +9,7 @@ Layouts of the network inside the rollout graph (chosen at export, recorded in t
               CPU provider then runs its blocked (NCHWc) convolution kernels with tanh fused; Conv 1x1 is a standard
               op that the CUDA and TensorRT providers run too. Same fp32 arithmetic up to rounding. Needs a network
               that predicts ν̇ (not `nu_dot_from_tau`).
-Both score with `runtime.cost.rollout_cost` (eq 24), the runtime's own objective.
+Both score with `runtime.core.cost.rollout_cost` (eq 24), the runtime's own objective.
 
 References:
     [paper] eq (11), (23), (24).
@@ -21,9 +21,9 @@ import torch
 from torch import Tensor, nn
 
 from export.model import Pinn, PinnEnsemble
-from runtime.cost import angle_mask, rollout_cost
-from runtime.integrators import rk4_step
-from runtime.state import ACTION_NAMES
+from runtime.core.cost import angle_mask, rollout_cost
+from runtime.core.integrators import rk4_step
+from runtime.core.state import ACTION_NAMES
 
 LAYOUTS = ("batch", "channels")
 CHANNEL_PAD = 16
@@ -137,8 +137,8 @@ class ChannelRollout(nn.Module):
     through the folded network, and ψ and the position are integrated after the loop, for all stages at once: their
     rates at every stage (eq 3's ψ̇, eq 1) in one batch, then the RK4 sums as two constant matrices
     (`rk4_stage_matrices`). Eq (1) and (3) are written here a second time, channel-first (component slices are
-    contiguous there; the last-axis indexing of `runtime.kinematics` becomes slow strided Gathers in onnxruntime);
-    the tests hold the whole rollout equal to the numpy one built on `runtime.kinematics`.
+    contiguous there; the last-axis indexing of `runtime.core.kinematics` becomes slow strided Gathers in onnxruntime);
+    the tests hold the whole rollout equal to the numpy one built on `runtime.core.kinematics`.
     """
 
     def __init__(self, pinn: Pinn | PinnEnsemble, horizon: int, with_states: bool = True) -> None:
@@ -217,7 +217,7 @@ class ChannelRollout(nn.Module):
             psi = psi0 + self.m_stage @ psi_dot
             s_psi, c_psi = torch.sin(psi), torch.cos(psi)
             u, v, w = zs[:, 2], zs[:, 3], zs[:, 4]
-            # eq (1), T1 of eq (5) in Fossen's zyx form (runtime.kinematics.position_rate, channel-first here)
+            # eq (1), T1 of eq (5) in Fossen's zyx form (runtime.core.kinematics.position_rate, channel-first here)
             pos_dot = torch.stack([
                 c_psi * c_theta * u + (c_psi * s_theta * s_phi - s_psi * c_phi) * v
                 + (c_psi * s_theta * c_phi + s_psi * s_phi) * w,
@@ -241,7 +241,7 @@ class RolloutGraph(nn.Module):
             disturbance (n_nu,), a_ref (3,)) -> costs (K,), states (K, H, n) [states only when built with_states].
     Step i integrates eq (23) from S_i under A_i with A_{i-1} as the previous action (a_prev for i = 0), the
     disturbance added to ν̇ at every stage and held over the horizon (offset-free control; zero: the model alone);
-    a_ref centres the action cost (`runtime.cost.rollout_cost`).
+    a_ref centres the action cost (`runtime.core.cost.rollout_cost`).
     """
 
     def __init__(self, model: Pinn, horizon: int, with_states: bool = True) -> None:

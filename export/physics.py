@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from runtime.vehicle import VehicleConstants
+from runtime.core.vehicle import VehicleConstants
 
 
 def residual(nu: Tensor, nu_dot: Tensor, tau: Tensor, vehicle: VehicleConstants) -> Tensor:

@@ -55,9 +55,9 @@ from export.evaluation import STATE_NAMES, evaluate, noise_levels
 from export.model import Pinn, PinnConfig
 from export.physics import implied_tau, physics_loss
 from export.trajectories import TrainingDataError, Trajectories, trajectories
-from runtime.cli import Progress
-from runtime.dataset import Dataset
-from runtime.vehicle import Vehicle
+from runtime.core.cli import Progress
+from runtime.core.dataset import Dataset
+from runtime.core.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.dataset import VELOCITY_PROFILES, Dataset
+from runtime.core.dataset import VELOCITY_PROFILES, Dataset
 
 
 class TrainingDataError(ValueError):

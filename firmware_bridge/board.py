@@ -59,7 +59,6 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.actuators import ActuatorLimits
 from firmware_bridge.endpoint import LinkCounters, MavEndpoint, SigningState
 from firmware_bridge.messages import (
     BOARD_COMPONENT_ID,
@@ -81,6 +80,7 @@ from firmware_bridge.messages import (
 )
 from firmware_bridge.port import Port
 from firmware_bridge.sensors import DvlConfig, NoiseConfig, SensorModel
+from runtime.core.actuators import ActuatorLimits
 
 logger = logging.getLogger(__name__)
 

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field, replace
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.actuators import ActuatorLimits
 from firmware_bridge.endpoint import SIGNING_KEY_BYTES, LinkCounters, MavEndpoint
 from firmware_bridge.messages import (
     BOARD_COMPONENT_ID,
@@ -43,6 +42,7 @@ from firmware_bridge.messages import (
 )
 from firmware_bridge.port import DEFAULT_BAUD, Port, PortError, open_serial
 from firmware_bridge.tlog import TlogWriter
+from runtime.core.actuators import ActuatorLimits
 
 logger = logging.getLogger(__name__)
 

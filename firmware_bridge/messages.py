@@ -1,7 +1,7 @@
 """The message mapping of the link: named physical quantities <-> MAVLink 2 `common` messages, defined once.
 
 Frames: NED world frame (x north, y east, z down); body frame FRD (x forward, y starboard, z down). Actuator signs
-as in `firmware_bridge.actuators`: thrust > 0 forward, elevator > 0 nose up, rudder > 0 nose to starboard.
+as in `runtime.core.actuators`: thrust > 0 forward, elevator > 0 nose up, rudder > 0 nose to starboard.
 
 Board → runtime:
     HEARTBEAT          type SUBMARINE; system_status STANDBY / ACTIVE / CRITICAL (failsafe) / EMERGENCY;
@@ -20,7 +20,7 @@ Board → runtime:
                        multiply the board's output).
     SYS_STATUS         1 Hz: errors_comm CRC errors, drop_rate_comm frame loss c%, errors_count1 rejected
                        commands, errors_count2 clamped, errors_count3 non-finite, errors_count4 failsafe entries.
-    AUTOPILOT_VERSION  1 Hz: uid = the board's vehicle fingerprint (`runtime.vehicle.Vehicle.fingerprint`, 64
+    AUTOPILOT_VERSION  1 Hz: uid = the board's vehicle fingerprint (`runtime.core.vehicle.Vehicle.fingerprint`, 64
                        bits), so a runtime can refuse to fly a model of another vehicle; 0 when unknown.
     STATUSTEXT         clamped or rejected commands, failsafe entry and exit, faults (rate-limited).
 Runtime → board:
@@ -42,13 +42,11 @@ from enum import Enum
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from firmware_bridge.actuators import ActuatorLimits
+from runtime.core.actuators import N_CONTROLS, ActuatorLimits
+from runtime.core.vehicle import GRAVITY_M_S2, RHO_SEAWATER_KG_M3
 
-# Depth gauge: absolute pressure p = p_surface + ρ g depth. ρ and g equal runtime.vehicle's (a test holds them equal;
-# firmware_bridge may not import runtime).
+# Depth gauge: absolute pressure p = p_surface + ρ g depth (ρ and g of runtime.core.vehicle).
 SURFACE_PRESSURE_PA = 101325.0
-RHO_SEAWATER_KG_M3 = 1025.0
-GRAVITY_M_S2 = 9.81
 WATER_TEMPERATURE_CDEGC = 1500
 
 BOARD_SYSTEM_ID = 1
@@ -57,8 +55,7 @@ RUNTIME_SYSTEM_ID = 1
 RUNTIME_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 
 # SET_ACTUATOR_CONTROL_TARGET, control group 0 (PX4 order: roll, pitch, yaw, throttle, …).
-CONTROL_GROUP = 0
-N_CONTROLS = 8
+CONTROL_GROUP = 0  # of N_CONTROLS (runtime.core.actuators: the channels a vehicle file may name)
 
 # SERVO_OUTPUT_RAW channels (1-based as in the message).
 SERVO_THRUST, SERVO_ELEVATOR, SERVO_RUDDER = 1, 2, 3
@@ -216,7 +213,7 @@ def controls_to_command(controls: Sequence[float], limits: ActuatorLimits) -> Ac
 
 def body_to_ned_rotation(att_rad: np.ndarray) -> np.ndarray:
     """(..., 3) Euler angles φ θ ψ, rad -> (..., 3, 3) rotations, NED = R @ body (Fossen's zyx T1; the link's copy of
-    runtime.kinematics.rotation_body_to_ned, which firmware_bridge may not import; a test holds them equal)."""
+    runtime.core.kinematics.rotation_body_to_ned, which firmware_bridge may not import; a test holds them equal)."""
     att = np.asarray(att_rad, dtype=float)
     cf, sf, ct, st = np.cos(att[..., 0]), np.sin(att[..., 0]), np.cos(att[..., 1]), np.sin(att[..., 1])
     cp, sp = np.cos(att[..., 2]), np.sin(att[..., 2])

@@ -6,14 +6,14 @@
 
 The file (deploy/runtime.example.toml shows every key with its default):
 
-    vehicle = "micro_auv"        # a built-in vehicle's name or a vehicle file (runtime.vehicle.load_vehicle)
+    vehicle = "micro_auv"        # a built-in vehicle's name or a vehicle file (runtime.core.vehicle.load_vehicle)
     [link]        port, baud, signing_key             the actuator board's serial link (firmware_bridge.link)
     [model]       path, providers, ort_threads, shards, variant, dt_s        the rollout model (runtime.onnx_model)
     [controller]  kind ("mppi" or "pid"), samples, temperature, seed, noise_thrust, noise_elevator_deg,
                   noise_rudder_deg, noise_smoothing, noise_scales, antithetic, q_s, q_a, q_v,
                   disturbance ("off" or "observer"), disturbance_time_constant_s, disturbance_bound,
                   action_reference ("zero" or "trim"), trim_time_constant_s
-                                              MPPI (runtime.mppi, runtime.cost), offset-free (runtime.disturbance)
+                                              MPPI (runtime.mppi, runtime.core.cost), offset-free (runtime.disturbance)
     [mission]     name (zigzag, helix, steps, sysid or a .csv/.toml file), duration_s, thrust, seed, max_depth_m
     [logs]        step_csv, tlog, max_bytes, keep                 the step CSV, the .tlog, their rotation
     [gcs]         url, signing_key, system_id, target_timeout_s, on_gcs_lost      the ground station (runtime.gcs)
@@ -45,11 +45,11 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
-from firmware_bridge.actuators import ActuatorLimits
-from runtime.cost import CostWeights, CostWeightsError
+from runtime.core.actuators import ActuatorLimits
+from runtime.core.cost import CostWeights, CostWeightsError
+from runtime.core.state import N_ATT_STATE, N_STATE
+from runtime.core.vehicle import tuned_fin_max_rad
 from runtime.mppi import MppiConfig
-from runtime.state import N_ATT_STATE, N_STATE
-from runtime.vehicle import tuned_fin_max_rad
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -37,13 +37,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from firmware_bridge.actuators import ActuatorLimits
 from firmware_bridge.endpoint import load_signing_key
 from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, BoardState, TelemetryRecord, vehicle_uid
 from firmware_bridge.port import PortError, open_serial
 from firmware_bridge.tlog import TlogWriter, rotated_path
-from runtime.cli import (
+from runtime.config import ControllerKind, ControllerSettings, RuntimeConfig, load_config, to_toml
+from runtime.core.actuators import ActuatorLimits
+from runtime.core.cli import (
     OneLineParser,
     check_output_file,
     fail,
@@ -53,17 +54,16 @@ from runtime.cli import (
     int_arg,
     open_output,
 )
-from runtime.config import ControllerKind, ControllerSettings, RuntimeConfig, load_config, to_toml
-from runtime.cost import CostWeights
+from runtime.core.cost import CostWeights
+from runtime.core.kinematics import wrap_pi
+from runtime.core.state import NU_NAMES
+from runtime.core.vehicle import Vehicle, load_vehicle
 from runtime.disturbance import DisturbanceObserver, ObserverConfig, TrimEstimate
 from runtime.gcs import GcsCommand, GroundStation, Targets
-from runtime.kinematics import wrap_pi
 from runtime.missions import BUILTIN, SYSID, BuiltinPlan, MissionError, MissionPlan, Setpoints, resolve_mission
 from runtime.mppi import Mppi
 from runtime.onnx_model import Expectation, OnnxModel, SessionConfig, open_model
 from runtime.pid import PidController
-from runtime.state import NU_NAMES
-from runtime.vehicle import Vehicle, load_vehicle
 
 log = logging.getLogger(__name__)
 

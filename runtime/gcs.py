@@ -67,7 +67,7 @@ from firmware_bridge.messages import (
     pressure_hpa_from_depth,
     wrap_pi,
 )
-from runtime.kinematics import position_rate
+from runtime.core.kinematics import position_rate
 
 logger = logging.getLogger(__name__)
 

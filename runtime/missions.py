@@ -62,8 +62,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from firmware_bridge.actuators import ActuatorLimits
-from runtime.vehicle import tuned_fin_max_rad
+from runtime.core.actuators import ActuatorLimits
+from runtime.core.signals import composite_sine
+from runtime.core.vehicle import tuned_fin_max_rad
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -450,16 +451,6 @@ def load_mission(path: str | Path) -> MissionPlan:
 
 
 # --- the sysid mission ------------------------------------------------------------------------------------------
-
-
-def composite_sine(rng: np.random.Generator, t: np.ndarray, amp: tuple[float, float], n: int,
-                   f_hz: tuple[float, float]) -> np.ndarray:  # fmt: skip
-    """(T,) sum of n sines over t (s), each with amplitude, frequency (Hz) and phase drawn uniformly from rng (the
-    simulator's training references and the sysid mission draw the same way)."""
-    out = np.zeros_like(t)
-    for _ in range(n):
-        out += rng.uniform(*amp) * np.sin(2 * math.pi * rng.uniform(*f_hz) * t + rng.uniform(0, 2 * math.pi))
-    return out
 
 
 def _holds(rng: np.random.Generator, t: np.ndarray, hold_s: tuple[float, float]) -> list[np.ndarray]:

@@ -3,7 +3,7 @@
 Each control step samples K action sequences around the nominal one (the last solution shifted by a step),
 makes each feasible (actuator ranges and the fins' slew rate: the constraint g(S, A) ≤ 0 of eq 24), scores all K
 in one call of the rollout model (`runtime.onnx_model.OnnxModel.score`, or any function of the same signature such
-as the numpy reference `runtime.rollout.score`), and returns the cost-weighted mean of the sequences' first action:
+as the numpy reference `runtime.core.rollout.score`), and returns the cost-weighted mean of the sequences' first action:
 
     w_k = exp(−(J_k − min J) / λ),   U ← Σ w_k A_k / Σ w_k,   command = U_0.
 
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_bridge.actuators import ActuatorLimits
-from runtime.cost import CostWeights
+from runtime.core.actuators import ActuatorLimits
+from runtime.core.cost import CostWeights
 from runtime.disturbance import DisturbanceObserver, TrimEstimate
 
 # (x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), weights[, disturbance=(n_nu,), a_ref=(3,)]) -> (K,)

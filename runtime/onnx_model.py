@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from runtime.cost import CostWeights
-from runtime.vehicle import Vehicle
+from runtime.core.cost import CostWeights
+from runtime.core.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 

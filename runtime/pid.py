@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_bridge.actuators import ActuatorLimits
-from runtime.kinematics import wrap_pi
+from runtime.core.actuators import ActuatorLimits
+from runtime.core.kinematics import wrap_pi
 
 
 class PidMode(enum.Enum):

@@ -14,9 +14,9 @@ import pytest
 
 from firmware_bridge.board import ActuatorDrive
 from firmware_bridge.messages import ActuatorCommand
+from runtime.core.vehicle import builtin, load_vehicle
 from runtime.daemon import STEP_LOG_FIELDS, default_weights
 from runtime.mppi import Mppi, MppiConfig
-from runtime.vehicle import builtin, load_vehicle
 from tests.board_fixtures import ROOT
 from tests.vehicles import MICRO
 from tools.closed_loop import metrics, read_csv_columns, true_states
@@ -198,7 +198,7 @@ def test_bench_mppi_sweeps_k_in_lockstep_and_writes_its_table_and_plot(tmp_path:
 
     model = attitude_model(tmp_path)
     out = tmp_path / "bm"
-    run = subprocess.run([sys.executable, "-m", "tools.bench_mppi", str(model), "--controllers", "pinn-mppi",
+    run = subprocess.run([sys.executable, "-m", "tools.bench.mppi", str(model), "--controllers", "pinn-mppi",
                           "--sampling", "plain", "antithetic", "--samples", "20", "40", "--duration", "6",
                           "--out-dir", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
     assert run.returncode == 0, run.stderr
@@ -213,7 +213,7 @@ def test_bench_mppi_sweeps_k_in_lockstep_and_writes_its_table_and_plot(tmp_path:
     # a file that is not a model: one line, exit 2, and no empty output folder left behind
     text = tmp_path / "text.onnx"
     text.write_text("not a model\n")
-    run = subprocess.run([sys.executable, "-m", "tools.bench_mppi", str(text), "--out-dir", str(tmp_path / "none")],
+    run = subprocess.run([sys.executable, "-m", "tools.bench.mppi", str(text), "--out-dir", str(tmp_path / "none")],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip
     assert run.returncode == 2 and "text.onnx: not a readable ONNX model" in run.stderr, run.stderr
     assert not (tmp_path / "none").exists()

@@ -33,7 +33,7 @@ from firmware_bridge.messages import (
     command_to_controls,
 )
 from firmware_bridge.port import SerialPort
-from runtime.vehicle import builtin, builtin_vehicles, load_vehicle
+from runtime.core.vehicle import builtin, builtin_vehicles, load_vehicle
 from tests.board_fixtures import ROOT, RawClient, running_board, thrust_controls, wait_for
 from tests.vehicles import MICRO_LIMITS
 from tools import board_emulator

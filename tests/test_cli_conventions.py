@@ -1,4 +1,4 @@
-"""Every console script follows the one command-line convention (runtime/cli.py, README "Command-line
+"""Every console script follows the one command-line convention (runtime/core/cli.py, README "Command-line
 conventions"): its parser is a OneLineParser with a whole-sentence description, every option has help text and
 shows its default, numbers are parsed by the bounded `int_arg` / `float_arg` (so NaN, inf and out-of-range
 values are refused up front), and option names come from the agreed set."""
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from runtime.cli import OneLineParser, float_arg, int_arg
+from runtime.core.cli import OneLineParser, float_arg, int_arg
 
 ROOT = Path(__file__).resolve().parents[1]
 # names the convention replaced: what each is called now

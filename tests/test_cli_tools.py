@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from runtime.cli import atomic_output, run_main
+from runtime.core.cli import atomic_output, run_main
 from tests.vehicles import MICRO
-from tools import closed_loop, datagen, eigen, plot_dataset, traps
+from tools import closed_loop, datagen, eigen, plot_dataset
+from tools.study import traps
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trajectories", "3", "--train", "1", "--val", "0", "--duration", "4", "--no-progress"]
@@ -160,7 +161,7 @@ def test_an_output_folder_that_cannot_be_written_is_named(tmp_path: Path, monkey
     work, not through the temporary file written into it later."""
     import os
 
-    from runtime import cli
+    from runtime.core import cli
 
     folder = tmp_path / "ro"
     folder.mkdir()
@@ -174,7 +175,7 @@ def test_an_output_folder_that_cannot_be_written_is_named(tmp_path: Path, monkey
 def test_traps_names_the_profile_it_needs(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     """auv-traps forecasts with the simulator's exact vector field: a field dataset is refused as such, not as
     a model's."""
-    from runtime.dataset import save_dataset
+    from runtime.core.dataset import save_dataset
     from tools.datagen import GeneratorConfig, generate
 
     field = save_dataset(generate(GeneratorConfig(profile="field", n_trajectories=3, duration_s=10.0, n_train=1,

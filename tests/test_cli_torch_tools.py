@@ -17,11 +17,12 @@ from export.checkpoint import load_checkpoint, save_checkpoint
 from export.export_model import VerificationError
 from export.model import Pinn, PinnConfig
 from export.training import TrainConfig, Trainer
-from runtime.dataset import Dataset, save_dataset
-from runtime.vehicle import builtin
+from runtime.core.dataset import Dataset, save_dataset
+from runtime.core.vehicle import builtin
 from tests.vehicles import MICRO
-from tools import ablation, evaluate, sweep, train
+from tools import evaluate, train
 from tools.datagen import GeneratorConfig, generate
+from tools.study import ablation, sweep
 
 TINY = ["--hidden-layers", "1", "--width", "8", "--steps", "2"]
 TOOLS: dict[str, Callable[[list[str] | None], int]] = {"auv-train": train.main, "auv-eval": evaluate.main,

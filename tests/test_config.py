@@ -16,8 +16,8 @@ from runtime.config import (
     load_config,
     to_toml,
 )
+from runtime.core.vehicle import builtin
 from runtime.daemon import build_parser, default_weights
-from runtime.vehicle import builtin
 from tests.vehicles import MICRO_LIMITS
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.dataset import HEADER_KEY, Dataset, DatasetError, content_hash, load_dataset, save_dataset
+from runtime.core.dataset import HEADER_KEY, Dataset, DatasetError, content_hash, load_dataset, save_dataset
 from tests.vehicles import MICRO, MICRO_HYDRO
 from tools.datagen import GeneratorConfig, generate
 
@@ -51,7 +51,7 @@ def test_simulation_dataset_content(sim_ds) -> None:  # type: ignore[no-untyped-
     assert np.abs(np.diff(action[..., 1:], axis=1)).max() <= 10 * DEG + 1e-9
     assert np.all((sim_ds["action_pwm"] >= 1100) & (sim_ds["action_pwm"] <= 1900))
     # The PID really tracks heading: the error is small once past the start.
-    from runtime.kinematics import wrap_pi
+    from runtime.core.kinematics import wrap_pi
 
     err = wrap_pi(sim_ds["reference"][:, 20:, 0] - sim_ds["eta"][:, 20:, 5])
     assert np.sqrt(np.mean(err**2)) < 20 * DEG
@@ -234,7 +234,7 @@ def test_config_validation_names_the_bad_value() -> None:
 
 
 def test_cli_help_and_bad_arguments(tmp_path: Path) -> None:
-    for module in ("tools.datagen", "tools.plot_dataset", "tools.bench_datagen"):
+    for module in ("tools.datagen", "tools.plot_dataset", "tools.bench.datagen"):
         ok = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=60)
         assert ok.returncode == 0 and "usage" in ok.stdout
     bad = subprocess.run(

@@ -12,7 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from runtime.cost import CostWeights, angle_mask, rollout_cost
+from runtime.core.cost import CostWeights, angle_mask, rollout_cost
+from runtime.core.vehicle import builtin
 from runtime.disturbance import (
     GAP_RESET_STEPS,
     DisturbanceError,
@@ -22,7 +23,6 @@ from runtime.disturbance import (
     sensor_noise,
 )
 from runtime.mppi import Mppi, MppiConfig
-from runtime.vehicle import builtin
 from tests.test_mppi import plant
 
 H, DT = 10, 1.0  # as test_mppi.py's plant

@@ -23,8 +23,8 @@ from firmware_bridge.messages import (
     encode_telemetry,
 )
 from firmware_bridge.sensors import Dvl, DvlConfig, NoiseConfig, SensorModel
+from runtime.core.kinematics import rotation_body_to_ned
 from runtime.disturbance import sensor_noise
-from runtime.kinematics import rotation_body_to_ned
 from tests.board_fixtures import RawClient, running_board
 from tests.vehicles import MICRO
 from tools.datagen import GeneratorConfig, generate
@@ -37,7 +37,7 @@ TRUTH = TelemetryRecord(
 
 
 def test_the_links_rotation_is_the_runtimes_kinematics() -> None:
-    """firmware_bridge may not import runtime: its copy of T1 (eq 5) is held equal to runtime.kinematics'."""
+    """firmware_bridge may not import runtime: its copy of T1 (eq 5) is held equal to runtime.core.kinematics'."""
     att = np.random.default_rng(0).uniform(-3.0, 3.0, size=(200, 3))
     np.testing.assert_allclose(body_to_ned_rotation(att), rotation_body_to_ned(att), atol=1e-14)
 

@@ -15,7 +15,7 @@ from export.evaluation import forecast, spread_calibration
 from export.export_model import ExportConfig, Provenance, export_graph, verify_graph
 from export.model import ConfigError, Pinn, PinnConfig, PinnEnsemble
 from export.training import trajectories
-from runtime.dataset import save_dataset
+from runtime.core.dataset import save_dataset
 from tests.vehicles import MICRO
 from tools import evaluate as eval_cli
 from tools import train as train_cli

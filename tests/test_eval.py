@@ -86,7 +86,7 @@ def test_psi_wrap_is_not_an_error():
 
 def test_eval_cli_runs_and_plots(sim_ds, tmp_path, capsys):
     from export.checkpoint import save_checkpoint
-    from runtime.dataset import save_dataset
+    from runtime.core.dataset import save_dataset
 
     path = save_dataset(sim_ds, tmp_path / "sim.npz")
     torch.manual_seed(0)
@@ -148,7 +148,7 @@ def test_a_test_trajectory_outside_the_training_envelope_is_flagged(sim_ds):
 
 def test_eval_cli_reports_ran_away_and_envelope(sim_ds, tmp_path, capsys):
     from export.checkpoint import save_checkpoint
-    from runtime.dataset import save_dataset
+    from runtime.core.dataset import save_dataset
 
     path = save_dataset(sim_ds, tmp_path / "sim.npz")
     torch.manual_seed(0)

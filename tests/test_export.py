@@ -28,10 +28,10 @@ from export.export_model import (
 )
 from export.model import Pinn, PinnConfig
 from export.onnx_graphs import LayoutError, rk4_stage_matrices, rollout_graph
-from runtime.cost import CostWeights, angle_mask, rollout_cost
-from runtime.dataset import save_dataset
+from runtime.core.cost import CostWeights, angle_mask, rollout_cost
+from runtime.core.dataset import save_dataset
+from runtime.core.rollout import RolloutSpec, score
 from runtime.onnx_model import Expectation, open_model
-from runtime.rollout import RolloutSpec, score
 from tests.vehicles import MICRO
 from tools.datagen import GeneratorConfig, generate
 
@@ -85,7 +85,7 @@ def test_onnxruntime_matches_torch(exported: dict, variant: str, graph: str, dat
 @pytest.mark.parametrize("variant", ["6dof", "attitude"])
 @pytest.mark.parametrize("layout", ["channels", "batch"])
 def test_rollout_costs_equal_numpy_reference(exported: dict, variant: str, layout: str) -> None:
-    """The fused graph's costs and states against runtime.rollout (numpy RK4 and kinematics, dynamics graph)."""
+    """The fused graph's costs and states against runtime.core.rollout (numpy RK4 and kinematics, dynamics graph)."""
     pinn, path = exported[(variant, f"rollout-{layout}")]
     _, dyn_path = exported[(variant, "dynamics")]
     case = rollout_cases(pinn, H, 64, seed=5, recorded=None)[0].feeds
@@ -227,7 +227,7 @@ def test_channel_layout_is_as_precise_as_torch_with_trained_like_scaling(dataset
     (The cancellation that folding μ into the bias caused was found on a trained checkpoint; random weights do not
     amplify it past 1e-5, so this is a parity check on realistic scaling, not a reproduction of that failure.)"""
     from export.training import fit_scaling, trajectories
-    from runtime.dataset import load_dataset
+    from runtime.core.dataset import load_dataset
 
     torch.manual_seed(3)
     config = PinnConfig(variant="6dof", hidden_layers=3, width=32)
@@ -267,7 +267,7 @@ def test_fossen_model_exports_with_parity_and_runs_in_the_runtime(variant: str, 
     """The structured model through the same two graphs: batch layout (auto), channels refused, parity with torch,
     and the fused graph's costs against the numpy rollout of its dynamics graph."""
     from export.training import fit_scaling, trajectories
-    from runtime.dataset import load_dataset
+    from runtime.core.dataset import load_dataset
 
     ds = load_dataset(dataset_path)
     torch.manual_seed(4)

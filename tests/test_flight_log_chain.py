@@ -16,9 +16,9 @@ import numpy as np
 
 from export.checkpoint import load_checkpoint
 from export.export_model import main as export_main
-from runtime.dataset import load_dataset
+from runtime.core.dataset import load_dataset
+from runtime.core.vehicle import builtin
 from runtime.onnx_model import ModelMetadata, read_metadata
-from runtime.vehicle import builtin
 from tests.board_fixtures import ROOT, BoardProcess, running_board
 from tools import evaluate, import_log, train
 

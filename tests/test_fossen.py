@@ -9,9 +9,9 @@ import torch
 from export.checkpoint import load_checkpoint, save_checkpoint
 from export.model import ConfigError, Pinn, PinnConfig
 from export.training import fit_scaling, trajectories
-from runtime.kinematics import attitude_rate, eta_rate
-from runtime.restoring import potential, restoring_rows
-from runtime.vehicle import builtin
+from runtime.core.kinematics import attitude_rate, eta_rate
+from runtime.core.restoring import potential, restoring_rows
+from runtime.core.vehicle import builtin
 from tests.vehicles import MICRO
 from tools.datagen import GeneratorConfig, generate
 from tools.sim.dynamics import restoring

@@ -21,8 +21,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.messages import body_to_ned_rotation, pressure_hpa_from_depth
 from firmware_bridge.tlog import TlogWriter
-from runtime.dataset import load_dataset
-from runtime.vehicle import Vehicle, builtin
+from runtime.core.dataset import load_dataset
+from runtime.core.vehicle import Vehicle, builtin
 from tests.board_fixtures import RawClient, running_board
 from tools import import_log
 from tools.import_log import FlightLogError, ImportConfig, import_logs, line_fit

@@ -29,8 +29,6 @@ from firmware_bridge.endpoint import (
 )
 from firmware_bridge.link import CommandError, LinkConfig, LinkConfigError, RuntimeLink
 from firmware_bridge.messages import (
-    GRAVITY_M_S2,
-    RHO_SEAWATER_KG_M3,
     ActuatorCommand,
     SensorProfile,
     TelemetryAssembler,
@@ -45,7 +43,7 @@ from firmware_bridge.messages import (
 )
 from firmware_bridge.port import SerialPort
 from firmware_bridge.sensors import NoiseConfig, SensorModel
-from runtime import vehicle
+from runtime.core import vehicle
 from tests.vehicles import MICRO_HYDRO, MICRO_LIMITS
 from tools.board_emulator import SimulatorPlant
 from tools.fault_port import FaultConfig, FaultyPort
@@ -59,9 +57,7 @@ RECORD = TelemetryRecord(
 )  # fmt: skip
 
 
-def test_depth_constants_equal_the_vehicle_constants() -> None:
-    assert RHO_SEAWATER_KG_M3 == vehicle.RHO_SEAWATER_KG_M3
-    assert GRAVITY_M_S2 == vehicle.GRAVITY_M_S2
+def test_depth_round_trips_through_the_pressure() -> None:
     for depth in (0.0, 1.5, 100.0):
         assert depth_from_pressure_hpa(pressure_hpa_from_depth(depth)) == pytest.approx(depth, abs=1e-9)
 

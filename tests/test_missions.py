@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runtime.core.vehicle import builtin
 from runtime.missions import (
     BuiltinPlan,
     HeadingRef,
@@ -20,7 +21,6 @@ from runtime.missions import (
     resolve_mission,
     sysid_plan,
 )
-from runtime.vehicle import builtin
 
 DEG = math.pi / 180
 MICRO = builtin("micro_auv").actuators

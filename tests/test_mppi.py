@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.cost import CostWeights, angle_mask, rollout_cost
+from runtime.core.cost import CostWeights, angle_mask, rollout_cost
 from runtime.mppi import Mppi, MppiConfig, MppiError
 from tests.vehicles import MICRO_LIMITS
 

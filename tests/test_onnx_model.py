@@ -16,7 +16,7 @@ import torch
 
 from export.export_model import ExportConfig, Provenance, export_graph, rollout_cases
 from export.model import Pinn, PinnConfig
-from runtime.cost import CostWeights, CostWeightsError
+from runtime.core.cost import CostWeights, CostWeightsError
 from runtime.onnx_model import (
     ConfigError,
     Expectation,
@@ -146,7 +146,7 @@ def test_shards_score_like_one_session(files: dict[str, Path]) -> None:
 
 
 def test_runtime_side_imports_no_torch() -> None:
-    code = ("import sys, runtime.onnx_model, runtime.rollout, runtime.cost; "
+    code = ("import sys, runtime.onnx_model, runtime.core.rollout, runtime.core.cost; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'export', 'onnx')]; "
             "assert not bad, bad")  # fmt: skip
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
@@ -154,7 +154,7 @@ def test_runtime_side_imports_no_torch() -> None:
 
 def test_inference_benchmark_runs_and_prints_its_floor() -> None:
     """auv-bench-inference end to end on a tiny problem: every row, the costs' parity with torch, the floor row."""
-    out = subprocess.run([sys.executable, "-m", "tools.bench_inference", "--repeats", "1", "--samples", "40",
+    out = subprocess.run([sys.executable, "-m", "tools.bench.inference", "--repeats", "1", "--samples", "40",
                           "--horizon", "2", "--torch-threads", "1"], capture_output=True, text=True, timeout=300,
                          cwd=Path(__file__).parents[1])  # fmt: skip
     assert out.returncode == 0, out.stderr

@@ -11,7 +11,7 @@ import torch
 from export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from export.model import ConfigError, Pinn, PinnConfig
 from export.physics import implied_tau, physics_loss, residual, residual_scale
-from runtime.vehicle import builtin
+from runtime.core.vehicle import builtin
 from tests.vehicles import MICRO, MICRO_HYDRO, MICRO_LIMITS
 from tools.datagen import GeneratorConfig, generate
 from tools.sim.dynamics import control_forces, nu_dot, propeller_speed_for_thrust
@@ -83,7 +83,7 @@ def test_attitude_variant_rate_uses_eq3():
     a = torch.tensor([[15.0, 0.1, -0.1]])
     xdot = m.rate(x, a, a)
     assert xdot.shape == (1, 6)
-    from runtime.kinematics import attitude_rate
+    from runtime.core.kinematics import attitude_rate
 
     assert torch.allclose(xdot[:, 0:3], attitude_rate(x[:, 0:3], x[:, 3:6]))
     assert torch.allclose(xdot[:, 3:6], m(m.features(x, a, a))[:, 0:3])

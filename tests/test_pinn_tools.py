@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from tests.vehicles import MICRO, MICRO_HYDRO
-from tools import ablation, eigen, evaluate, sweep, train, traps
+from tools import eigen, evaluate, train
 from tools.datagen import GeneratorConfig, generate
+from tools.study import ablation, sweep, traps
 
 
 def test_rk4_amplification_and_cruise_eigenvalues():

@@ -6,18 +6,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.dataset import Dataset
-from runtime.vehicle import builtin
+from runtime.core.dataset import Dataset
+from runtime.core.vehicle import builtin
 from tests.vehicles import MICRO
-from tools import bench_robustness as bench
+from tools.bench import robustness as bench
 from tools.datagen import GeneratorConfig, generate
 from tools.eigen import fewest_stable_substeps
+from tools.sim.params import perturbed_vehicle
 from tools.train import choose_substeps, plant_modes
 
 
 def test_a_perturbed_plant_moves_every_coefficient_within_30_percent_seeded():
     base = builtin("micro_auv")
-    a, b, c = bench.perturbed_vehicle(base, 0), bench.perturbed_vehicle(base, 0), bench.perturbed_vehicle(base, 1)
+    a, b, c = perturbed_vehicle(base, 0), perturbed_vehicle(base, 0), perturbed_vehicle(base, 1)
     assert a == b and a.hydrodynamics != c.hydrodynamics and a.name == "micro_auv-p0"
     assert a.body == base.body and a.actuators.as_dict() == base.actuators.as_dict()
     moved = 0
@@ -30,7 +31,7 @@ def test_a_perturbed_plant_moves_every_coefficient_within_30_percent_seeded():
         moved += int(np.any(ratio != 1.0))
     assert moved == len(set(base.hydrodynamics) - bench.GEOMETRY)
     with pytest.raises(ValueError, match="no \\[hydrodynamics\\]"):
-        bench.perturbed_vehicle(base.__class__(name="x", description="", body=base.body, actuators=base.actuators), 0)
+        perturbed_vehicle(base.__class__(name="x", description="", body=base.body, actuators=base.actuators), 0)
 
 
 @pytest.mark.parametrize(("lam", "expected"), [(-0.1, 1), (-2.62 + 0.59j, 2), (-8.94, 4), (+1.0, 1)])

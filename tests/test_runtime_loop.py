@@ -17,9 +17,9 @@ import torch
 from export.export_model import ExportConfig, Provenance, export_graph
 from export.model import Pinn, PinnConfig
 from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
+from runtime.core.vehicle import builtin
 from runtime.daemon import ControlLimits, LoopStats, MissionError, default_weights, run_loop, state_of
 from runtime.mppi import Mppi, MppiConfig
-from runtime.vehicle import builtin
 from tests.board_fixtures import ROOT, running_board
 from tests.test_onnx_model import version_2
 from tests.vehicles import MICRO, MICRO_LIMITS

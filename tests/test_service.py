@@ -19,7 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.messages import quaternion_from_euler
-from runtime.vehicle import builtin
+from runtime.core.vehicle import builtin
 from tests.board_fixtures import ROOT, running_board
 from tests.test_runtime_loop import attitude_model
 
@@ -244,7 +244,7 @@ def test_bad_service_settings_are_one_line(argv: list[str], message: str) -> Non
 
 def test_the_soak_benchmark_runs_and_reports(tmp_path: Path) -> None:
     model = attitude_model(tmp_path)
-    run = subprocess.run([sys.executable, "-m", "tools.soak", str(model), "--duration", "20", "--mission-length",
+    run = subprocess.run([sys.executable, "-m", "tools.bench.soak", str(model), "--duration", "20", "--mission-length",
                           "10", "--samples", "50", "--flip-rate", "0.002"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip
     assert run.returncode == 0, run.stderr

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime import kinematics
+from runtime.core import kinematics
 from tests.vehicles import MICRO_HYDRO, MICRO_LIMITS
 from tools.sim import dynamics
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP
@@ -55,7 +55,7 @@ def test_rudder_turns_with_documented_sign_and_mirror(hydro: HydroParams) -> Non
     s0 = sim.initial_state(2, u_m_s=1.3, thrust_n=15.0)
     s = run(sim, s0, cmd, 60)
     r = s[:, S_NU.start + 5]
-    # Documented sign (firmware_bridge.actuators): rudder > 0 turns to starboard (r > 0).
+    # Documented sign (runtime.core.actuators): rudder > 0 turns to starboard (r > 0).
     assert r[0] > 0.05 and r[1] < -0.05
     np.testing.assert_allclose(r[0], -r[1], rtol=0.05)
     if hydro.k_q < 1e-9:

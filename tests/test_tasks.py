@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from export.checkpoint import load_checkpoint
-from runtime.dataset import save_dataset
+from runtime.core.dataset import save_dataset
 from tests.vehicles import MICRO
 from tools import tasks
 from tools import train as train_cli

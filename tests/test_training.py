@@ -11,7 +11,7 @@ import torch
 from export.checkpoint import CheckpointError, load_checkpoint
 from export.model import PinnConfig
 from export.training import TrainConfig, TrainConfigError, Trainer, TrainingDataError, trajectories
-from runtime.dataset import Dataset, save_dataset
+from runtime.core.dataset import Dataset, save_dataset
 from tests.vehicles import MICRO
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate

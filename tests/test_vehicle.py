@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.dataset import DatasetError, load_dataset, save_dataset
-from runtime.vehicle import BUILTIN_DIR, Vehicle, VehicleFileError, builtin, builtin_vehicles, load_vehicle
+from runtime.core.dataset import DatasetError, load_dataset, save_dataset
+from runtime.core.vehicle import BUILTIN_DIR, Vehicle, VehicleFileError, builtin, builtin_vehicles, load_vehicle
 from tools.datagen import GeneratorConfig, generate
 from tools.sim.params import HydroParams, _scaled
 
-# [paper] Table 2, non-dimensional (primes): what runtime/vehicles/micro_auv.toml must hold
+# [paper] Table 2, non-dimensional (primes): what runtime/core/vehicles/micro_auv.toml must hold
 TABLE2 = {
     "X_udot": -0.000418, "X_u": -0.00574, "X_uu": -0.00188,
     "Y_vdot": -0.004584, "Y_v": -0.01648, "Y_vv": -0.02683,
@@ -148,7 +148,7 @@ def test_auv_vehicle_checks_a_file_on_its_own(tmp_path: Path, capsys: pytest.Cap
     assert vehicle_check.main(["micro_auv", "--perturb", "0", "--out", str(out)]) == 0
     p0 = load_vehicle(out)
     assert p0.fingerprint() == builtin("micro_auv").fingerprint() and p0.name == "micro_auv"
-    from tools.bench_robustness import perturbed_vehicle
+    from tools.sim.params import perturbed_vehicle
 
     assert p0.hydrodynamics == perturbed_vehicle(builtin("micro_auv"), 0).hydrodynamics
     assert "wrote " in capsys.readouterr().out

@@ -15,8 +15,8 @@ import pytest
 
 from export.checkpoint import load_checkpoint
 from export.export_model import main as export_main
+from runtime.core.vehicle import builtin
 from runtime.onnx_model import ModelMetadata, read_metadata
-from runtime.vehicle import builtin
 from tests.board_fixtures import ROOT, running_board
 from tools import datagen, train
 

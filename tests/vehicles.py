@@ -1,9 +1,9 @@
-"""The shipped vehicles as the tests use them, loaded from their files (runtime/vehicles/*.toml): the only place a
+"""The shipped vehicles as the tests use them, loaded from their files (runtime/core/vehicles/*.toml): the only place a
 vehicle's values live."""
 
 from __future__ import annotations
 
-from runtime.vehicle import builtin
+from runtime.core.vehicle import builtin
 from tools.sim.params import HydroParams
 
 MICRO = builtin("micro_auv")

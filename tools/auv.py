@@ -35,22 +35,22 @@ GROUPS = {
     "study": (
         "the paper's studies and model diagnostics",
         (
-            ("ablation", "auv-ablation", "tools.ablation:main", "the paper's ablation (§3.4)"),
-            ("sweep", "auv-sweep", "tools.sweep:main", "a grid of training settings"),
+            ("ablation", "auv-ablation", "tools.study.ablation:main", "the paper's ablation (§3.4)"),
+            ("sweep", "auv-sweep", "tools.study.sweep:main", "a grid of training settings"),
             ("eigen", "auv-eigen", "tools.eigen:main", "eigenvalues of the dynamics: RK4 sub-steps"),
-            ("traps", "auv-traps", "tools.traps:main", "where the model's vector field departs from the plant's"),
+            ("traps", "auv-traps", "tools.study.traps:main", "where the model's vector field departs from the plant's"),
         ),
     ),
     "bench": (
         "benchmarks that print their figures",
         (
-            ("datagen", "auv-bench-datagen", "tools.bench_datagen:main", "dataset generation time"),
-            ("train", "auv-bench-train", "tools.bench_train:main", "an epoch beside its arithmetic floor"),
-            ("inference", "auv-bench-inference", "tools.bench_inference:main", "ONNX inference across settings"),
-            ("mppi", "auv-bench-mppi", "tools.bench_mppi:main", "the MPPI step on onnxruntime"),
-            ("link", "auv-bench-link", "tools.bench_link:main", "the link's budget, throughput, latency"),
-            ("robustness", "auv-bench-robustness", "tools.bench_robustness:main", "trainings across vehicles, seeds"),
-            ("soak", "auv-soak", "tools.soak:main", "the daemon and board over hours"),
+            ("datagen", "auv-bench-datagen", "tools.bench.datagen:main", "dataset generation time"),
+            ("train", "auv-bench-train", "tools.bench.train:main", "an epoch beside its arithmetic floor"),
+            ("inference", "auv-bench-inference", "tools.bench.inference:main", "ONNX inference across settings"),
+            ("mppi", "auv-bench-mppi", "tools.bench.mppi:main", "the MPPI step on onnxruntime"),
+            ("link", "auv-bench-link", "tools.bench.link:main", "the link's budget, throughput, latency"),
+            ("robustness", "auv-bench-robustness", "tools.bench.robustness:main", "trainings across vehicles, seeds"),
+            ("soak", "auv-soak", "tools.bench.soak:main", "the daemon and board over hours"),
         ),
     ),
 }

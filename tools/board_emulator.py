@@ -57,8 +57,8 @@ from firmware_bridge.messages import (
 from firmware_bridge.port import DEFAULT_BAUD, Port, PortError, SerialPort
 from firmware_bridge.sensors import DvlConfig, NoiseConfig
 from firmware_bridge.tlog import TlogWriter
-from runtime.cli import OneLineParser, OutputError, check_output_file, float_arg, int_arg, open_output, run_main
-from runtime.vehicle import Vehicle, VehicleFileError, load_vehicle
+from runtime.core.cli import OneLineParser, OutputError, check_output_file, float_arg, int_arg, open_output, run_main
+from runtime.core.vehicle import Vehicle, VehicleFileError, load_vehicle
 from tools.eigen import analyse
 from tools.sim.dynamics import S_ETA, S_NU
 from tools.sim.params import HydroParams

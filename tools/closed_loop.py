@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from firmware_bridge.endpoint import load_signing_key
-from runtime.cli import OneLineParser, StagedDir, check_output_dir, first_paragraph, float_arg, int_arg, run_main
+from runtime.core.cli import OneLineParser, StagedDir, check_output_dir, first_paragraph, float_arg, int_arg, run_main
+from runtime.core.vehicle import Vehicle, builtin_vehicles, load_vehicle
 from runtime.daemon import MISSIONS, default_thrust
 from runtime.onnx_model import Expectation, ModelMetadata, read_metadata
-from runtime.vehicle import Vehicle, builtin_vehicles, load_vehicle
 
 CONTROLLERS = ("pinn-mppi", "oracle-mppi", "pid")
 DEG = np.pi / 180

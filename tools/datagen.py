@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_bridge.sensors import Dvl, DvlConfig
-from runtime.cli import (
+from runtime.core.cli import (
     OneLineParser,
     Progress,
     atomic_output,
@@ -39,10 +39,10 @@ from runtime.cli import (
     int_arg,
     run_main,
 )
-from runtime.dataset import Dataset, DatasetError, make_dataset, save_dataset
-from runtime.kinematics import pitch_out_of_bounds, wrap_angles, wrap_pi
+from runtime.core.dataset import Dataset, DatasetError, make_dataset, save_dataset
+from runtime.core.kinematics import pitch_out_of_bounds, wrap_angles, wrap_pi
+from runtime.core.vehicle import Vehicle, load_vehicle, tuned_fin_max_rad, tuned_on
 from runtime.pid import AttitudePid, PidGains, PidMode
-from runtime.vehicle import Vehicle, load_vehicle, tuned_fin_max_rad, tuned_on
 from tools.import_log import line_fit  # the import's anti-alias filter: one implementation for flights and data
 from tools.sim.dynamics import S_ETA, S_FINS, S_NU, S_PROP, propeller_speed_for_thrust, steady_surge
 from tools.sim.params import HydroParams
@@ -53,7 +53,7 @@ log = logging.getLogger(__name__)
 
 def _drawn_for() -> tuple[float, float]:
     """(largest thrust, N; smallest fin range, rad) of the vehicle the references' figures were drawn for
-    (`runtime.vehicle.tuned_on`, the paper's), from its vehicle file."""
+    (`runtime.core.vehicle.tuned_on`, the paper's), from its vehicle file."""
     vehicle = tuned_on()
     return HydroParams.from_vehicle(vehicle).thrust_force_max_n(vehicle.actuators.thrust_max), tuned_fin_max_rad()
 

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 
 from export.trajectories import trajectories
-from runtime.cli import OneLineParser, first_paragraph, float_arg, int_arg, run_main
-from runtime.dataset import VELOCITY_PROFILES, Dataset, load_dataset
-from runtime.vehicle import builtin, load_vehicle
+from runtime.core.cli import OneLineParser, first_paragraph, float_arg, int_arg, run_main
+from runtime.core.dataset import VELOCITY_PROFILES, Dataset, load_dataset
+from runtime.core.vehicle import builtin, load_vehicle
 from tools.sim.dynamics import N_PLANT, S_PROP, plant_rate, propeller_speed_for_thrust
 from tools.sim.params import HydroParams
 

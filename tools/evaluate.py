@@ -33,12 +33,21 @@ from export.evaluation import (
     noise_levels,
     score,
     spread_calibration,
+    unwrap_angles,
 )
 from export.model import Pinn
 from export.training import TrainingDataError, Trajectories, trajectories
-from runtime.cli import OneLineParser, StagedDir, atomic_output, check_output_dir, check_output_file, int_arg, run_main
-from runtime.dataset import load_dataset
-from runtime.vehicle import check_pair
+from runtime.core.cli import (
+    OneLineParser,
+    StagedDir,
+    atomic_output,
+    check_output_dir,
+    check_output_file,
+    int_arg,
+    run_main,
+)
+from runtime.core.dataset import load_dataset
+from runtime.core.vehicle import check_pair
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +68,6 @@ def plot_forecasts(scores: ForecastScores, truth: np.ndarray, pred: np.ndarray, 
                    title: str) -> list[Path]:  # fmt: skip
     """Fig 8: the test trajectories one after another (as the paper's 1000 s strip), observed vs predicted."""
     plt = _pyplot()
-    from export.evaluation import unwrap_angles
 
     angle_index = tuple(i for i, n in enumerate(scores.names) if n in ("phi", "theta", "psi"))
     y, yhat = unwrap_angles(truth, angle_index), unwrap_angles(pred, angle_index)

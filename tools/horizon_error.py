@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from export.checkpoint import load_checkpoint
-from runtime.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, int_arg, run_main
+from runtime.core.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, int_arg, run_main
 from tools.closed_loop import HOLD_WINDOW_S, STEP_MIN_RAD, read_csv_columns
 
 # truth.csv's columns in the order of each variant's state ([φ θ ψ p q r]; [η, ν])

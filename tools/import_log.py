@@ -33,10 +33,19 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge.messages import BoardState, body_to_ned_rotation, depth_from_pressure_hpa, vehicle_uid
-from runtime.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, float_arg, int_arg, run_main
-from runtime.dataset import SPLITS, SURFACE_TOLERANCE_M, Dataset, make_dataset, save_dataset
-from runtime.kinematics import wrap_pi
-from runtime.vehicle import Vehicle, load_vehicle
+from runtime.core.cli import (
+    OneLineParser,
+    atomic_output,
+    check_output_file,
+    first_paragraph,
+    float_arg,
+    int_arg,
+    run_main,
+)
+from runtime.core.dataset import SPLITS, SURFACE_TOLERANCE_M, Dataset, make_dataset, save_dataset
+from runtime.core.kinematics import wrap_pi
+from runtime.core.vehicle import Vehicle, load_vehicle
+from tools.board_emulator import TRUTH_COLUMNS
 
 FORMATS = ("tlog", "csv")
 MAX_RATE_RAD_S = 2 * math.pi  # a turn a second: more than a hull of this class turns, what a glitching gyro reads
@@ -1026,7 +1035,6 @@ def _profile_of(paths: Sequence[Path], sources: list[list[RawRun]], reports: lis
 def read_truth(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     """The board's truth log (`auv-board --truth-log`: TRUTH_COLUMNS, every telemetry sample) as runs of
     (board times, (n, 12) true state) split where the board time goes back (a restart)."""
-    from tools.board_emulator import TRUTH_COLUMNS
 
     try:
         with open(path, encoding="utf-8") as fh:

@@ -1,6 +1,6 @@
 """The console scripts of the tools that import torch: each imports its module inside a Ctrl-C guard, so that
 Ctrl-C while torch loads (the first seconds of `auv-train`, `auv-export`, …) ends with one line and exit 130,
-as it does later in the run (runtime.cli.run_main), instead of a traceback. This module imports nothing heavy."""
+as it does later in the run (runtime.core.cli.run_main), instead of a traceback. This module imports nothing heavy."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import signal
 import sys
 from collections.abc import Callable
 
-EXIT_INTERRUPTED = 130  # as runtime.cli's, which this module does not import (it pulls numpy)
+EXIT_INTERRUPTED = 130  # as runtime.core.cli's, which this module does not import (it pulls numpy)
 
 
 def launch(prog: str, target: str, argv: list[str] | None = None) -> int:
@@ -36,12 +36,12 @@ def _entry(prog: str, target: str) -> Callable[[list[str] | None], int]:
 GUARDED = {
     "train": ("auv-train", "tools.train:main"),
     "evaluate": ("auv-eval", "tools.evaluate:main"),
-    "ablation": ("auv-ablation", "tools.ablation:main"),
-    "sweep": ("auv-sweep", "tools.sweep:main"),
+    "ablation": ("auv-ablation", "tools.study.ablation:main"),
+    "sweep": ("auv-sweep", "tools.study.sweep:main"),
     "export": ("auv-export", "export.export_model:main"),
-    "bench_inference": ("auv-bench-inference", "tools.bench_inference:main"),
-    "bench_robustness": ("auv-bench-robustness", "tools.bench_robustness:main"),
-    "bench_train": ("auv-bench-train", "tools.bench_train:main"),
+    "bench_inference": ("auv-bench-inference", "tools.bench.inference:main"),
+    "bench_robustness": ("auv-bench-robustness", "tools.bench.robustness:main"),
+    "bench_train": ("auv-bench-train", "tools.bench.train:main"),
     "horizon_error": ("auv-horizon-error", "tools.horizon_error:main"),
 }
 train, evaluate, ablation, sweep, export, bench_inference, bench_robustness, bench_train, horizon_error = (

@@ -5,7 +5,7 @@
 The same daemon (`runtime.daemon.build` and `fly`: the same loop, link, mission, statistics and verdict), the same
 MPPI (K, λ, noise, seed, cost weights, limits), but each step's K sampled sequences are scored by a batched rollout
 of the board's own plant (`tools.sim.Simulator.for_vehicle`, at the board's plant step, through the board's fin
-slew drive and the plant's actuator lags) and eq (24)'s cost (`runtime.cost.rollout_cost`, as the ONNX graph
+slew drive and the plant's actuator lags) and eq (24)'s cost (`runtime.core.cost.rollout_cost`, as the ONNX graph
 computes it). So it is the best this MPPI can do with a perfect model of the vehicle, from the state the runtime
 has: the telemetry. Takes auv-runtime's options (the model positional is not used) and --plant-rate, --horizon.
 
@@ -26,12 +26,12 @@ import sys
 
 import numpy as np
 
-from firmware_bridge.actuators import ActuatorLimits
 from runtime import daemon
-from runtime.cli import OneLineParser, fail, float_arg, int_arg
 from runtime.config import ControllerKind
-from runtime.cost import CostWeights, angle_mask, rollout_cost
-from runtime.kinematics import pitch_out_of_bounds
+from runtime.core.actuators import ActuatorLimits
+from runtime.core.cli import OneLineParser, fail, float_arg, int_arg
+from runtime.core.cost import CostWeights, angle_mask, rollout_cost
+from runtime.core.kinematics import pitch_out_of_bounds
 from runtime.mppi import Mppi
 from runtime.onnx_model import ModelMetadata, read_metadata
 from tools.sim.dynamics import N_PLANT, S_ETA, S_FINS, S_NU, S_PROP

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.cli import OneLineParser, StagedDir, check_output_dir, first_paragraph, run_main
-from runtime.dataset import Dataset, load_dataset
+from runtime.core.cli import OneLineParser, StagedDir, check_output_dir, first_paragraph, run_main
+from runtime.core.dataset import Dataset, load_dataset
 
 
 def _pyplot():  # type: ignore[no-untyped-def]

@@ -23,7 +23,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from runtime.cli import int_arg
+from runtime.core.cli import int_arg
 
 
 def add_scale_args(parser: argparse.ArgumentParser) -> None:

@@ -46,9 +46,9 @@ from export.training import (
     last_checkpoint_path,
     trajectories,
 )
-from runtime.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
-from runtime.dataset import Dataset, load_dataset
-from runtime.vehicle import check_pair
+from runtime.core.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
+from runtime.core.dataset import Dataset, load_dataset
+from runtime.core.vehicle import check_pair
 from tools.eigen import SUBSTEP_TOLERANCE, auto_substeps, choose_substeps, plant_modes  # noqa: F401 (re-exported)
 from tools.sim.params import HydroParams
 from tools.tasks import add_scale_args, run_tasks
@@ -248,7 +248,7 @@ def train_ensemble(args: argparse.Namespace, mc: PinnConfig, tc: TrainConfig, ds
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(prog="auv-train", description=__doc__.split("\n")[0],
                            epilog="Example: auv-train out/data/simulation.npz --out out/models/6dof.pt")
-    parser.add_argument("data", help="training dataset (.npz, runtime.dataset format)")
+    parser.add_argument("data", help="training dataset (.npz, runtime.core.dataset format)")
     parser.add_argument("--test-data", help="dataset whose test split monitors training (default: the same file)")
     parser.add_argument("--out", required=True,
                         help="checkpoint to write (M; M.last.pt beside it holds the last epoch, to resume from)")

@@ -13,7 +13,7 @@ prints). A bad file is one line naming the key, the value and the range, exit 2.
 
 `--perturb SEED --out FILE` writes the file with every `[hydrodynamics]` coefficient multiplied by its own factor
 from U[1 − s, 1 + s] (`--spread s`, 0.3), drawn with SEED as `auv-bench-robustness` draws its variants
-(`tools.bench_robustness.perturbed_vehicle`); name, rigid body and actuators stay, so its fingerprint is the
+(`tools.sim.params.perturbed_vehicle`); name, rigid body and actuators stay, so its fingerprint is the
 original's and a model of the original flies it: a board whose plant is not the model's.
 """
 
@@ -25,16 +25,23 @@ import re
 import sys
 from pathlib import Path
 
-from runtime.cli import OneLineParser, atomic_output, check_output_file, first_paragraph, float_arg, int_arg, run_main
-from runtime.vehicle import BUILTIN_DIR, Vehicle, load_vehicle
-from tools.bench_robustness import perturbed_vehicle
+from runtime.core.cli import (
+    OneLineParser,
+    atomic_output,
+    check_output_file,
+    first_paragraph,
+    float_arg,
+    int_arg,
+    run_main,
+)
+from runtime.core.vehicle import BUILTIN_DIR, Vehicle, load_vehicle
 from tools.eigen import analyse, cruise_state
-from tools.sim.params import HydroParams
+from tools.sim.params import HydroParams, perturbed_vehicle
 
 
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog="auv-vehicle", description=first_paragraph(__doc__),
-                      epilog="Example: auv-vehicle runtime/vehicles/remus100.toml")  # fmt: skip
+                      epilog="Example: auv-vehicle runtime/core/vehicles/remus100.toml")  # fmt: skip
     p.add_argument("vehicle", help="a vehicle file (.toml) or a built-in vehicle's name")
     p.add_argument("--perturb", type=int_arg(0, 2**32 - 1),
                    help="write the vehicle with its hydrodynamic coefficients perturbed, drawn with this seed "

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.kinematics import eta_rate
-from runtime.restoring import restoring_rows
+from runtime.core.kinematics import eta_rate
+from runtime.core.restoring import restoring_rows
 from tools.sim.params import HydroParams
 
 # Plant state s (B, 15): η (6), ν (6), applied elevator δe and rudder δr (rad), propeller speed n (rev/s).
@@ -90,7 +90,7 @@ def submerged_fraction(depth_m: np.ndarray, hp: HydroParams) -> np.ndarray:
 
 
 def restoring(eta: np.ndarray, hp: HydroParams, submerged: np.ndarray | float = 1.0) -> np.ndarray:
-    """g(η), (B, 6), Fossen (4.6) with the origin at the CG (`runtime.restoring`), buoyancy f B (f:
+    """g(η), (B, 6), Fossen (4.6) with the origin at the CG (`runtime.core.restoring`), buoyancy f B (f:
     `submerged_fraction`).
 
     With W = B and the CB straight above the CG (the built-in vehicle) only the righting moments remain; a

@@ -23,12 +23,14 @@ from the file's `[actuators]` tables, so the plant and the board use the same nu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from runtime.vehicle import Vehicle, VehicleConstants, VehicleFileError
+from runtime.core.vehicle import Vehicle, VehicleConstants, VehicleFileError
 
 # The primes of the sname_nondimensional convention (Table 2's rows); their values are the vehicle file's.
 PRIMES = ("X_udot", "X_u", "X_uu", "Y_vdot", "Y_v", "Y_vv", "Z_wdot", "Z_w", "Z_ww",
@@ -231,3 +233,23 @@ def _scaled(vehicle: VehicleConstants, kind: str, table: dict[str, float]) -> tu
     }[kind]
     return tuple(-table[n] * (scale_translation if i < 3 else scale_rotation) for i, n in enumerate(names))
 
+
+# Entries of [hydrodynamics] that are geometry, not coefficients: left as they are.
+GEOMETRY = frozenset({"convention", "fin_x_m", "prop_diameter_m"})
+
+
+def perturbed_vehicle(base: Vehicle, seed: int, spread: float = 0.3) -> Vehicle:
+    """base with every hydrodynamic coefficient (every number of [hydrodynamics] but GEOMETRY, each element of a
+    list) multiplied by its own factor from U[1 − spread, 1 + spread] drawn with seed; named <base>-p<seed>."""
+    if not base.hydrodynamics:
+        raise ValueError(f"vehicle {base.name!r} has no [hydrodynamics] to perturb")
+    rng = np.random.default_rng(seed)
+    hydro: dict[str, Any] = {}
+    for key, value in base.hydrodynamics.items():
+        if key in GEOMETRY or isinstance(value, str):
+            hydro[key] = value
+        elif isinstance(value, list):
+            hydro[key] = [float(v * rng.uniform(1 - spread, 1 + spread)) for v in value]
+        else:
+            hydro[key] = float(value * rng.uniform(1 - spread, 1 + spread))
+    return dataclasses.replace(base, name=f"{base.name}-p{seed}", hydrodynamics=hydro, source="")

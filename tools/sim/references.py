@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from runtime.missions import composite_sine
+from runtime.core.signals import composite_sine
 from tools.sim.dynamics import steady_surge
 from tools.sim.params import HydroParams
 

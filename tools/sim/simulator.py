@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_bridge.actuators import ActuatorLimits
-from runtime.integrators import rk4_step
-from runtime.kinematics import pitch_out_of_bounds, wrap_angles
-from runtime.vehicle import Vehicle
+from runtime.core.actuators import ActuatorLimits
+from runtime.core.integrators import rk4_step
+from runtime.core.kinematics import pitch_out_of_bounds, wrap_angles
+from runtime.core.vehicle import Vehicle
 from tools.sim import dynamics
 from tools.sim.dynamics import N_PLANT, S_ETA, S_FINS, S_NU, S_PROP
 from tools.sim.params import HydroParams

@@ -9,8 +9,8 @@ a buoyant vehicle needs, and leaves a steady offset) and V_i = A_i − A_{i−1}
 applied before the rollout starts). Eq (24) also sums the
 i = 0 term, the current state's error: it is the same for every sample, so it changes no MPPI weight and is left out.
 
-The same function runs in the numpy reference rollout (`runtime.rollout`) and inside the exported ONNX rollout graph
-(traced from torch), so the objective exists once. No torch import here.
+The same function runs in the numpy reference rollout (`runtime.core.rollout`) and inside the exported ONNX rollout
+graph (traced from torch), so the objective exists once. No torch import here.
 
 References:
     [paper] eq (24), §2.3.
@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from runtime.kinematics import array_namespace
-from runtime.state import ATT, ATT_STATE_ATT, N_ACTION, N_ATT_STATE, N_STATE
+from runtime.core.kinematics import array_namespace
+from runtime.core.state import ATT, ATT_STATE_ATT, N_ACTION, N_ATT_STATE, N_STATE
 
 
 class CostWeightsError(ValueError):

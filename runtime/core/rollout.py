@@ -21,10 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from runtime.cost import angle_mask, rollout_cost
-from runtime.integrators import rk4_step
-from runtime.kinematics import attitude_rate, eta_rate
-from runtime.state import ACTION_NAMES, N_ACTION, N_ATT_STATE, N_STATE, NU_NAMES
+from runtime.core.cost import angle_mask, rollout_cost
+from runtime.core.integrators import rk4_step
+from runtime.core.kinematics import attitude_rate, eta_rate
+from runtime.core.state import ACTION_NAMES, N_ACTION, N_ATT_STATE, N_STATE, NU_NAMES
 
 Network = Callable[[np.ndarray], np.ndarray]
 FloatArray = npt.NDArray[np.float64]

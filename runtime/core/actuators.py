@@ -1,6 +1,6 @@
 """Actuators of a vehicle: units, ranges, slew limits, lags, PWM mapping, MAVLink channels and signs.
 
-A vehicle file (`runtime.vehicle`, section `[actuators.*]`) describes them; `ActuatorLimits.from_dict` reads that
+A vehicle file (`runtime.core.vehicle`, section `[actuators.*]`) describes them; `ActuatorLimits.from_dict` reads that
 section, so the link, the board, the simulator, MPPI and the export all take one `ActuatorLimits` and assume none.
 
 Signs (the project's convention, body frame x forward, y starboard, z down):

@@ -6,8 +6,8 @@ import statistics
 import sys
 import time
 
-from runtime.cli import OneLineParser, first_paragraph, int_arg
-from runtime.vehicle import load_vehicle
+from runtime.core.cli import OneLineParser, first_paragraph, int_arg
+from runtime.core.vehicle import load_vehicle
 from tools.datagen import GeneratorConfig, generate
 
 

@@ -24,8 +24,8 @@ import torch
 from export.evaluation import evaluate, noise_levels
 from export.model import PinnConfig
 from export.training import TrainConfig, Trainer, TrainingDataError, trajectories
-from runtime.cli import OneLineParser, StagedDir, check_output_dir, float_arg, int_arg, run_main
-from runtime.dataset import load_dataset
+from runtime.core.cli import OneLineParser, StagedDir, check_output_dir, float_arg, int_arg, run_main
+from runtime.core.dataset import load_dataset
 from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)

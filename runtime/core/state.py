@@ -1,8 +1,8 @@
 """State and action layouts, defined once.
 
-Full 6-DOF state x (12,) in SI units, NED world frame and body frame as in `runtime.vehicle`:
+Full 6-DOF state x (12,) in SI units, NED world frame and body frame as in `runtime.core.vehicle`:
     x = [η, ν],  η = [x_n, y_e, z_d, φ, θ, ψ] (m, m, m, rad, rad, rad),  ν = [u, v, w, p, q, r] (m/s, rad/s).
-Action a (3,): [thrust (N), elevator (rad), rudder (rad)], signs as in `firmware_bridge.actuators`.
+Action a (3,): [thrust (N), elevator (rad), rudder (rad)], signs as in `runtime.core.actuators`.
 
 The paper writes η1 = [ξ, η, ζ] (Table 1 lists "ζ η ζ", a typo); here they are x_n, y_e, z_d.
 """

@@ -1,4 +1,4 @@
-"""The vehicle, described once in a TOML file (`runtime/vehicles/*.toml`) and carried through every stage.
+"""The vehicle, described once in a TOML file (`runtime/core/vehicles/*.toml`) and carried through every stage.
 
 Frames (used everywhere): NED world frame (x north, y east, z down); body frame with origin at the
 centre of mass, x forward, y starboard, z down, axes principal (eq 8-9 assume both).
@@ -21,7 +21,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from firmware_bridge.actuators import ActuatorConfigError, ActuatorLimits
+from runtime.core.actuators import ActuatorConfigError, ActuatorLimits
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -184,7 +184,7 @@ class Vehicle:
         name: short identifier (a model trained for one vehicle is refused by a runtime or board set for another).
         description: one line for people.
         body: the rigid body.
-        actuators: units, ranges, slew, lags, PWM and channels (`firmware_bridge.actuators`).
+        actuators: units, ranges, slew, lags, PWM and channels (`runtime.core.actuators`).
         hydrodynamics: the `[hydrodynamics]` table as written (the simulator validates it), or None.
         source: the file it came from.
     """
@@ -253,7 +253,7 @@ BUILTIN_DIR = Path(__file__).with_name("vehicles")
 
 
 def builtin_vehicles() -> list[str]:
-    """Names of the vehicle files shipped with the package (`runtime/vehicles/*.toml`)."""
+    """Names of the vehicle files shipped with the package (`runtime/core/vehicles/*.toml`)."""
     return sorted(p.stem for p in BUILTIN_DIR.glob("*.toml"))
 
 

@@ -26,8 +26,8 @@ from pathlib import Path
 from firmware_bridge.link import RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND
 from firmware_bridge.port import open_serial
-from runtime.cli import OneLineParser, first_paragraph, float_arg, int_arg, run_main
 from runtime.config import RuntimeConfig
+from runtime.core.cli import OneLineParser, first_paragraph, float_arg, int_arg, run_main
 from runtime.daemon import LoopStats, build, check_board_vehicle, run_loop
 from tools.fault_port import FaultConfig, faulty_factory
 

@@ -32,8 +32,8 @@ from firmware_bridge.budget import budget_table
 from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import ActuatorCommand, command_to_controls, encode_servo_output
 from firmware_bridge.port import open_serial
-from runtime.cli import OneLineParser, float_arg, int_arg, run_main
-from runtime.vehicle import builtin
+from runtime.core.cli import OneLineParser, float_arg, int_arg, run_main
+from runtime.core.vehicle import builtin
 from tools.fault_port import FaultConfig, faulty_factory
 
 VEHICLE = "micro_auv"  # the vehicle file the board flies and the runtime's link maps (a built-in one)

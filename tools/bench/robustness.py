@@ -36,17 +36,16 @@ import torch
 from export.evaluation import compare_envelope, evaluate, noise_levels, score
 from export.model import MODELS
 from export.training import TrainConfig, trajectories
-from runtime.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
-from runtime.dataset import Dataset
-from runtime.vehicle import Vehicle, builtin, builtin_vehicles
+from runtime.core.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
+from runtime.core.dataset import Dataset
+from runtime.core.vehicle import Vehicle, builtin, builtin_vehicles
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate
+from tools.sim.params import perturbed_vehicle
 from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
-# Entries of [hydrodynamics] that are geometry, not coefficients: left as they are.
-GEOMETRY = frozenset({"convention", "fin_x_m", "prop_diameter_m"})
 # --ablation rows: the TrainConfig fields (or "substeps") that turn one guard off; warmup_epochs -3: a third of
 # the epochs.
 ABLATION: dict[str, dict[str, Any]] = {
@@ -59,23 +58,6 @@ ABLATION: dict[str, dict[str, Any]] = {
     "substeps-1": {"substeps": 1},
     "no-guards": {"grad_clip": 0.0, "spike_factor": 0.0, "val_fraction": 0.0, "state_floor": 0.0},
 }
-
-
-def perturbed_vehicle(base: Vehicle, seed: int, spread: float = 0.3) -> Vehicle:
-    """base with every hydrodynamic coefficient (every number of [hydrodynamics] but GEOMETRY, each element of a
-    list) multiplied by its own factor from U[1 − spread, 1 + spread] drawn with seed; named <base>-p<seed>."""
-    if not base.hydrodynamics:
-        raise ValueError(f"vehicle {base.name!r} has no [hydrodynamics] to perturb")
-    rng = np.random.default_rng(seed)
-    hydro: dict[str, Any] = {}
-    for key, value in base.hydrodynamics.items():
-        if key in GEOMETRY or isinstance(value, str):
-            hydro[key] = value
-        elif isinstance(value, list):
-            hydro[key] = [float(v * rng.uniform(1 - spread, 1 + spread)) for v in value]
-        else:
-            hydro[key] = float(value * rng.uniform(1 - spread, 1 + spread))
-    return dataclasses.replace(base, name=f"{base.name}-p{seed}", hydrodynamics=hydro, source="")
 
 
 def vehicles(names: list[str], n_variants: int) -> list[Vehicle]:

@@ -6,7 +6,7 @@ array has shape (n_trajectories, n_samples, *tail). The header (array `__header_
     format "auv-pinn-dataset", version 3, profile ("simulation", "dvl" or "field"), dt_s,
     fields {name: {tail, units, names, description}}, split {train: [...], test: [...], val: [...]} (val:
     validation trajectories for model selection, optional, may be empty), vehicle (the vehicle file's content,
-    `runtime.vehicle.Vehicle.as_dict`), the provenance (`generator` with its seed for auv-datagen, `import` for
+    `runtime.core.vehicle.Vehicle.as_dict`), the provenance (`generator` with its seed for auv-datagen, `import` for
     auv-import), families [per trajectory], content_sha256 (SHA-256 over the arrays in name order: name, dtype,
     shape, bytes).
 
@@ -17,8 +17,8 @@ thrust component of `action` is in the vehicle's thrust unit (N or rpm).
 
 The sample at index k holds the state at t_k, the true state derivative there, and the action held over
 [t_k, t_k + dt_s) (zero-order hold); `fins` are the fin positions actually applied at t_k.
-Frames and units as in `runtime.vehicle` and `runtime.state`. No depth (z, down) lies above the surface by more
-than SURFACE_TOLERANCE_M.
+Frames and units as in `runtime.core.vehicle` and `runtime.core.state`. No depth (z, down) lies above the surface by
+more than SURFACE_TOLERANCE_M.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.state import (
+from runtime.core.state import (
     ACTION_NAMES,
     ACTION_UNITS,
     ETA_NAMES,
@@ -44,7 +44,7 @@ from runtime.state import (
     TAU_NAMES,
     TAU_UNITS,
 )
-from runtime.vehicle import Vehicle
+from runtime.core.vehicle import Vehicle
 
 FORMAT = "auv-pinn-dataset"
 VERSION = 3  # 3: the vehicle file in the header, optional diagnostics, action_prev, thrust in N or rpm

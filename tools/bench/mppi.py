@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.cli import OneLineParser, StagedDir, check_output_dir, float_arg, int_arg, run_main
+from runtime.core.cli import OneLineParser, StagedDir, check_output_dir, float_arg, int_arg, run_main
 from runtime.daemon import default_thrust
 from tools import closed_loop
 

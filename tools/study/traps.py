@@ -19,10 +19,10 @@ import numpy as np
 
 from export.evaluation import forecast, noise_levels, score
 from export.training import TrainingDataError, trajectories
-from runtime.cli import OneLineParser, fail, first_paragraph, int_arg
-from runtime.dataset import VELOCITY_PROFILES, DatasetError, load_dataset
-from runtime.integrators import rk4_step
-from runtime.kinematics import eta_rate
+from runtime.core.cli import OneLineParser, fail, first_paragraph, int_arg
+from runtime.core.dataset import VELOCITY_PROFILES, DatasetError, load_dataset
+from runtime.core.integrators import rk4_step
+from runtime.core.kinematics import eta_rate
 from tools.sim.dynamics import control_forces, nu_dot
 from tools.sim.params import HydroParams
 

@@ -1,6 +1,6 @@
 """Restoring forces g(η) and their potential, generic over numpy arrays and torch tensors (no torch import here).
 
-Origin at the centre of gravity (runtime.vehicle), so r_g = 0 and r_b = cb − cg; W = m g, B the file's buoyancy
+Origin at the centre of gravity (runtime.core.vehicle), so r_g = 0 and r_b = cb − cg; W = m g, B the file's buoyancy
 (times the submerged share f, 1 under water). The simulator's plant and the structured model both use these.
 
 References:
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from runtime.kinematics import array_namespace
-from runtime.vehicle import VehicleConstants
+from runtime.core.kinematics import array_namespace
+from runtime.core.vehicle import VehicleConstants
 
 
 def restoring_rows(s_phi: Any, c_phi: Any, s_theta: Any, c_theta: Any, body: VehicleConstants,

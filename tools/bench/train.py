@@ -24,8 +24,8 @@ import torch
 
 from export.model import MODELS, PinnConfig
 from export.training import TrainConfig, Trainer
-from runtime.cli import OneLineParser, int_arg, run_main
-from runtime.vehicle import builtin_vehicles, load_vehicle
+from runtime.core.cli import OneLineParser, int_arg, run_main
+from runtime.core.vehicle import builtin_vehicles, load_vehicle
 from tools.datagen import GeneratorConfig, generate
 from tools.train import auto_substeps
 
