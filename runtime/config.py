@@ -34,13 +34,14 @@ thrust against the vehicle's range. Python 3.10 reads TOML with tomli, 3.11+ wit
 
 from __future__ import annotations
 
+import argparse
 import enum
 import json
 import math
 import os
 import re
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, ClassVar
@@ -128,10 +129,27 @@ def _is_number(v: object) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
+def _comma_list(text: str) -> list[str]:
+    return [p.strip() for p in text.split(",") if p.strip()]
+
+
+def _numbers(text: str) -> list[float]:
+    try:
+        return [float(p) for p in _comma_list(text)]
+    except ValueError:
+        raise _Bad("expected comma-separated numbers") from None
+
+
 @dataclass(frozen=True)
 class _Int:
     lo: int
     hi: int
+
+    def parse(self, text: str) -> Any:
+        try:
+            return int(text)
+        except ValueError:
+            raise _Bad(f"expected an integer in [{self.lo}, {self.hi}]") from None
 
     def check(self, v: Any) -> int:
         if not (_is_int(v) and self.lo <= v <= self.hi):
@@ -145,6 +163,12 @@ class _Float:
     hi: float
     lo_open: bool = False
 
+    def parse(self, text: str) -> Any:
+        try:
+            return float(text)
+        except ValueError:
+            raise _Bad(f"expected a finite number in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]") from None
+
     def check(self, v: Any) -> float:
         ok = _is_number(v) and math.isfinite(v) and (v > self.lo if self.lo_open else v >= self.lo) and v <= self.hi
         if not ok:
@@ -154,6 +178,9 @@ class _Float:
 
 @dataclass(frozen=True)
 class _Bool:
+    def parse(self, text: str) -> Any:
+        return {"true": True, "false": False}.get(text, text)
+
     def check(self, v: Any) -> bool:
         if not isinstance(v, bool):
             raise _Bad("expected true or false")
@@ -162,6 +189,9 @@ class _Bool:
 
 @dataclass(frozen=True)
 class _Scales:
+    def parse(self, text: str) -> Any:
+        return _numbers(text)
+
     def check(self, v: Any) -> tuple[float, ...]:
         if not (isinstance(v, list | tuple) and 1 <= len(v) <= 16
                 and all(_is_number(x) and math.isfinite(x) and 0 < x <= 10 for x in v)):  # fmt: skip
@@ -172,6 +202,9 @@ class _Scales:
 @dataclass(frozen=True)
 class _Floats:
     lengths: tuple[int, ...]
+
+    def parse(self, text: str) -> Any:
+        return _numbers(text)
 
     def check(self, v: Any) -> tuple[float, ...]:
         n = " or ".join(str(n) for n in self.lengths)
@@ -194,6 +227,9 @@ class _Text:
 
 @dataclass(frozen=True)
 class _Texts:
+    def parse(self, text: str) -> Any:
+        return _comma_list(text)
+
     def check(self, v: Any) -> tuple[str, ...]:
         if not (isinstance(v, list | tuple) and v and all(isinstance(x, str) and x.strip() for x in v)):
             raise _Bad("expected a non-empty list of non-empty strings")
@@ -243,9 +279,13 @@ class _Mission:
 _PATH = _Text(expected="a file path")
 
 
-def _setting(default: Any, check: Any, doc: str, *, path: bool = False, optional: bool = False) -> Any:
-    """A dataclass field with its check, its one-line doc (to_toml's comment) and whether it is a file path."""
-    return field(default=default, metadata={"check": check, "doc": doc, "path": path, "optional": optional})
+def _setting(default: Any, check: Any, doc: str, *, path: bool = False, optional: bool = False,
+             option: str | None = None, words: Mapping[str, Any] | None = None) -> Any:  # fmt: skip
+    """A dataclass field with its check, its one-line doc (to_toml's comment and the option's help), whether it is a
+    file path, and its command-line option (None: the file only); `words` spells its values on the command line
+    (e.g. --sampling antithetic for antithetic = true)."""
+    return field(default=default, metadata={"check": check, "doc": doc, "path": path, "optional": optional,
+                                            "option": option, "words": dict(words or {})})  # fmt: skip
 
 
 class _Section:
@@ -272,11 +312,13 @@ class LinkSettings(_Section):
     """[link]: the actuator board's serial link."""
 
     SECTION: ClassVar[str] = "link"
-    port: str | None = _setting(None, _Text(expected="a serial device or pyserial URL"),
-                                "serial device or pyserial URL of the actuator board", optional=True)  # fmt: skip
-    baud: int = _setting(115200, _Int(1200, 4_000_000), "serial baud rate")
-    signing_key: str | None = _setting(None, _PATH, "MAVLink 2 signing key file (64 hex digits), as the board's",
-                                       path=True, optional=True)  # fmt: skip
+    port: str | None = _setting(
+        None, _Text(expected="a serial device or pyserial URL"), "serial device or pyserial URL of the actuator board",
+        optional=True, option="--port")
+    baud: int = _setting(115200, _Int(1200, 4_000_000), "serial baud rate", option="--baud")
+    signing_key: str | None = _setting(
+        None, _PATH, "MAVLink 2 signing key file (64 hex digits), as the board's", path=True, optional=True,
+        option="--signing-key")
 
 
 @dataclass(frozen=True)
@@ -284,16 +326,20 @@ class ModelSettings(_Section):
     """[model]: the fused rollout-cost graph and how onnxruntime runs it."""
 
     SECTION: ClassVar[str] = "model"
-    path: str | None = _setting(None, _PATH, "the rollout model (auv-export's <name>.rollout.onnx)",
-                                path=True, optional=True)  # fmt: skip
-    providers: tuple[str, ...] = _setting(("CPUExecutionProvider",), _Texts(),
-                                          "onnxruntime execution providers, in order of preference")  # fmt: skip
-    ort_threads: int = _setting(1, _Int(1, 64), "onnxruntime intra-op threads per session")
-    shards: int = _setting(1, _Int(1, 64), "sessions scoring samples/shards samples each")
-    variant: str | None = _setting(None, _OneOf(VARIANTS), "check the model is this variant (6dof, attitude)",
-                                   optional=True)  # fmt: skip
-    dt_s: float | None = _setting(None, _Float(0.0, 60.0, lo_open=True), "check the model's step, s",
-                                  optional=True)  # fmt: skip
+    path: str | None = _setting(
+        None, _PATH, "the fused rollout-cost graph (auv-export's <name>.rollout.onnx); not needed by the PID",
+        path=True, optional=True, option="model")
+    providers: tuple[str, ...] = _setting(
+        ("CPUExecutionProvider",), _Texts(), "onnxruntime execution providers, in order of preference (e.g. "
+        "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider)", option="--providers")
+    ort_threads: int = _setting(1, _Int(1, 64), "onnxruntime intra-op threads per session", option="--ort-threads")
+    shards: int = _setting(1, _Int(1, 64), "sessions scoring samples/shards samples each", option="--shards")
+    variant: str | None = _setting(
+        None, _OneOf(VARIANTS), "check that the model is of this variant (unset: its metadata says; the PID without "
+        "a model flies attitude)", optional=True, option="--variant")
+    dt_s: float | None = _setting(
+        None, _Float(0.0, 60.0, lo_open=True), "check that the model's step is this many seconds (unset: its "
+        "metadata says; the PID without a model: 1 s)", optional=True, option="--dt")
 
 
 @dataclass(frozen=True)
@@ -301,36 +347,49 @@ class ControllerSettings(_Section):
     """[controller]: MPPI's settings and the cost weights of eq (24) (or the PID for data collection)."""
 
     SECTION: ClassVar[str] = "controller"
-    kind: ControllerKind = _setting(ControllerKind.MPPI, _Choice(ControllerKind), "mppi or pid")
-    samples: int = _setting(1000, _Int(2, 100_000), "MPPI samples K")
-    temperature: float = _setting(0.5, _Float(0.0, 1e6, lo_open=True), "MPPI lambda, cost units")
-    seed: int = _setting(0, _Int(0, UINT32_MAX), "seed of MPPI's sampling noise")
+    kind: ControllerKind = _setting(
+        ControllerKind.MPPI, _Choice(ControllerKind), "mppi on the model, or pid (data collection, no model needed)",
+        option="--controller")
+    samples: int = _setting(1000, _Int(2, 100_000), "MPPI samples K", option="--samples")
+    temperature: float = _setting(0.5, _Float(0.0, 1e6, lo_open=True), "MPPI lambda, cost units",
+                                  option="--temperature")  # fmt: skip
+    seed: int = _setting(0, _Int(0, UINT32_MAX), "seed of MPPI's sampling noise", option="--seed")
     noise_thrust: float = _setting(0.0, _Float(0.0, 1e6), "sampling noise std of thrust, the vehicle's thrust unit")
-    noise_elevator_deg: float | None = _setting(None, _Float(0.0, 90.0), "sampling noise std of the elevator, deg "
-                                                "(unset: 15 % of its range, 6° on the micro-AUV)", optional=True)
-    noise_rudder_deg: float | None = _setting(None, _Float(0.0, 90.0), "sampling noise std of the rudder, deg "
-                                              "(unset: 15 % of its range)", optional=True)  # fmt: skip
-    noise_smoothing: float = _setting(0.0, _Float(0.0, 0.99), "time correlation of the sampling noise over the "
-                                      "horizon, 0 (white) to 0.99")  # fmt: skip
-    noise_scales: tuple[float, ...] = _setting((1.0,), _Scales(), "multipliers of the noise std given to the "
-                                               "samples in turn, e.g. [1.0, 0.25]")  # fmt: skip
-    antithetic: bool = _setting(True, _Bool(), "sampling noise in pairs +e, -e (their mean is zero); false: "
-                                                   "independent draws")
-    q_s: tuple[float, ...] | None = _setting(None, _Floats((N_ATT_STATE, N_STATE)),
-                                             "state-error weights, 6 (attitude) or 12 (6dof); unset: the variant's",
-                                             optional=True)  # fmt: skip
-    q_a: tuple[float, ...] | None = _setting(None, _Floats((3,)), "action weights (thrust, elevator, rudder); unset: "
-                                             "0, 0.5, 0.5 per rad² scaled to the vehicle's fins", optional=True)
-    q_v: tuple[float, ...] | None = _setting(None, _Floats((3,)), "action-change weights, per step; unset: 0, 2, 2 "
-                                             "per rad² scaled to the vehicle's fins", optional=True)  # fmt: skip
-    disturbance: str = _setting("observer", _OneOf(DISTURBANCE_MODES), "offset-free MPPI: observer (estimate the "
-                                "model's error as a disturbance on nu_dot and carry it over the horizon) or off")
-    disturbance_time_constant_s: float = _setting(40.0, _Float(0.1, 3600.0), "the observer's shortest time "
-                                                  "constant, s (longer where the sensor noise asks for it)")
-    disturbance_bound: float = _setting(1.0, _Float(0.0, 10.0, lo_open=True), "largest disturbance, as a share of "
-                                        "the training data's nu_dot spread per component")  # fmt: skip
-    action_reference: str = _setting("trim", _OneOf(ACTION_REFERENCES), "centre of the action cost: trim (the "
-                                     "running mean of the applied commands) or zero (eq 24 as written)")
+    noise_elevator_deg: float | None = _setting(
+        None, _Float(0.0, 90.0), "sampling noise std of the elevator, deg (unset: 15 % of its range)", optional=True)
+    noise_rudder_deg: float | None = _setting(
+        None, _Float(0.0, 90.0), "sampling noise std of the rudder, deg (unset: 15 % of its range)", optional=True)
+    noise_smoothing: float = _setting(
+        0.0, _Float(0.0, 0.99), "time correlation of the sampling noise over the horizon, 0 (white) to 0.99",
+        option="--noise-smoothing")
+    noise_scales: tuple[float, ...] = _setting(
+        (1.0,), _Scales(), "multipliers of the noise std given to the samples in turn (e.g. 1,0.25)",
+        option="--noise-scales")
+    antithetic: bool = _setting(
+        True, _Bool(), "sampling noise in pairs +e, -e, whose mean is zero (antithetic), or independent draws "
+        "(plain)", option="--sampling", words={"antithetic": True, "plain": False})
+    q_s: tuple[float, ...] | None = _setting(
+        None, _Floats((N_ATT_STATE, N_STATE)), "state-error weights, 6 (attitude) or 12 (6dof); unset: the "
+        "variant's", optional=True)
+    q_a: tuple[float, ...] | None = _setting(
+        None, _Floats((3,)), "action weights (thrust, elevator, rudder); unset: 0, 0.5, 0.5 per rad² scaled to the "
+        "vehicle's fins", optional=True)
+    q_v: tuple[float, ...] | None = _setting(
+        None, _Floats((3,)), "action-change weights, per step; unset: 0, 2, 2 per rad² scaled to the vehicle's fins",
+        optional=True)
+    disturbance: str = _setting(
+        "observer", _OneOf(DISTURBANCE_MODES), "offset-free MPPI: observer (estimate the model's error as a "
+        "disturbance on nu_dot from each step's prediction error and carry it over the horizon) or off",
+        option="--disturbance")
+    disturbance_time_constant_s: float = _setting(
+        40.0, _Float(0.1, 3600.0), "the observer's shortest time constant, s (longer where the sensor noise asks for "
+        "it)", option="--disturbance-tau")
+    disturbance_bound: float = _setting(
+        1.0, _Float(0.0, 10.0, lo_open=True), "largest disturbance, as a share of the training data's nu_dot spread "
+        "per component")
+    action_reference: str = _setting(
+        "trim", _OneOf(ACTION_REFERENCES), "centre of the action cost: trim (the running mean of the applied "
+        "commands) or zero (eq 24 as written)", option="--action-reference")
     trim_time_constant_s: float = _setting(20.0, _Float(0.1, 3600.0), "time constant of the trim estimate, s")
 
     def noise_std(self, actuators: ActuatorLimits) -> tuple[float, float, float]:
@@ -367,17 +426,37 @@ class ControllerSettings(_Section):
             raise ConfigFileError(f"controller: {exc}") from None
 
 
+DEFAULT_THRUST_SHARE = 14.0 / 30.0  # the thrust held by default: this share of the vehicle's largest thrust
+
+
+def default_weights(variant: str, limits: ActuatorLimits) -> CostWeights:
+    """The default cost weights of a variant on a vehicle (ControllerSettings.weights with q_s, q_a, q_v unset)."""
+    return ControllerSettings().weights(variant, limits)
+
+
+def default_thrust(limits: ActuatorLimits) -> float:
+    """The thrust command held by default: DEFAULT_THRUST_SHARE of the largest thrust (in N; in rpm the square
+    root of that share of the largest propeller speed, thrust growing with its square)."""
+    share = DEFAULT_THRUST_SHARE if limits.thrust.unit == "N" else math.sqrt(DEFAULT_THRUST_SHARE)
+    return share * limits.thrust_max
+
+
 @dataclass(frozen=True)
 class MissionSettings(_Section):
     """[mission]: what to fly, for how long, at which thrust (runtime.missions)."""
 
     SECTION: ClassVar[str] = "mission"
-    name: str = _setting("zigzag", _Mission(), "zigzag, helix, steps, sysid, gcs (the ground station's targets), or a "
-                         "mission file (.csv, .toml)")
-    duration_s: float = _setting(120.0, _Float(0.0, 86400.0, lo_open=True), "board seconds of control")
-    thrust: float | None = _setting(None, _Float(-1e6, 1e6), "thrust held by the built-in missions, the vehicle's "
-                                    "unit (unset: 14/30 of its largest thrust)", optional=True)  # fmt: skip
-    seed: int = _setting(0, _Int(0, UINT32_MAX), "seed of the sysid mission's references")
+    name: str = _setting(
+        "zigzag", _Mission(), "zigzag (heading ±20° every 30 s with pitch ±5° or depth steps), helix (a 3°/s turn), "
+        "steps, sysid (data collection: sines and steps at stratified thrusts), gcs (the ground station's targets, "
+        "after its START), or a mission file (.csv, .toml)", option="--mission")
+    duration_s: float = _setting(120.0, _Float(0.0, 86400.0, lo_open=True), "board seconds of control",
+                                 option="--duration")  # fmt: skip
+    thrust: float | None = _setting(
+        None, _Float(-1e6, 1e6), "thrust held by the built-in missions, in the vehicle's unit (unset: 14/30 of its "
+        "largest thrust; rpm: the square root of that share)", optional=True, option="--thrust")
+    seed: int = _setting(0, _Int(0, UINT32_MAX), "seed of the sysid mission's references: one per data-collection "
+                         "flight", option="--mission-seed")  # fmt: skip
     max_depth_m: float = _setting(100.0, _Float(0.0, 11000.0, lo_open=True),
                                   "deepest depth a mission or the ground station may ask for, m")  # fmt: skip
 
@@ -387,8 +466,11 @@ class LogSettings(_Section):
     """[logs]: the step CSV and the telemetry log (.tlog), size-capped and rotated."""
 
     SECTION: ClassVar[str] = "logs"
-    step_csv: str | None = _setting(None, _PATH, "CSV of every control step", path=True, optional=True)
-    tlog: str | None = _setting(None, _PATH, "MAVLink telemetry log of the board link", path=True, optional=True)
+    step_csv: str | None = _setting(None, _PATH, "CSV of every control step, written and flushed as the mission runs",
+                                    path=True, optional=True, option="--log")  # fmt: skip
+    tlog: str | None = _setting(
+        None, _PATH, "MAVLink telemetry log of everything sent to and received from the board (.tlog, flushed as it "
+        "goes; mavlogdump.py and MAVProxy read it)", path=True, optional=True, option="--tlog")
     max_bytes: int = _setting(100_000_000, _Int(4096, 2**40), "size cap of one log file, bytes")
     keep: int = _setting(5, _Int(0, 1000), "rotated log files kept")
 
@@ -398,8 +480,9 @@ class GcsSettings(_Section):
     """[gcs]: the ground-station link (runtime.gcs); no url: none."""
 
     SECTION: ClassVar[str] = "gcs"
-    url: str | None = _setting(None, _GcsUrl(), "udpin:ADDRESS:PORT (listen) or udpout:HOST:PORT (send)",
-                               optional=True)  # fmt: skip
+    url: str | None = _setting(
+        None, _GcsUrl(), "ground-station link: udpin:ADDRESS:PORT (listen, e.g. udpin:0.0.0.0:14550) or "
+        "udpout:HOST:PORT (send); telemetry and status out, targets and START/STOP in", optional=True, option="--gcs")
     signing_key: str | None = _setting(None, _PATH, "MAVLink 2 signing key file of the ground-station link",
                                        path=True, optional=True)  # fmt: skip
     system_id: int = _setting(1, _Int(1, 255), "the vehicle's MAVLink system id on the ground-station link")
@@ -414,9 +497,11 @@ class StatusSettings(_Section):
     """[status]: progress lines and the run's verdict."""
 
     SECTION: ClassVar[str] = "status"
-    every_s: float = _setting(10.0, _Float(0.0, 86400.0), "board seconds between status lines on stderr (0: none)")
-    max_overrun_fraction: float = _setting(0.05, _Float(0.0, 1.0),
-                                           "fraction of steps that may overrun before the run is invalid")
+    every_s: float = _setting(10.0, _Float(0.0, 86400.0), "board seconds between one-line status reports on stderr "
+                              "(0: none)", option="--status-every")  # fmt: skip
+    max_overrun_fraction: float = _setting(
+        0.05, _Float(0.0, 1.0), "fraction of steps that may overrun the control period before the run is invalid",
+        option="--max-overruns")
     lost_attitude_deg: float = _setting(60.0, _Float(1.0, 90.0), "control lost: roll or pitch beyond this, deg")
     lost_heading_deg: float = _setting(45.0, _Float(1.0, 180.0), "control lost: heading error beyond this for "
                                        "lost_after_s, deg")  # fmt: skip
@@ -433,7 +518,7 @@ class RuntimeConfig(_Section):
     vehicle: str | None = _setting(None, _Text(expected="a built-in vehicle's name or a vehicle file"),
                                    "the vehicle this runtime is set for: a built-in name (micro_auv, remus100) or a "
                                    "vehicle file; a model of another is refused (unset: the model's)",
-                                   optional=True)  # fmt: skip
+                                   optional=True, option="--vehicle")  # fmt: skip
     link: LinkSettings = field(default_factory=LinkSettings)
     model: ModelSettings = field(default_factory=ModelSettings)
     controller: ControllerSettings = field(default_factory=ControllerSettings)
@@ -578,3 +663,124 @@ def to_toml(cfg: RuntimeConfig) -> str:
         lines += ["", f"[{section}]"]
         emit(getattr(cfg, section))
     return "\n".join(lines) + "\n"
+
+
+# --- the command line, from the same table -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One setting as the table declares it: its dotted key, default, check, doc and command-line option."""
+
+    key: str
+    default: Any
+    check: Any
+    doc: str
+    optional: bool
+    option: str | None  # "--name", a positional's name, or None (the file only)
+    words: Mapping[str, Any]  # the option's words for values (e.g. "plain" for antithetic = false), or none
+
+    @property
+    def dest(self) -> str:
+        return self.key.replace(".", "__")
+
+    @property
+    def choices(self) -> list[str] | None:
+        if self.words:
+            return list(self.words)
+        if isinstance(self.check, _OneOf):
+            return list(self.check.values)
+        if isinstance(self.check, _Choice):
+            return [m.value for m in self.check.enum_type]
+        return None
+
+    def from_text(self, text: str) -> Any:
+        """The option's text as the setting's value, checked as the file's value is (argparse `type=`)."""
+        try:
+            if self.words:
+                return self.check.check(self.words[text])
+            parse = getattr(self.check, "parse", None)
+            return self.check.check(parse(text) if parse else text)
+        except _Bad as exc:
+            raise argparse.ArgumentTypeError(f"{text}: {exc}") from None
+
+    def to_text(self, value: Any) -> str:
+        """The option's text that gives `value` (the inverse of from_text)."""
+        for word, v in self.words.items():
+            if v == value:
+                return word
+        if isinstance(value, enum.Enum):
+            return str(value.value)
+        if isinstance(value, list | tuple):
+            return ",".join(str(v) for v in value)
+        return str(value)
+
+    def help(self) -> str:
+        default = self.to_text(self.default) if self.default is not None else None
+        return self.doc + (f" (default: {default})" if default is not None and self.option else "") + \
+            f" [{self.key}]"
+
+
+def settings() -> tuple[Setting, ...]:
+    """Every setting of RuntimeConfig, in the file's order (the top-level keys, then each section's)."""
+    def of(cls: type[_Section], prefix: str) -> list[Setting]:
+        return [Setting(prefix + f.name, f.default, f.metadata["check"], f.metadata["doc"], f.metadata["optional"],
+                        f.metadata["option"], f.metadata["words"])
+                for f in fields(cls) if "check" in f.metadata]  # type: ignore[arg-type]  # fmt: skip
+    out = of(RuntimeConfig, "")
+    for name, cls in _SECTIONS.items():
+        out += of(cls, f"{name}.")
+    return tuple(out)
+
+
+def option_type(key: str) -> Any:
+    """argparse `type=` of a setting's value (its check), for a tool's own option that stands for it."""
+    return {s.key: s for s in settings()}[key].from_text
+
+
+def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, keys: Sequence[str] | None = None) -> None:
+    """The command-line options of the settings (those with an option; `keys` picks some), each with its check as
+    its type, its doc and default as its help, and no default of its own: an option not given leaves the file's
+    value (overrides_of skips it)."""
+    table = {s.key: s for s in settings()}
+    for key in keys if keys is not None else [s.key for s in table.values() if s.option]:
+        s = table[key]
+        if s.option is None:
+            raise KeyError(f"{key}: a setting of the file only")
+        choices = s.choices
+        kwargs: dict[str, Any] = {"help": s.help()}
+        if choices is not None:
+            kwargs["choices"] = choices
+        else:
+            kwargs["type"] = s.from_text
+            kwargs["metavar"] = s.option.lstrip("-").replace("-", "_").upper()
+        if s.option.startswith("-"):
+            parser.add_argument(s.option, dest=s.dest, default=None, **kwargs)
+        else:
+            kwargs.pop("metavar", None)
+            parser.add_argument(s.dest, nargs="?", default=None, metavar=s.option, **kwargs)
+
+
+def overrides_of(args: argparse.Namespace, keys: Sequence[str] | None = None) -> dict[str, Any]:
+    """The settings given as options (dotted key: value) in parsed arguments, for RuntimeConfig.merged."""
+    out: dict[str, Any] = {}
+    for s in settings():
+        if (keys is None or s.key in keys) and s.option and getattr(args, s.dest, None) is not None:
+            value = getattr(args, s.dest)
+            out[s.key] = s.from_text(value) if s.choices is not None else value
+    return out
+
+
+def argv_of(overrides: Mapping[str, Any]) -> list[str]:
+    """The command-line options that give these settings (dotted key: value; None skipped), e.g. to pass them on
+    to an auv-runtime process."""
+    table = {s.key: s for s in settings()}
+    argv: list[str] = []
+    for key, value in overrides.items():
+        s = table[key]
+        if value is None:
+            continue
+        if s.option is None or not s.option.startswith("-"):
+            raise KeyError(f"{key}: no option to give it")
+        argv += [s.option, s.to_text(value)]
+    return argv

@@ -42,19 +42,22 @@ from firmware_bridge.link import LinkConfig, RuntimeLink
 from firmware_bridge.messages import NEUTRAL_COMMAND, ActuatorCommand, BoardState, TelemetryRecord, vehicle_uid
 from firmware_bridge.port import PortError, open_serial
 from firmware_bridge.tlog import TlogWriter, rotated_path
-from runtime.config import ControllerKind, ControllerSettings, RuntimeConfig, load_config, to_toml
-from runtime.core.actuators import ActuatorLimits
+from runtime.config import (
+    ControllerKind,
+    RuntimeConfig,
+    add_options,
+    default_thrust,
+    load_config,
+    overrides_of,
+    to_toml,
+)
 from runtime.core.cli import (
     OneLineParser,
     check_output_file,
     fail,
     first_paragraph,
-    float_arg,
-    floats_arg,
-    int_arg,
     open_output,
 )
-from runtime.core.cost import CostWeights
 from runtime.core.kinematics import wrap_pi
 from runtime.core.state import NU_NAMES
 from runtime.core.vehicle import Vehicle, load_vehicle
@@ -152,21 +155,6 @@ def reference_of(mission: Setpoints, variant: str, t: np.ndarray, x: np.ndarray)
         ref[:, 9:11] = 0.0
         ref[:, 11] = mission.heading_rate(t)
     return np.where(np.isnan(ref), x[None], ref)
-
-
-DEFAULT_THRUST_SHARE = 14.0 / 30.0  # the thrust held by default: this share of the vehicle's largest thrust
-
-
-def default_weights(variant: str, limits: ActuatorLimits) -> CostWeights:
-    """The default cost weights of a variant on a vehicle (`runtime.config.ControllerSettings.weights` unset)."""
-    return ControllerSettings().weights(variant, limits)
-
-
-def default_thrust(limits: ActuatorLimits) -> float:
-    """The thrust command held by default: DEFAULT_THRUST_SHARE of the largest thrust (in N; in rpm the square
-    root of that share of the largest propeller speed, thrust growing with its square)."""
-    share = DEFAULT_THRUST_SHARE if limits.thrust.unit == "N" else math.sqrt(DEFAULT_THRUST_SHARE)
-    return share * limits.thrust_max
 
 
 @dataclass(frozen=True)
@@ -335,62 +323,211 @@ class Controller(Protocol):
 TELEMETRY_TO_GCS_S = 0.1  # forward at most 10 telemetry sets per wall second to the ground station
 
 
-def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: str | Plan, dt_s: float,
-             duration_s: float, thrust: float, stop: Callable[[], bool],
-             on_step: Callable[[dict[str, float]], None] | None = None,
-             start_timeout_s: float = 10.0, telemetry_timeout_s: float = 3.0,
-             on_status: Callable[[LoopStats, float], None] | None = None, status_every_s: float = 10.0,
-             gcs: GroundStation | None = None, gcs_lost: str = "hold",
-             control: ControlLimits = ControlLimits()) -> LoopStats:  # fmt: skip
-    """Control until `duration_s` of board time has passed since the first tick (or stop() is true).
+@dataclass(frozen=True)
+class LoopSettings:
+    """What the control loop needs to know besides its parts: the model's variant and step, the mission's length
+    (board s) and thrust, the timeouts (wall s), the status period (board s), what to do when the ground station
+    is lost (hold or end) and when control counts as lost."""
 
-    mission: a built-in name (flown at `thrust`) or a plan (`runtime.missions.resolve_mission`, `GcsPlan`), bound
-    to the attitude and depth of the first tick. `on_step(row)` receives each step's record (STEP_LOG_FIELDS),
-    `on_status(stats, t)` is called every `status_every_s` of mission time. With a ground station (`gcs`) the
-    telemetry and the loop's status go to it; STOP ends the run (neutral command), except in the `gcs` mission,
-    which waits for START (sending neutral commands), flies the station's targets and goes back to waiting on STOP;
-    stale targets or a silent station hold the last targets (gcs_lost "hold") or end the run ("end").
-    MissionError when no new telemetry record arrives for telemetry_timeout_s of wall time (board or line lost: the
-    board's own failsafe neutralises the actuators), or when board time goes backwards (the board restarted: the
-    mission's clock and its start attitude no longer hold).
-    """
-    stats = LoopStats()
-    first = link.read_state(start_timeout_s)
+    variant: str
+    dt_s: float
+    duration_s: float
+    thrust: float
+    start_timeout_s: float = 10.0
+    telemetry_timeout_s: float = 3.0
+    status_every_s: float = 10.0
+    gcs_lost: str = "hold"
+    control: ControlLimits = ControlLimits()
+
+    @classmethod
+    def of(cls, cfg: RuntimeConfig, variant: str, dt_s: float, thrust: float) -> LoopSettings:
+        return cls(variant, dt_s, cfg.mission.duration_s, thrust, status_every_s=cfg.status.every_s,
+                   gcs_lost=cfg.gcs.on_gcs_lost.value, control=ControlLimits.of(cfg.status))  # fmt: skip
+
+
+class BoardClock:
+    """Control ticks on board time, once per dt from the first record's time t0: `due(now)` says whether a tick
+    is due and counts the ticks missed before it (a slow step or a telemetry gap), which the warm start skips."""
+
+    def __init__(self, t0: float, dt_s: float) -> None:
+        self.t0, self.dt_s, self.next_tick = t0, dt_s, t0
+
+    def due(self, now: float) -> int | None:
+        """None when no tick is due at board time `now`; else the number of ticks missed before this one."""
+        if now < self.next_tick - TIME_EPS_S:
+            return None
+        missed = int((now - self.next_tick + TIME_EPS_S) // self.dt_s)
+        self.next_tick += (missed + 1) * self.dt_s
+        return missed
+
+
+class GroundStationHandling:
+    """The ground station's part of the loop: telemetry forwarded (at most every TELEMETRY_TO_GCS_S wall s), its
+    STOP and START, and its targets for the gcs mission (stale ones held, or the run ended with gcs_lost "end").
+    `waiting`: the gcs mission before START or after STOP (neutral commands, the board stays in command)."""
+
+    def __init__(self, gcs: GroundStation | None, setpoints: Setpoints, gcs_lost: str) -> None:
+        self.gcs, self.gcs_lost = gcs, gcs_lost
+        self.targets_mission = setpoints if isinstance(setpoints, GcsMission) else None
+        self.flies_targets = self.targets_mission is not None
+        self.waiting = self.flies_targets
+        self.last_forward = time.monotonic()
+
+    def poll(self, new_records: bool, latest: TelemetryRecord) -> bool:
+        """Read the station, forward the telemetry; True when its STOP ends the run (a mission other than gcs)."""
+        if self.gcs is None:
+            return False
+        targets = self.gcs.poll()
+        if new_records and time.monotonic() - self.last_forward >= TELEMETRY_TO_GCS_S:
+            self.gcs.send_telemetry(latest)
+            self.last_forward = time.monotonic()
+        if GcsCommand.STOP in targets.commands:
+            if not self.flies_targets:
+                return True
+            self.waiting = True
+        if GcsCommand.START in targets.commands and self.flies_targets:
+            self.waiting = False
+        if self.targets_mission is not None and not self.waiting:
+            if targets.stale and self.gcs_lost == "end":
+                raise MissionError("the ground station's targets went stale: run ended")
+            if not targets.stale:
+                self.targets_mission.update(targets)
+        return False
+
+    def status(self, running: bool, mppi_ms: float | None = None, cost: float | None = None) -> None:
+        if self.gcs is not None:
+            self.gcs.send_status(running=running, mppi_ms=mppi_ms, cost=cost)
+
+
+def first_state(link: RuntimeLink, variant: str, timeout_s: float) -> TelemetryRecord:
+    """The first telemetry record with a complete state (a DVL's first reading may come a few sets after the first
+    record: 5 Hz against 20 Hz); MissionError when none comes within timeout_s (wall)."""
+    first = link.read_state(timeout_s)
     if first is None:
-        raise MissionError(f"no telemetry from the board within {start_timeout_s} s (wall)")
-    # a DVL's first reading may come a few sets after the first record (5 Hz against 20 Hz): the mission starts on
-    # the first complete state
-    deadline = time.monotonic() + start_timeout_s
+        raise MissionError(f"no telemetry from the board within {timeout_s} s (wall)")
+    deadline = time.monotonic() + timeout_s
     while variant == "6dof" and first.has_velocity and not np.isfinite(state_of(first, variant)).all():
         if (later := link.read_state(max(0.0, deadline - time.monotonic()))) is None:
-            raise MissionError(f"no complete state (position and u, v, w) from the board within {start_timeout_s} s "
+            raise MissionError(f"no complete state (position and u, v, w) from the board within {timeout_s} s "
                                "(wall): no DVL reading")  # fmt: skip
         first = later
-    t0, wall0 = first.board_time_s, time.monotonic()
-    plan = BuiltinPlan(mission, thrust) if isinstance(mission, str) else mission
+    return first
+
+
+class ControlStep:
+    """One control step: the state of the newest record, the mission's reference over the horizon, the
+    controller's command sent to the board (or, where it cannot be sent, the last one kept as applied), the step's
+    statistics and its step-log row."""
+
+    def __init__(self, link: RuntimeLink, controller: Controller, setpoints: Setpoints, settings: LoopSettings,
+                 stats: LoopStats) -> None:  # fmt: skip
+        self.link, self.controller, self.setpoints, self.s, self.stats = link, controller, setpoints, settings, stats
+        self.i_psi, self.i_2nd = (2, 1) if settings.variant == "attitude" else (5, 2)
+        self.d_names = disturbance_fields(settings.variant)  # the step log's d_* columns, then the trim's
+        self.no_d = np.zeros(len(self.d_names) - 2)
+        self.last_sent = controller.a_prev.copy()
+        self.elapsed = 1  # control steps since the last command (the warm start moves on by as many)
+
+    def reset(self, a_prev: np.ndarray) -> None:
+        """The controller starts again from a_prev (a failsafe, a neutral wait)."""
+        self.controller.reset(a_prev)
+        self.last_sent, self.elapsed = self.controller.a_prev.copy(), 1
+
+    def skip(self, ticks: int) -> None:
+        self.elapsed += ticks
+
+    def __call__(self, record: TelemetryRecord, t: float, wall0: float) -> dict[str, float] | None:
+        """The step at mission time t (board s since the first tick, at wall time wall0 (monotonic)); its
+        step-log row, or None where the state was not finite (no step: the board's failsafe takes over if that
+        lasts)."""
+        s, stats, controller, setpoints = self.s, self.stats, self.controller, self.setpoints
+        x = state_of(record, s.variant)
+        if not np.isfinite(x).all():
+            stats.bad_telemetry += 1
+            self.elapsed += 1  # no step this tick: the warm start moves on by one more
+            return None
+        tt = t + s.dt_s * np.arange(controller.lead_steps, controller.lead_steps + controller.horizon)
+        ref = reference_of(setpoints, s.variant, tt, x)
+        controller.hold_thrust(setpoints.thrust(tt))
+        c0 = time.perf_counter()
+        step = controller.command(x, ref, elapsed_steps=self.elapsed)
+        self.elapsed = 1
+        ms = 1e3 * (time.perf_counter() - c0)
+        wall_s = time.monotonic() - wall0
+        if t > 0 and wall_s > 0:
+            # the control period in wall time is dt over the board's speed (1 on a vehicle, >1 when emulated)
+            stats.board_speed = t / wall_s
+            stats.overruns += int(ms / 1e3 > s.dt_s / stats.board_speed)
+        command = ActuatorCommand(*(float(v) for v in step.action))
+        # the controller never returns NaN (belt and braces before the vehicle); a command that could not be
+        # written leaves the actuators on the last one that was, and the slew counts from there
+        if command.is_finite() and self.link.send_actuators(command):
+            self.last_sent = step.action
+        else:
+            stats.commands_unsent += 1
+            controller.applied(self.last_sent)
+        stats.steps += 1
+        stats.failed_steps += int(not step.ok)
+        stats.compute_ms.append(ms)
+        now_t = np.array([t])
+        psi_ref = float(setpoints.heading(now_t)[0])
+        ref_2nd = float(setpoints.pitch(now_t)[0] if s.variant == "attitude" else setpoints.depth(now_t)[0])
+        if not math.isnan(ref_2nd):
+            stats.second_err.append(ref_2nd - x[self.i_2nd])
+        stats.heading_err.append(float(wrap_pi(psi_ref - x[self.i_psi])))
+        stats.track(t, x, s.variant, stats.heading_err[-1], ref_2nd - x[self.i_2nd], s.control)
+        d = getattr(step, "disturbance", None)
+        d = self.no_d if d is None else d  # the PID, or MPPI with the observer off: the model alone
+        a_ref = getattr(step, "a_ref", None)
+        a_ref = (0.0, 0.0, 0.0) if a_ref is None else a_ref
+        extra = dict(zip(self.d_names, [*d, a_ref[1], a_ref[2]], strict=True))
+        self.ms, self.cost_min = ms, step.cost_min
+        return {"t_s": t, "board_time_s": record.board_time_s, "heading_ref_rad": psi_ref,
+                "heading_rad": float(x[self.i_psi]), "second_ref": ref_2nd, "second": float(x[self.i_2nd]),
+                "thrust": command.thrust, "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,
+                "cost_min": step.cost_min, "effective_samples": step.effective_samples, "compute_ms": ms,
+                "ok": float(step.ok), **{k: float(v) for k, v in extra.items()}}  # fmt: skip
+
+
+def run_loop(link: RuntimeLink, controller: Controller, mission: str | Plan, settings: LoopSettings,
+             stop: Callable[[], bool], on_step: Callable[[dict[str, float]], None] | None = None,
+             on_status: Callable[[LoopStats, float], None] | None = None,
+             gcs: GroundStation | None = None) -> LoopStats:  # fmt: skip
+    """Control until `settings.duration_s` of board time has passed since the first tick (or stop() is true).
+
+    mission: a built-in name (flown at `settings.thrust`) or a plan (`runtime.missions.resolve_mission`,
+    `GcsPlan`), bound to the attitude and depth of the first complete state. The pieces: the board's clock
+    (BoardClock), the ground station (GroundStationHandling), the step (ControlStep) and the controller, passed
+    in (MPPI on the model, the oracle's MPPI or the PID alike). `on_step(row)` receives each step's record
+    (STEP_LOG_FIELDS), `on_status(stats, t)` is called every `status_every_s` of mission time. With a ground
+    station the telemetry and the loop's status go to it; STOP ends the run (neutral command), except in the gcs
+    mission, which waits for START (sending neutral commands), flies the station's targets and goes back to
+    waiting on STOP. MissionError when no new telemetry record arrives for telemetry_timeout_s of wall time (board
+    or line lost: the board's own failsafe neutralises the actuators), or when board time goes backwards (the
+    board restarted: the mission's clock and its start attitude no longer hold).
+    """
+    s, stats = settings, LoopStats()
+    first = first_state(link, s.variant, s.start_timeout_s)
+    wall0 = time.monotonic()
+    plan = BuiltinPlan(mission, s.thrust) if isinstance(mission, str) else mission
     setpoints = plan.start(first.yaw_rad, first.depth_m)
-    waiting = isinstance(setpoints, GcsMission)  # the gcs mission flies after START
+    station = GroundStationHandling(gcs, setpoints, s.gcs_lost)
     # the fins' slew counts from where the board says they are (SERVO_OUTPUT_RAW), neutral if it has not said yet
     servo = getattr(link, "servo_output", None)
     fins = (servo.command.elevator_rad, servo.command.rudder_rad) if servo is not None else (0.0, 0.0)
-    controller.reset(np.array([float(setpoints.thrust(np.zeros(1))[0]), *fins]))
-    last_sent, elapsed = controller.a_prev.copy(), 1
-    horizon, lead = controller.horizon, controller.lead_steps
-    next_tick, latest = t0, first
-    next_status = status_every_s
-    last_new = last_forward = time.monotonic()
+    step = ControlStep(link, controller, setpoints, s, stats)
+    step.reset(np.array([float(setpoints.thrust(np.zeros(1))[0]), *fins]))
+    clock = BoardClock(first.board_time_s, s.dt_s)
+    latest, last_new = first, time.monotonic()
+    next_status = s.status_every_s
     board_state = getattr(link, "board_state", None)
-    i_psi, i_2nd = (2, 1) if variant == "attitude" else (5, 2)
-    d_names = disturbance_fields(variant)  # the step log's d_* columns, then the trim's
-    no_d = np.zeros(len(d_names) - 2)
     while not stop():
         records = link.poll(max_wait_s=0.005)
         state_now = getattr(link, "board_state", None)
         if state_now is not board_state:
             if state_now in (BoardState.FAILSAFE, BoardState.EMERGENCY):
                 stats.failsafe_entries += 1
-                controller.reset(np.zeros(3))  # the board neutralised the actuators; the estimates start again
-                last_sent = controller.a_prev.copy()
+                step.reset(np.zeros(3))  # the board neutralised the actuators; the estimates start again
             board_state = state_now
         stats.board_active |= state_now is BoardState.ACTIVE
         if records:
@@ -399,93 +536,33 @@ def run_loop(link: RuntimeLink, controller: Controller, variant: str, mission: s
                 raise MissionError(f"board time went back from {latest.board_time_s:.2f} s to {back:.2f} s: "
                                    "the board restarted; mission stopped")  # fmt: skip
             latest, last_new = records[-1], time.monotonic()
-        elif time.monotonic() - last_new > telemetry_timeout_s:
-            raise MissionError(f"no telemetry for {telemetry_timeout_s:g} s (wall) at board time "
+        elif time.monotonic() - last_new > s.telemetry_timeout_s:
+            raise MissionError(f"no telemetry for {s.telemetry_timeout_s:g} s (wall) at board time "
                                f"{latest.board_time_s:.2f} s: board or line lost; mission stopped")  # fmt: skip
-        if gcs is not None:
-            targets = gcs.poll()
-            if records and time.monotonic() - last_forward >= TELEMETRY_TO_GCS_S:
-                gcs.send_telemetry(latest)
-                last_forward = time.monotonic()
-            if GcsCommand.STOP in targets.commands:
-                if not isinstance(setpoints, GcsMission):
-                    break
-                waiting = True
-            if GcsCommand.START in targets.commands and isinstance(setpoints, GcsMission):
-                waiting = False
-            if isinstance(setpoints, GcsMission) and not waiting:
-                if targets.stale and gcs_lost == "end":
-                    raise MissionError("the ground station's targets went stale: run ended")
-                if not targets.stale:
-                    setpoints.update(targets)
-        now = latest.board_time_s
-        if now < next_tick - TIME_EPS_S:
-            continue
-        if now - t0 >= duration_s - TIME_EPS_S:
+        if station.poll(bool(records), latest):
             break
-        missed = int((now - next_tick + TIME_EPS_S) // dt_s)
+        now = latest.board_time_s
+        if now < clock.next_tick - TIME_EPS_S:
+            continue
+        if now - clock.t0 >= s.duration_s - TIME_EPS_S:
+            break
+        missed = clock.due(now) or 0
         stats.skipped_ticks += missed
-        next_tick += (missed + 1) * dt_s
-        elapsed += missed
-        t = now - t0
-        if on_status is not None and status_every_s > 0 and t >= next_status - TIME_EPS_S:
+        step.skip(missed)
+        t = now - clock.t0
+        if on_status is not None and s.status_every_s > 0 and t >= next_status - TIME_EPS_S:
             on_status(stats, t)
-            next_status += status_every_s * max(1, math.floor((t - next_status) / status_every_s) + 1)
-        if waiting:  # the gcs mission before START or after STOP: neutral, the board stays in command
+            next_status += s.status_every_s * max(1, math.floor((t - next_status) / s.status_every_s) + 1)
+        if station.waiting:  # the gcs mission before START or after STOP: neutral, the board stays in command
             link.send_actuators(NEUTRAL_COMMAND)
-            controller.reset(np.zeros(3))
-            last_sent, elapsed = controller.a_prev.copy(), 1
-            if gcs is not None:
-                gcs.send_status(running=False)
+            step.reset(np.zeros(3))
+            station.status(running=False)
             continue
-        x = state_of(latest, variant)
-        if not np.isfinite(x).all():
-            stats.bad_telemetry += 1
-            elapsed += 1  # no step this tick: the warm start moves on by one more
+        row = step(latest, t, wall0)
+        if row is None:
             continue
-        tt = t + dt_s * np.arange(lead, lead + horizon)
-        ref = reference_of(setpoints, variant, tt, x)
-        controller.hold_thrust(setpoints.thrust(tt))
-        c0 = time.perf_counter()
-        step = controller.command(x, ref, elapsed_steps=elapsed)
-        elapsed = 1
-        ms = 1e3 * (time.perf_counter() - c0)
-        wall = time.monotonic() - wall0
-        if t > 0 and wall > 0:
-            # the control period in wall time is dt over the board's speed (1 on a vehicle, >1 when emulated)
-            stats.board_speed = t / wall
-            stats.overruns += int(ms / 1e3 > dt_s / stats.board_speed)
-        command = ActuatorCommand(*(float(v) for v in step.action))
-        # the controller never returns NaN (belt and braces before the vehicle); a command that could not be
-        # written leaves the actuators on the last one that was, and the slew counts from there
-        if command.is_finite() and link.send_actuators(command):
-            last_sent = step.action
-        else:
-            stats.commands_unsent += 1
-            controller.applied(last_sent)
-        stats.steps += 1
-        stats.failed_steps += int(not step.ok)
-        stats.compute_ms.append(ms)
-        now_t = np.array([t])
-        psi_ref = float(setpoints.heading(now_t)[0])
-        ref_2nd = float(setpoints.pitch(now_t)[0] if variant == "attitude" else setpoints.depth(now_t)[0])
-        if not math.isnan(ref_2nd):
-            stats.second_err.append(ref_2nd - x[i_2nd])
-        stats.heading_err.append(float(wrap_pi(psi_ref - x[i_psi])))
-        stats.track(t, x, variant, stats.heading_err[-1], ref_2nd - x[i_2nd], control)
-        if gcs is not None:
-            gcs.send_status(running=True, mppi_ms=ms, cost=step.cost_min if math.isfinite(step.cost_min) else None)
+        station.status(running=True, mppi_ms=step.ms, cost=step.cost_min if math.isfinite(step.cost_min) else None)
         if on_step is not None:
-            d = getattr(step, "disturbance", None)
-            d = no_d if d is None else d  # the PID, or MPPI with the observer off: the model alone
-            a_ref = getattr(step, "a_ref", None)
-            a_ref = (0.0, 0.0, 0.0) if a_ref is None else a_ref
-            extra = dict(zip(d_names, [*d, a_ref[1], a_ref[2]], strict=True))
-            row = {"t_s": t, "board_time_s": now, "heading_ref_rad": psi_ref, "heading_rad": float(x[i_psi]),
-                   "second_ref": ref_2nd, "second": float(x[i_2nd]), "thrust": command.thrust,
-                   "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,
-                   "cost_min": step.cost_min, "effective_samples": step.effective_samples,
-                   "compute_ms": ms, "ok": float(step.ok), **{k: float(v) for k, v in extra.items()}}  # fmt: skip
             on_step(row)
     return stats
 
@@ -514,98 +591,55 @@ def check_board_vehicle(link: RuntimeLink, vehicle: Vehicle, timeout_s: float = 
 
 
 def build_parser() -> OneLineParser:
+    """auv-runtime's options: --config, --print-config and one option for each setting of the table in
+    runtime.config that has one (its check, doc and default there)."""
     parser = OneLineParser(prog="auv-runtime", description=first_paragraph(__doc__),
                            epilog="Example: auv-runtime out/models/pinn_attitude_short.rollout.onnx "
                                   "--port /tmp/auv-board --mission zigzag --duration 120; on a vehicle: "
-                                  "auv-runtime --config /etc/auv-runtime/runtime.toml")  # fmt: skip
-    parser.add_argument("model", nargs="?", help="the fused rollout-cost graph (auv-export's <name>.rollout.onnx); "
-                                                 "or [model] path in the config file; not needed with --controller pid")
-    parser.add_argument("--config", help="the configuration file (TOML, runtime.config: every setting below); an "
-                                         "option given here overrides it")  # fmt: skip
+                                  "auv-runtime --config /etc/auv-runtime/runtime.toml. Each option sets the "
+                                  "configuration key in brackets.")  # fmt: skip
+    parser.add_argument("--config", help="the configuration file (TOML, runtime.config: every setting below, and "
+                                         "those of the file only); an option given here overrides it")  # fmt: skip
     parser.add_argument("--print-config", action="store_true", help="print the effective settings as TOML and exit")
-    parser.add_argument("--port", help="serial device or pyserial URL of the actuator board ([link] port)")
-    parser.add_argument("--baud", type=int_arg(1200, 4_000_000), help="serial baud rate (default 115200)")
-    parser.add_argument("--signing-key", help="MAVLink 2 signing key file (64 hex digits), as the board's")
-    parser.add_argument("--vehicle", help="the vehicle this runtime is set for (file or built-in name); a model of "
-                                          "another vehicle is refused (default: the model's)")  # fmt: skip
-    parser.add_argument("--variant", choices=("6dof", "attitude"),
-                        help="check that the model is of this variant (default: the model's metadata says; with "
-                             "--controller pid and no model: attitude)")  # fmt: skip
-    parser.add_argument("--dt", type=float_arg(0.0, 60.0, lo_open=True),
-                        help="check that the model's step is this many seconds (default: the model's metadata)")
-    parser.add_argument("--controller", choices=("mppi", "pid"),
-                        help="mppi on the model (default), or the PID (data collection, no model needed)")
-    parser.add_argument("--mission",
-                        help="zigzag (default: heading ±20° every 30 s with pitch ±5° or depth steps), helix (a 3°/s "
-                             "turn), sysid (data collection: sines and steps at stratified thrusts), gcs (the ground "
-                             "station's targets, after its START), or a schedule file (.csv, .toml)")
-    parser.add_argument("--mission-seed", type=int_arg(0, 2**32 - 1),
-                        help="seed of the sysid mission's references (default 0): one per data-collection flight")
-    parser.add_argument("--duration", type=float_arg(0.0, 86400.0, lo_open=True),
-                        help="board seconds of control (default 120)")
-    parser.add_argument("--thrust", type=float_arg(-1e5, 1e5),
-                        help="thrust command held by the built-in missions, in the vehicle's unit (default: 14/30 of "
-                             "its largest thrust: 14 N on the micro-AUV)")  # fmt: skip
-    parser.add_argument("--samples", type=int_arg(2, 100_000), help="MPPI samples K (default 1000)")
-    parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True),
-                        help="MPPI λ in cost units (default 0.5)")
-    parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), help="seed of MPPI's sampling noise (default 0)")
-    parser.add_argument("--noise-scales", type=floats_arg(0.0, 10.0, lo_open=True),
-                        help="multipliers of MPPI's noise σ given to the samples in turn, comma-separated (default "
-                             "1: every sample at σ; e.g. 1,0.25)")  # fmt: skip
-    parser.add_argument("--sampling", choices=("antithetic", "plain"),
-                        help="MPPI's sampling noise: pairs ε, −ε, whose mean is zero, or independent draws (default "
-                             "antithetic)")  # fmt: skip
-    parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99),
-                        help="time correlation β of MPPI's sampling noise over the horizon, 0..0.99 (default 0: "
-                             "white)")  # fmt: skip
-    parser.add_argument("--disturbance", choices=("observer", "off"),
-                        help="offset-free MPPI: estimate the model's error as a disturbance on nu_dot from each "
-                             "step's prediction error and carry it over the horizon, or off (default observer)")
-    parser.add_argument("--disturbance-tau", type=float_arg(0.1, 3600.0),
-                        help="the disturbance observer's shortest time constant, s (default 40)")
-    parser.add_argument("--action-reference", choices=("trim", "zero"),
-                        help="centre of the action cost: trim (the running mean of the applied commands) or zero "
-                             "(eq 24 as written) (default trim)")  # fmt: skip
-    parser.add_argument("--providers",
-                        help="onnxruntime providers in order, comma-separated (default CPUExecutionProvider; e.g. "
-                             "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider)")  # fmt: skip
-    parser.add_argument("--ort-threads", type=int_arg(1, 64),
-                        help="onnxruntime intra-op threads per session (default 1)")
-    parser.add_argument("--shards", type=int_arg(1, 64), help="sessions scoring K/shards samples each (default 1)")
-    parser.add_argument("--log", help="CSV of every control step, written and flushed as the mission runs")
-    parser.add_argument("--tlog", help="MAVLink telemetry log of everything sent to and received from the board "
-                                       "(.tlog, flushed as it goes; mavlogdump.py and MAVProxy read it)")  # fmt: skip
-    parser.add_argument("--gcs", help="ground-station link: udpin:ADDRESS:PORT (listen, e.g. udpin:0.0.0.0:14550) or "
-                                      "udpout:HOST:PORT; telemetry and status out, targets and START/STOP in")
-    parser.add_argument("--status-every", type=float_arg(0.0, 86400.0),
-                        help="board seconds between one-line status reports on stderr (default 10; 0: none)")
-    parser.add_argument("--max-overruns", type=float_arg(0.0, 1.0),
-                        help="fraction of steps that may overrun the control period before the run is invalid "
-                             "(default 0.05)")  # fmt: skip
+    add_options(parser)
     return parser
 
 
 def settings_of(args: argparse.Namespace) -> RuntimeConfig:
     """The configuration file (or the defaults) with the options given on the command line over it."""
     cfg = load_config(args.config) if args.config else RuntimeConfig()
-    providers = tuple(p.strip() for p in args.providers.split(",") if p.strip()) if args.providers else None
-    return cfg.merged({
-        "vehicle": args.vehicle, "link.port": args.port, "link.baud": args.baud, "link.signing_key": args.signing_key,
-        "model.path": args.model, "model.providers": providers, "model.ort_threads": args.ort_threads,
-        "model.shards": args.shards, "model.variant": args.variant, "model.dt_s": args.dt,
-        "controller.kind": args.controller, "controller.samples": args.samples,
-        "controller.temperature": args.temperature, "controller.seed": args.seed,
-        "controller.noise_smoothing": args.noise_smoothing,
-        "controller.antithetic": None if args.sampling is None else args.sampling == "antithetic",
-        "controller.noise_scales": args.noise_scales, "controller.disturbance": args.disturbance,
-        "controller.disturbance_time_constant_s": args.disturbance_tau,
-        "controller.action_reference": args.action_reference,
-        "mission.name": args.mission,
-        "mission.seed": args.mission_seed, "mission.duration_s": args.duration, "mission.thrust": args.thrust,
-        "logs.step_csv": args.log, "logs.tlog": args.tlog, "gcs.url": args.gcs, "status.every_s": args.status_every,
-        "status.max_overrun_fraction": args.max_overruns,
-    })  # fmt: skip
+    return cfg.merged(overrides_of(args))
+
+
+@dataclass(frozen=True)
+class Flying:
+    """What a controller is made for: the configuration, the vehicle, the model's variant and step, the thrust
+    held, and the model (None for the PID and the oracle)."""
+
+    cfg: RuntimeConfig
+    vehicle: Vehicle
+    variant: str
+    dt_s: float
+    thrust: float
+    model: OnnxModel | None = None
+
+
+ControllerMaker = Callable[[Flying], "Controller"]
+
+
+def mppi_on_model(f: Flying) -> Controller:
+    """PINN-MPPI: MPPI scoring with the exported rollout graph, with the offset-free parts [controller] asks for."""
+    model, c, limits = f.model, f.cfg.controller, f.vehicle.actuators
+    assert model is not None and model.metadata.horizon is not None
+    check_offset_free(c, model)
+    observer, trim = offset_free_parts(c, model.metadata.fields, f.dt_s, model.predict)
+    return Mppi(model.score, model.metadata.horizon, c.weights(f.variant, limits), f.dt_s, limits,
+                config=c.mppi_config(limits), observer=observer, trim=trim)  # fmt: skip
+
+
+def pid(f: Flying) -> Controller:
+    """The PID (data collection: the sysid mission; no model)."""
+    return PidController(f.vehicle.actuators, f.variant)
 
 
 @dataclass
@@ -622,12 +656,19 @@ class Setup:
     model: OnnxModel | None
     link: LinkConfig
 
+    @property
+    def loop(self) -> LoopSettings:
+        return LoopSettings.of(self.cfg, self.variant, self.dt_s, self.thrust)
 
-def build(cfg: RuntimeConfig) -> Setup:
-    """The model, controller, mission and link settings of a configuration; ValueError (one line) otherwise."""
+
+def build(cfg: RuntimeConfig, make_controller: ControllerMaker | None = None) -> Setup:
+    """The model, controller, mission and link settings of a configuration; ValueError (one line) otherwise.
+
+    The controller: `make_controller` where it is given (the oracle's MPPI; no model is opened, the vehicle, the
+    variant and dt are the configuration's), else MPPI on the model or the PID as [controller] kind says."""
     vehicle = load_vehicle(cfg.vehicle) if cfg.vehicle else None
     model = None
-    if cfg.controller.kind is ControllerKind.MPPI:
+    if make_controller is None and cfg.controller.kind is ControllerKind.MPPI:
         if not cfg.model.path:
             raise MissionError("no model: give the rollout model (auv-export's <name>.rollout.onnx) or [model] path")
         session = SessionConfig(providers=cfg.model.providers, intra_op_threads=cfg.model.ort_threads,
@@ -635,28 +676,19 @@ def build(cfg: RuntimeConfig) -> Setup:
         model = open_model(cfg.model.path, Expectation("rollout", cfg.model.variant, cfg.model.dt_s, vehicle=vehicle),
                            session)  # fmt: skip
         vehicle, variant, dt_s = model.metadata.vehicle, model.metadata.variant, model.metadata.dt_s
+        make_controller = mppi_on_model
     else:
         if vehicle is None:
-            raise MissionError("--controller pid needs the vehicle (--vehicle FILE or a built-in name)")
+            who = "--controller pid" if make_controller is None else "this controller"
+            raise MissionError(f"{who} needs the vehicle (--vehicle FILE or a built-in name)")
         variant, dt_s = cfg.model.variant or "attitude", cfg.model.dt_s or 1.0
+        make_controller = make_controller or pid
     limits = vehicle.actuators
     thrust = default_thrust(limits) if cfg.mission.thrust is None else cfg.mission.thrust
     if abs(thrust) > limits.thrust_max:
         raise MissionError(f"--thrust {thrust:g}: outside the vehicle's range ±{limits.thrust_max:g} "
                            f"{limits.thrust.unit}")  # fmt: skip
-    c = cfg.controller
-    controller: Controller
-    if model is not None:
-        horizon = model.metadata.horizon
-        assert horizon is not None
-        mppi_cfg = c.mppi_config(limits)
-        weights = c.weights(variant, limits)
-        check_offset_free(c, model)
-        observer, trim = offset_free_parts(c, model.metadata.fields, dt_s, model.predict)
-        controller = Mppi(model.score, horizon, weights, dt_s, limits, config=mppi_cfg, observer=observer,
-                          trim=trim)  # fmt: skip
-    else:
-        controller = PidController(limits, variant)
+    controller = make_controller(Flying(cfg, vehicle, variant, dt_s, thrust, model))
     name = cfg.mission.name
     plan: Plan
     if name == "gcs":
@@ -773,10 +805,8 @@ def fly(setup: Setup, step_log: StepLog | None, tlog: TlogWriter | None, gcs: Gr
         link = stack.enter_context(RuntimeLink(setup.link, tlog=tlog))
         try:
             check_board_vehicle(link, setup.vehicle)
-            stats = run_loop(link, setup.controller, setup.variant, setup.plan, setup.dt_s, cfg.mission.duration_s,
-                             setup.thrust, stop, step_log.write if step_log else None, on_status=status,
-                             status_every_s=cfg.status.every_s, gcs=gcs,
-                             gcs_lost=cfg.gcs.on_gcs_lost.value, control=ControlLimits.of(cfg.status))  # fmt: skip
+            stats = run_loop(link, setup.controller, setup.plan, setup.loop, stop,
+                             step_log.write if step_log else None, on_status=status, gcs=gcs)  # fmt: skip
         except Exception as exc:  # noqa: BLE001 - any failure in the loop: one line, neutral command, exit 1
             first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             print(f"auv-runtime: error: {first_line}", file=sys.stderr)

@@ -14,8 +14,9 @@ import pytest
 
 from firmware_bridge.board import ActuatorDrive
 from firmware_bridge.messages import ActuatorCommand
+from runtime.config import default_weights
 from runtime.core.vehicle import builtin, load_vehicle
-from runtime.daemon import STEP_LOG_FIELDS, default_weights
+from runtime.daemon import STEP_LOG_FIELDS
 from runtime.mppi import Mppi, MppiConfig
 from tests.board_fixtures import ROOT
 from tests.vehicles import MICRO

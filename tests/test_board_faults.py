@@ -306,7 +306,7 @@ def test_the_board_says_when_its_vehicle_is_open_loop_unstable(tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     """Fins too small to keep the hull on its course: it turns away from it (λ ≈ +0.13 1/s in cruise); the
     shipped vehicles are stable."""
-    text = (ROOT / "runtime" / "vehicles" / "micro_auv.toml").read_text()
+    text = (ROOT / "runtime" / "core" / "vehicles" / "micro_auv.toml").read_text()
     small_fins = tmp_path / "small_fins.toml"
     small_fins.write_text(text.replace("fin_lift_kg_m = 11.144121205268808", "fin_lift_kg_m = 0.5"))
     for name in builtin_vehicles():

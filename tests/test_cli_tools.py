@@ -74,10 +74,10 @@ def test_datagen_checks_the_output_path_before_any_work(tmp_path: Path, monkeypa
     assert datagen.main([*SMALL, "--out", str(tmp_path / "file" / "x.npz")]) == 2
     assert "is not a folder" in capsys.readouterr().err and not called
     vehicle = tmp_path / "v.toml"  # the vehicle file given as the output
-    vehicle.write_bytes((ROOT / "runtime" / "vehicles" / "micro_auv.toml").read_bytes())
+    vehicle.write_bytes((ROOT / "runtime" / "core" / "vehicles" / "micro_auv.toml").read_bytes())
     assert datagen.main([*SMALL, "--vehicle", str(vehicle), "--out", str(vehicle)]) == 2
     assert "is an input of this run" in capsys.readouterr().err and not called
-    assert vehicle.read_bytes() == (ROOT / "runtime" / "vehicles" / "micro_auv.toml").read_bytes()
+    assert vehicle.read_bytes() == (ROOT / "runtime" / "core" / "vehicles" / "micro_auv.toml").read_bytes()
 
 
 def test_datagen_failure_or_ctrl_c_leaves_the_good_dataset(small_dataset: Path, tmp_path: Path, monkeypatch,

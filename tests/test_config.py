@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -13,11 +15,16 @@ from runtime.config import (
     ControllerKind,
     GcsLostAction,
     RuntimeConfig,
+    Setting,
+    argv_of,
+    default_weights,
     load_config,
+    overrides_of,
+    settings,
     to_toml,
 )
 from runtime.core.vehicle import builtin
-from runtime.daemon import build_parser, default_weights
+from runtime.daemon import build_parser, settings_of
 from tests.vehicles import MICRO_LIMITS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,14 +43,6 @@ def test_the_daemon_with_no_options_runs_on_the_config_defaults() -> None:
     args = build_parser().parse_args(["model.onnx", "--port", "/dev/null"])
     assert settings_of(args) == RuntimeConfig().merged({"model.path": "model.onnx", "link.port": "/dev/null"})
     cfg = RuntimeConfig()
-    help_text = " ".join(build_parser().format_help().split())
-    for option, value in (("--baud", cfg.link.baud), ("--samples", cfg.controller.samples),
-                          ("--duration", cfg.mission.duration_s), ("--ort-threads", cfg.model.ort_threads),
-                          ("--status-every", cfg.status.every_s), ("--max-overruns", cfg.status.max_overrun_fraction),
-                          ("--temperature", cfg.controller.temperature), ("--seed", cfg.controller.seed),
-                          ("--disturbance-tau", cfg.controller.disturbance_time_constant_s)):  # fmt: skip
-        shown = re.search(rf"{option} \S+ [^()]*\(default ([0-9.]+)", help_text)
-        assert shown and float(shown.group(1)) == value, (option, shown and shown.group(0))
     c = cfg.controller
     assert c.kind is ControllerKind.MPPI and cfg.mission.name == "zigzag" and cfg.mission.thrust is None
     assert c.noise_std(MICRO_LIMITS) == pytest.approx((0.0, math.radians(6), math.radians(6)))  # 15 % of a ±40° fin
@@ -55,8 +54,6 @@ def test_the_daemon_with_no_options_runs_on_the_config_defaults() -> None:
     assert c.noise_std(remus)[1] == pytest.approx(0.15 * math.radians(13.6))
     assert cfg.gcs.url is None and cfg.gcs.on_gcs_lost is GcsLostAction.HOLD and cfg.vehicle is None
     assert c.disturbance == "observer" and c.action_reference == "trim"  # offset-free MPPI by default
-    for option, value in (("--disturbance", c.disturbance), ("--action-reference", c.action_reference)):
-        assert re.search(rf"{option} {{[a-z,]+}} .*\(default {value}\)", help_text), option
 
 
 def test_the_example_file_loads(tmp_path: Path) -> None:
@@ -208,3 +205,98 @@ def test_built_directly_it_is_validated_too() -> None:
         ControllerSettings(seed=-1)
     with pytest.raises(ConfigFileError, match=r"^link=5: expected a table \[link\]$"):
         RuntimeConfig(link=5)  # type: ignore[arg-type]
+
+
+# --- the settings table: the file, the command line and --print-config from one declaration ---------------------
+
+
+def _options(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
+    return {(a.option_strings[0] if a.option_strings else a.dest): a for a in parser._actions}
+
+
+def test_every_option_of_auv_runtime_is_a_setting_of_the_table_and_back() -> None:
+    table = {s.option: s for s in settings() if s.option}
+    own = {"-h", "--config", "--print-config"}
+    actions = _options(build_parser())
+    assert set(actions) - own == {s.option if s.option.startswith("-") else s.dest for s in table.values()}
+    for s in table.values():
+        a = actions[s.option if s.option.startswith("-") else s.dest]
+        assert a.dest == s.dest and a.default is None, s.key  # not given: the file's value stands
+        assert s.key in a.help and s.doc in a.help, s.key
+        if s.default is not None:
+            assert f"(default: {s.to_text(s.default)})" in a.help, s.key
+    # and every key of the file is a setting of the table, in the printed file as in the table
+    printed = to_toml(RuntimeConfig())
+    section = ""
+    seen = []
+    for line in printed.splitlines():
+        if line.startswith("["):
+            section = line.strip("[]") + "."
+        elif m := re.match(r"^(?:# )?(\w+)(?: = |: not set)", line):
+            seen.append(section + m.group(1))
+    assert seen == [s.key for s in settings()]
+
+
+def _bounds(s: Setting) -> tuple[float, float, bool] | None:
+    c = s.check
+    if hasattr(c, "lo") and hasattr(c, "hi"):
+        return c.lo, c.hi, getattr(c, "lo_open", False)
+    return None
+
+
+@pytest.mark.parametrize("s", [s for s in settings() if s.option], ids=lambda s: s.key)
+def test_each_option_takes_what_the_file_takes_and_refuses_what_it_refuses(s: Setting, capsys: Any) -> None:
+    """Bounds included: the option's first value in and just outside the setting's range give the file's answer."""
+    parser = build_parser()
+    opt = [s.option] if s.option.startswith("-") else []
+
+    def parse(text: str) -> Any:
+        return settings_of(parser.parse_args([*opt, text]))
+
+    bounds = _bounds(s)
+    if bounds is not None:
+        lo, hi, lo_open = bounds
+        is_int = isinstance(s.default, int) and not isinstance(s.default, bool)
+        inside = [hi] if lo_open else [lo, hi]
+        step = 1 if is_int else max(abs(hi), 1.0) * 1e-6
+        outside = [hi + step] + ([lo] if lo_open else [lo - step])
+        for v in inside:
+            cfg = parse(str(v))
+            assert cfg == RuntimeConfig().merged({s.key: v}), (s.key, v)
+        for v in outside:
+            with pytest.raises(ConfigFileError):
+                RuntimeConfig().merged({s.key: v})
+            with pytest.raises(SystemExit) as exc:
+                parse(str(v))
+            assert exc.value.code == 2
+            err = capsys.readouterr().err.strip()
+            assert len(err.splitlines()) == 1 and (s.option in err or s.dest in err), err
+    elif s.choices is not None:
+        for word in s.choices:
+            assert parse(word) == RuntimeConfig().merged({s.key: s.from_text(word)})
+        with pytest.raises(SystemExit):
+            parse("no-such-choice")
+        capsys.readouterr()
+    # the option's text of the default gives the default (argv_of and the help show this text)
+    if s.default is not None and s.option.startswith("-"):
+        assert parse(s.to_text(s.default)) == RuntimeConfig(), s.key
+        assert argv_of({s.key: s.default}) == [s.option, s.to_text(s.default)]
+
+
+def test_the_closed_loop_passes_the_runtime_its_own_settings() -> None:
+    from tools import closed_loop
+
+    args = closed_loop.build_parser().parse_args(["m.onnx", "--samples", "250", "--sampling", "plain",
+                                                  "--disturbance-tau", "15", "--providers", "A,B"])  # fmt: skip
+    given = overrides_of(args, closed_loop.PASSED)
+    assert given == {"controller.samples": 250, "controller.antithetic": False,
+                     "controller.disturbance_time_constant_s": 15.0, "model.providers": ("A", "B")}  # fmt: skip
+    runtime = settings_of(build_parser().parse_args(["m.onnx", *argv_of(given)]))
+    assert runtime == RuntimeConfig().merged({"model.path": "m.onnx", **given})
+    assert closed_loop.passed_settings(args).controller.samples == 250
+    table = {s.key: s for s in settings()}
+    loop = _options(closed_loop.build_parser())
+    for key in closed_loop.PASSED:
+        assert loop[table[key].option].dest == table[key].dest and loop[table[key].option].default is None
+    with pytest.raises(SystemExit):  # the same bound as auv-runtime's
+        closed_loop.build_parser().parse_args(["m.onnx", "--ort-threads", "65"])

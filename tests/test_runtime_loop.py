@@ -4,6 +4,7 @@ board over a pty, both real processes; plus the loop's handling of bad telemetry
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import subprocess
@@ -17,8 +18,9 @@ import torch
 from export.export_model import ExportConfig, Provenance, export_graph
 from export.model import Pinn, PinnConfig
 from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
+from runtime.config import default_weights
 from runtime.core.vehicle import builtin
-from runtime.daemon import ControlLimits, LoopStats, MissionError, default_weights, run_loop, state_of
+from runtime.daemon import ControlLimits, LoopSettings, LoopStats, MissionError, run_loop, state_of
 from runtime.mppi import Mppi, MppiConfig
 from tests.board_fixtures import ROOT, running_board
 from tests.test_onnx_model import version_2
@@ -95,7 +97,7 @@ def test_runtime_refuses_a_6dof_model_on_a_field_board_and_bad_files(tmp_path: P
                          capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
     assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
     assert "--port /dev/nonexistent: cannot be opened" in run.stderr
-    for bad in (["--samples", "0"], ["--duration", "nan"], ["--thrust", "1e6"], ["--seed", "-1"]):
+    for bad in (["--samples", "0"], ["--duration", "nan"], ["--thrust", "2e6"], ["--seed", "-1"]):
         run = subprocess.run([sys.executable, "-m", "runtime.daemon", str(model), "--port", "/dev/null", *bad],
                              capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
         assert run.returncode == 2 and f"{bad[0]} {bad[1]}: expected" in run.stderr, run.stderr
@@ -129,6 +131,9 @@ class StubLink:
         return True
 
 
+LOOP = LoopSettings(variant="attitude", dt_s=1.0, duration_s=100.0, thrust=12.0)
+
+
 def test_loop_skips_non_finite_telemetry_and_never_sends_nan() -> None:
     def score(x0, actions, reference, a_prev, w):  # type: ignore[no-untyped-def]
         return (actions[..., 2] ** 2).sum(-1) + (reference[None, :, 2] - x0[2]).sum()
@@ -136,8 +141,7 @@ def test_loop_skips_non_finite_telemetry_and_never_sends_nan() -> None:
     link = StubLink(8)
     ctl = Mppi(score, 10, default_weights("attitude", MICRO_LIMITS), 1.0, MICRO_LIMITS, config=MppiConfig(samples=16))
     n = len(link.records)
-    stats = run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0,  # type: ignore[arg-type]
-                     stop=lambda: not link.records)  # fmt: skip
+    stats = run_loop(link, ctl, "zigzag", LOOP, stop=lambda: not link.records)  # type: ignore[arg-type]
     # record 0 starts the mission clock (its tick is taken by record 1, one board second later, counted as skipped);
     # record 3's NaN rate is never fed to the controller, and nothing is sent for it
     assert stats.bad_telemetry == 1 and stats.skipped_ticks == 1 and stats.steps == n - 2
@@ -153,12 +157,12 @@ def test_loop_stops_when_telemetry_stops_or_the_board_restarts() -> None:
                config=MppiConfig(samples=8))  # fmt: skip
     link = StubLink(3)  # then silence: the line is lost
     with pytest.raises(MissionError, match="no telemetry for 0.2 s"):
-        run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0, stop=lambda: False,  # type: ignore[arg-type]
-                 telemetry_timeout_s=0.2)  # fmt: skip
+        run_loop(link, ctl, "zigzag", dataclasses.replace(LOOP, telemetry_timeout_s=0.2),  # type: ignore[arg-type]
+                 stop=lambda: False)  # fmt: skip
     link = StubLink(5)
     link.records[3] = TelemetryRecord(500, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 5.0, 0.0, 0.0, -9.81)  # clock went back
     with pytest.raises(MissionError, match="board time went back from 2.00 s to 0.50 s"):
-        run_loop(link, ctl, "attitude", "zigzag", 1.0, 100.0, 12.0, stop=lambda: False)  # type: ignore[arg-type]
+        run_loop(link, ctl, "zigzag", LOOP, stop=lambda: False)  # type: ignore[arg-type]
 
 
 def test_runtime_signs_its_commands_when_the_board_requires_it(tmp_path: Path) -> None:

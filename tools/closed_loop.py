@@ -38,12 +38,22 @@ from pathlib import Path
 import numpy as np
 
 from firmware_bridge.endpoint import load_signing_key
-from runtime.core.cli import OneLineParser, StagedDir, check_output_dir, first_paragraph, float_arg, int_arg, run_main
+from runtime.config import RuntimeConfig, add_options, argv_of, default_thrust, option_type, overrides_of
+from runtime.core.cli import OneLineParser, StagedDir, check_output_dir, first_paragraph, float_arg, run_main
 from runtime.core.vehicle import Vehicle, builtin_vehicles, load_vehicle
-from runtime.daemon import MISSIONS, default_thrust
+from runtime.daemon import MISSIONS
 from runtime.onnx_model import Expectation, ModelMetadata, read_metadata
 
 CONTROLLERS = ("pinn-mppi", "oracle-mppi", "pid")
+# auv-runtime's settings this tool takes as options and passes on (runtime.config's table: one declaration)
+PASSED = ("controller.samples", "controller.temperature", "controller.antithetic", "controller.noise_smoothing",
+          "controller.disturbance", "controller.disturbance_time_constant_s", "controller.action_reference",
+          "model.ort_threads", "model.shards", "model.providers")  # fmt: skip
+
+
+def passed_settings(args: argparse.Namespace) -> RuntimeConfig:
+    """auv-runtime's configuration as the passed-on options make it (its defaults where none is given)."""
+    return RuntimeConfig().merged(overrides_of(args, PASSED))
 DEG = np.pi / 180
 HOLD_WINDOW_S = (10.0, 20.0)  # the hold error: mission seconds after each reference step
 STEP_MIN_RAD = 1.0 * DEG  # a reference change larger than this between two control steps is a step
@@ -258,8 +268,8 @@ def build_parser() -> OneLineParser:
                         help="check that the model is of this variant (default: the model's metadata says; without "
                              "a model it is needed)")  # fmt: skip
     parser.add_argument("--mission", choices=MISSIONS, default="zigzag", help="what the daemon flies (auv-runtime)")
-    parser.add_argument("--duration", type=float_arg(0.0, 86400.0, lo_open=True), default=120.0,
-                        help="board seconds of mission")
+    parser.add_argument("--duration", type=option_type("mission.duration_s"), default=120.0,
+                        help="board seconds of mission (default: 120)")
     parser.add_argument("--real-time", action="store_true",
                         help="run the board at --speed times wall time instead of in lockstep (to measure overruns "
                              "and command latency)")  # fmt: skip
@@ -270,28 +280,15 @@ def build_parser() -> OneLineParser:
                              "long, so that the oracle's seconds-long steps on a loaded machine fit)")
     parser.add_argument("--plant-rate", type=float_arg(2.0, 1000.0), default=20.0,
                         help="plant steps per board second, of the board and of the oracle's rollout")
-    parser.add_argument("--thrust", type=float_arg(-1e5, 1e5),
+    parser.add_argument("--thrust", type=option_type("mission.thrust"),
                         help="thrust command held by the daemon and the board's initial thrust, in the vehicle's unit "
                              "(default: auv-runtime's, 14/30 of the largest thrust)")
     parser.add_argument("--vehicle", help="the board's vehicle (file or built-in name; default: the model's, from "
                                           "its metadata; needed without a model)")  # fmt: skip
-    parser.add_argument("--samples", type=int_arg(2, 100_000), default=1000, help="MPPI samples K")
-    parser.add_argument("--temperature", type=float_arg(0.0, 1e6, lo_open=True), default=0.5, help="MPPI λ")
-    parser.add_argument("--sampling", choices=("antithetic", "plain"), default="antithetic",
-                        help="MPPI's sampling noise: pairs ε, −ε or independent draws (auv-runtime --sampling)")
-    parser.add_argument("--noise-smoothing", type=float_arg(0.0, 0.99), default=0.0,
-                        help="time correlation β of MPPI's sampling noise over the horizon (auv-runtime)")
-    parser.add_argument("--disturbance", choices=("observer", "off"),
-                        help="offset-free MPPI's disturbance observer, for both MPPI controllers (default: "
-                             "auv-runtime's, observer)")  # fmt: skip
-    parser.add_argument("--disturbance-tau", type=float_arg(0.1, 3600.0),
-                        help="the observer's shortest time constant, s (default: auv-runtime's, 40)")
-    parser.add_argument("--action-reference", choices=("trim", "zero"),
-                        help="centre of the action cost, both MPPI controllers (default: auv-runtime's, trim)")
-    parser.add_argument("--seed", type=int_arg(0, 2**32 - 1), default=0, help="seed of MPPI and of the board's noise")
-    parser.add_argument("--ort-threads", type=int_arg(1, 256), default=1, help="onnxruntime threads per session")
-    parser.add_argument("--shards", type=int_arg(1, 64), default=1, help="onnxruntime sessions (auv-runtime)")
-    parser.add_argument("--providers", default="CPUExecutionProvider", help="onnxruntime providers (auv-runtime)")
+    parser.add_argument("--seed", type=option_type("controller.seed"), default=0,
+                        help="seed of MPPI and of the board's noise (default: 0)")  # fmt: skip
+    add_options(parser.add_argument_group("auv-runtime's settings, passed on to it (MPPI's to both MPPI controllers; "
+                                          "default: auv-runtime's)"), PASSED)  # fmt: skip
     parser.add_argument("--signing-key", help="sign the link with this key file (both processes load it)")
     parser.add_argument("--board-args", default="",
                         help="more auv-board options, one string (e.g. \"--gyro-noise 0.01\")")
@@ -440,7 +437,8 @@ def fly_checked(prog: str, args: argparse.Namespace, flight: Flight, out: Path, 
         print("board: " + json.dumps({k: board_stats.get(k) for k in shown}))
         row: dict[str, object] = {"controller": flight.controller, "variant": flight.variant,
                                   "vehicle": flight.vehicle.name, "mission": args.mission,
-                                  "samples": args.samples if flight.controller != "pid" else None,
+                                  "samples": passed_settings(args).controller.samples
+                                  if flight.controller != "pid" else None,
                                   "lockstep": not args.real_time,
                                   **metrics(stage.path / "steps.csv", flight.variant, flight.dt_s,
                                             stage.path / "truth.csv"),
@@ -497,17 +495,12 @@ def _fly(args: argparse.Namespace, flight: Flight, profile: str, folder: Path, e
     common = ["--variant", flight.variant, "--mission", args.mission, "--duration", str(args.duration),
               "--thrust", str(args.thrust), "--seed", str(args.seed), "--log", str(log), *signing,
               *(["--max-overruns", "1"] if lockstep else [])]  # in lockstep the board waits: no overruns  # fmt: skip
-    mppi = ["--samples", str(args.samples), "--temperature", str(args.temperature), "--noise-smoothing",
-            str(args.noise_smoothing), "--sampling", args.sampling]  # fmt: skip
-    for option, value in (("--disturbance", args.disturbance), ("--disturbance-tau", args.disturbance_tau),
-                          ("--action-reference", args.action_reference)):  # fmt: skip
-        if value is not None:
-            mppi += [option, str(value)]
+    given = overrides_of(args, PASSED)
+    mppi = argv_of({k: v for k, v in given.items() if k.startswith("controller.")})
     if flight.controller == "pinn-mppi":
         assert flight.model is not None
         daemon_cmd = [sys.executable, "-m", "runtime.daemon", str(Path(flight.model).resolve()), *common, *mppi,
-                      "--ort-threads", str(args.ort_threads), "--shards", str(args.shards), "--providers",
-                      args.providers]  # fmt: skip
+                      *argv_of({k: v for k, v in given.items() if k.startswith("model.")})]  # fmt: skip
     elif flight.controller == "oracle-mppi":
         # the model gives the oracle's observer the same bound and noise as pinn-mppi's; without one, none
         model = [str(Path(args.model).resolve())] if args.model else ["--disturbance", "off"]

@@ -138,30 +138,31 @@ def build_parser() -> OneLineParser:
     return parser
 
 
-def oracle_setup(args: argparse.Namespace, cfg: daemon.RuntimeConfig) -> daemon.Setup:
-    """auv-runtime's Setup for `cfg`, its controller replaced by MPPI scoring with the simulator."""
-    setup = daemon.build(cfg.merged({"controller.kind": "pid"}))  # no model: the vehicle and variant are given
-    limits = setup.vehicle.actuators
-    c = cfg.controller
-    weights = c.weights(setup.variant, limits)
-    sim = Simulator.for_vehicle(setup.vehicle, dt_plant_s=1.0 / args.plant_rate)
-    score = OracleScore(sim, setup.variant, setup.dt_s, limits)
-    score.steady_speed(setup.thrust)  # before the link opens, not in the first control step
-    fields: dict[str, object] = {}
-    if args.model:  # the model pinn-mppi flies: the observer's bound and sensor noise, as auv-runtime's
-        _, props = read_metadata(args.model)
-        meta = ModelMetadata.decode(props, args.model)
-        if meta.variant != setup.variant:
-            raise ValueError(f"{args.model}: a {meta.variant} model, the oracle flies {setup.variant}")
-        fields = meta.fields
-    elif c.disturbance == "observer":
-        raise ValueError("--disturbance observer: give the model (its metadata gives the observer's bound and "
-                         "sensor noise), or --disturbance off")  # fmt: skip
-    observer, trim = daemon.offset_free_parts(c, fields, setup.dt_s, score.predict)
-    setup.controller = Mppi(score, args.horizon, weights, setup.dt_s, limits, config=c.mppi_config(limits),
-                            observer=observer, trim=trim)  # fmt: skip
-    setup.cfg = cfg.merged({"controller.kind": ControllerKind.MPPI.value})
-    return setup
+def oracle_mppi(args: argparse.Namespace) -> daemon.ControllerMaker:
+    """auv-runtime's controller seam: MPPI scoring with the simulator (the vehicle's true dynamics), with the
+    observer's bound and sensor noise of the model pinn-mppi flies ([model] path) where one is given."""
+
+    def make(f: daemon.Flying) -> daemon.Controller:
+        limits, c = f.vehicle.actuators, f.cfg.controller
+        sim = Simulator.for_vehicle(f.vehicle, dt_plant_s=1.0 / args.plant_rate)
+        score = OracleScore(sim, f.variant, f.dt_s, limits)
+        score.steady_speed(f.thrust)  # before the link opens, not in the first control step
+        fields: dict[str, object] = {}
+        model_path = f.cfg.model.path
+        if model_path:  # the model pinn-mppi flies: the observer's bound and sensor noise, as auv-runtime's
+            _, props = read_metadata(model_path)
+            meta = ModelMetadata.decode(props, model_path)
+            if meta.variant != f.variant:
+                raise ValueError(f"{model_path}: a {meta.variant} model, the oracle flies {f.variant}")
+            fields = meta.fields
+        elif c.disturbance == "observer":
+            raise ValueError("--disturbance observer: give the model (its metadata gives the observer's bound and "
+                             "sensor noise), or --disturbance off")  # fmt: skip
+        observer, trim = daemon.offset_free_parts(c, fields, f.dt_s, score.predict)
+        return Mppi(score, args.horizon, c.weights(f.variant, limits), f.dt_s, limits, config=c.mppi_config(limits),
+                    observer=observer, trim=trim)  # fmt: skip
+
+    return make
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -172,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         if cfg.controller.kind is ControllerKind.PID:
             raise ValueError("--controller pid: the oracle is MPPI; run auv-runtime for the PID")
         stop = daemon.stop_on_signals()
-        setup = oracle_setup(args, cfg)
+        setup = daemon.build(cfg, oracle_mppi(args))
         step_log = daemon.step_log_of(cfg, setup.variant)
     except (ValueError, RuntimeError, OSError) as exc:
         return fail(parser.prog, exc)

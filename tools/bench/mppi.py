@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from runtime.config import default_thrust
 from runtime.core.cli import OneLineParser, StagedDir, check_output_dir, float_arg, int_arg, run_main
-from runtime.daemon import default_thrust
 from tools import closed_loop
 
 K_DEFAULT = (50, 100, 250, 500, 1000, 2000)

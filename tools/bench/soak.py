@@ -14,6 +14,7 @@ the step time), or overruns count the machine, not the software.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import select
@@ -86,8 +87,8 @@ def _run(args: argparse.Namespace) -> int:
             while flown < args.duration - 1e-6:
                 length = min(args.mission_length, args.duration - flown)
                 try:
-                    stats = run_loop(link, setup.controller, setup.variant, setup.plan, setup.dt_s, length,
-                                     setup.thrust, lambda: False)  # fmt: skip
+                    loop = dataclasses.replace(setup.loop, duration_s=length)
+                    stats = run_loop(link, setup.controller, setup.plan, loop, lambda: False)
                 except Exception as exc:  # noqa: BLE001 - the soak counts every failure of the loop
                     crashes.append(" ".join(str(exc).split())[:120] or type(exc).__name__)
                     time.sleep(1.0)
