@@ -50,7 +50,7 @@ from runtime.core.actuators import ActuatorLimits
 from runtime.core.cost import CostWeights, CostWeightsError
 from runtime.core.state import N_ATT_STATE, N_STATE
 from runtime.core.vehicle import tuned_fin_max_rad
-from runtime.mppi import MppiConfig
+from runtime.mppi import MppiConfig, default_noise_std
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -63,6 +63,7 @@ VARIANTS = ("6dof", "attitude")
 DISTURBANCE_MODES = ("observer", "off")
 ACTION_REFERENCES = ("trim", "zero")
 UINT32_MAX = 2**32 - 1
+_MPPI = MppiConfig()  # MPPI's own defaults are the [controller] defaults
 _GCS_URL = re.compile(r"^(udpin|udpout):([A-Za-z0-9._-]+):(\d{1,5})$")
 
 # Q_s of eq (24) per model variant when [controller] q_s is not set (the daemon's default_weights calls
@@ -350,24 +351,25 @@ class ControllerSettings(_Section):
     kind: ControllerKind = _setting(
         ControllerKind.MPPI, _Choice(ControllerKind), "mppi on the model, or pid (data collection, no model needed)",
         option="--controller")
-    samples: int = _setting(1000, _Int(2, 100_000), "MPPI samples K", option="--samples")
-    temperature: float = _setting(0.5, _Float(0.0, 1e6, lo_open=True), "MPPI lambda, cost units",
+    samples: int = _setting(_MPPI.samples, _Int(2, 100_000), "MPPI samples K", option="--samples")
+    temperature: float = _setting(_MPPI.temperature, _Float(0.0, 1e6, lo_open=True), "MPPI lambda, cost units",
                                   option="--temperature")  # fmt: skip
-    seed: int = _setting(0, _Int(0, UINT32_MAX), "seed of MPPI's sampling noise", option="--seed")
+    seed: int = _setting(_MPPI.seed, _Int(0, UINT32_MAX), "seed of MPPI's sampling noise", option="--seed")
     noise_thrust: float = _setting(0.0, _Float(0.0, 1e6), "sampling noise std of thrust, the vehicle's thrust unit")
     noise_elevator_deg: float | None = _setting(
         None, _Float(0.0, 90.0), "sampling noise std of the elevator, deg (unset: 15 % of its range)", optional=True)
     noise_rudder_deg: float | None = _setting(
         None, _Float(0.0, 90.0), "sampling noise std of the rudder, deg (unset: 15 % of its range)", optional=True)
     noise_smoothing: float = _setting(
-        0.0, _Float(0.0, 0.99), "time correlation of the sampling noise over the horizon, 0 (white) to 0.99",
+        _MPPI.noise_smoothing, _Float(0.0, 0.99), "time correlation of the sampling noise over the horizon, 0 (white) "
+        "to 0.99",
         option="--noise-smoothing")
     noise_scales: tuple[float, ...] = _setting(
-        (1.0,), _Scales(), "multipliers of the noise std given to the samples in turn (e.g. 1,0.25)",
+        _MPPI.noise_scales, _Scales(), "multipliers of the noise std given to the samples in turn (e.g. 1,0.25)",
         option="--noise-scales")
     antithetic: bool = _setting(
-        True, _Bool(), "sampling noise in pairs +e, -e, whose mean is zero (antithetic), or independent draws "
-        "(plain)", option="--sampling", words={"antithetic": True, "plain": False})
+        _MPPI.antithetic, _Bool(), "sampling noise in pairs +e, -e, whose mean is zero (antithetic), or independent "
+        "draws (plain)", option="--sampling", words={"antithetic": True, "plain": False})
     q_s: tuple[float, ...] | None = _setting(
         None, _Floats((N_ATT_STATE, N_STATE)), "state-error weights, 6 (attitude) or 12 (6dof); unset: the "
         "variant's", optional=True)
@@ -393,11 +395,11 @@ class ControllerSettings(_Section):
     trim_time_constant_s: float = _setting(20.0, _Float(0.1, 3600.0), "time constant of the trim estimate, s")
 
     def noise_std(self, actuators: ActuatorLimits) -> tuple[float, float, float]:
-        """σ of MppiConfig: (thrust in its unit, elevator rad, rudder rad); an unset fin σ is 15 % of the fin's range
-        (the vehicle's actuators)."""
-        fin = actuators.fin_max_rad
-        e = math.radians(self.noise_elevator_deg) if self.noise_elevator_deg is not None else 0.15 * float(fin[0])
-        r = math.radians(self.noise_rudder_deg) if self.noise_rudder_deg is not None else 0.15 * float(fin[1])
+        """σ of MppiConfig: (thrust in its unit, elevator rad, rudder rad); an unset fin σ is MPPI's default for the
+        vehicle's actuators (runtime.mppi.default_noise_std: 15 % of the fin's range)."""
+        default = default_noise_std(actuators)
+        e = math.radians(self.noise_elevator_deg) if self.noise_elevator_deg is not None else default[1]
+        r = math.radians(self.noise_rudder_deg) if self.noise_rudder_deg is not None else default[2]
         return (self.noise_thrust, e, r)
 
     def mppi_config(self, actuators: ActuatorLimits) -> MppiConfig:

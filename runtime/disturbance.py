@@ -1,8 +1,8 @@
 """Offset-free MPPI: a disturbance observer and a trim estimate, so that a hold has no steady offset whatever the
 model's bias. numpy only.
 
-    observer = DisturbanceObserver(model.predict, ObserverConfig.for_model(model.metadata, tau_s=5.0))
-    mppi = Mppi(model.score, H, weights, dt, limits, config, observer=observer, trim=TrimEstimate(20.0, dt))
+    observer = DisturbanceObserver(model.predict, ObserverConfig.for_model(model.metadata.fields, tau_s, bound))
+    mppi = Mppi(model.score, H, weights, dt, limits, config, observer=observer, trim=TrimEstimate(tau_trim, dt))
 
 The model is augmented with a disturbance d (n_nu,) on ν̇, held constant over the horizon:
 
@@ -74,7 +74,7 @@ class ObserverConfig:
     dt_s: float
     bound: tuple[float, ...]
     noise_std: tuple[float, ...]
-    time_constant_s: float = 40.0
+    time_constant_s: float
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt_s) and self.dt_s > 0):

@@ -41,6 +41,16 @@ class MppiError(ValueError):
     """An MPPI setting out of range, or an input of the wrong shape or not finite."""
 
 
+FIN_NOISE_SHARE = 0.15  # the fins' sampling σ by default: this share of each fin's range
+
+
+def default_noise_std(limits: ActuatorLimits) -> tuple[float, float, float]:
+    """MPPI's sampling σ when none is set: none on the thrust (the missions hold it), FIN_NOISE_SHARE of each
+    fin's range (6° on ±40° fins)."""
+    fin = limits.fin_max_rad
+    return (0.0, FIN_NOISE_SHARE * float(fin[0]), FIN_NOISE_SHARE * float(fin[1]))
+
+
 @dataclass(frozen=True)
 class MppiConfig:
     """MPPI settings (the paper's: K = 1000 samples, horizon 10 fixed by the rollout model).
@@ -48,7 +58,8 @@ class MppiConfig:
     Attributes:
         samples: K, sequences scored per step (one of them is the nominal sequence itself).
         temperature: λ of the update, in cost units; smaller follows the best sample more closely.
-        noise_std: σ of the Gaussian perturbation per step of (thrust N, elevator rad, rudder rad).
+        noise_std: σ of the Gaussian perturbation per step of (thrust in its unit, elevator rad, rudder rad); None:
+            `default_noise_std` of the vehicle's actuators (no thrust noise, FIN_NOISE_SHARE of each fin's range).
         noise_smoothing: β in [0, 1) of the perturbation's correlation in time, an AR(1) over the horizon:
             ε_i ← β ε_{i−1} + √(1 − β²) ε_i, the same σ at every step; 0: white noise, each step drawn on its own.
             Correlated samples are smoother sequences (a turn held over several steps rather than a new
@@ -66,7 +77,7 @@ class MppiConfig:
 
     samples: int = 1000
     temperature: float = 0.5
-    noise_std: tuple[float, float, float] = (4.0, math.radians(6.0), math.radians(6.0))
+    noise_std: tuple[float, float, float] | None = None
     noise_smoothing: float = 0.0
     noise_scales: tuple[float, ...] = (1.0,)
     antithetic: bool = True
@@ -77,7 +88,8 @@ class MppiConfig:
             raise MppiError(f"samples={self.samples!r}: expected an integer in 2..1000000")
         if not (math.isfinite(self.temperature) and self.temperature > 0):
             raise MppiError(f"temperature={self.temperature!r}: expected a finite value > 0")
-        if len(self.noise_std) != 3 or not all(math.isfinite(s) and s >= 0 for s in self.noise_std):
+        sigma = self.noise_std
+        if sigma is not None and (len(sigma) != 3 or not all(math.isfinite(s) and s >= 0 for s in sigma)):
             raise MppiError(f"noise_std={self.noise_std!r}: expected three finite values >= 0")
         if not (math.isfinite(self.noise_smoothing) and 0.0 <= self.noise_smoothing < 1.0):
             raise MppiError(f"noise_smoothing={self.noise_smoothing!r}: expected a value in [0, 1)")
@@ -128,7 +140,8 @@ class Mppi:
         # per step: each actuator's command slew limit × dt (thrust has none on the built-in vehicle: its range
         # bounds it)
         self.max_step = np.minimum(limits.slew * dt_s, 2.0 * self.max)
-        self.sigma = np.asarray(self.config.noise_std, dtype=float)
+        sigma = self.config.noise_std if self.config.noise_std is not None else default_noise_std(limits)
+        self.sigma = np.asarray(sigma, dtype=float)
         self.rng = np.random.default_rng(self.config.seed)
         self.observer, self.trim = observer, trim
         self.reset()

@@ -164,4 +164,4 @@ def test_resetting_the_controller_forgets_the_disturbance_and_starts_the_trim_at
     ctl.reset(np.array([10.0, 0.1, -0.1]))
     assert not obs.d.any() and np.allclose(trim.value, [10.0, 0.1, -0.1])
     with pytest.raises(DisturbanceError, match="bound"):
-        ObserverConfig(DT, (0.0, 1.0, 1.0), (0.0,) * 3)
+        ObserverConfig(DT, (0.0, 1.0, 1.0), (0.0,) * 3, 40.0)

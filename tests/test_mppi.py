@@ -5,12 +5,14 @@ controller sees only a scoring function); the closed loop with the exported PINN
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
 
 from runtime.core.cost import CostWeights, angle_mask, rollout_cost
-from runtime.mppi import Mppi, MppiConfig, MppiError
+from runtime.core.vehicle import builtin
+from runtime.mppi import FIN_NOISE_SHARE, Mppi, MppiConfig, MppiError
 from tests.vehicles import MICRO_LIMITS
 
 H, DT = 10, 1.0
@@ -124,15 +126,26 @@ def test_warm_start_shifts_by_the_elapsed_steps_and_slew_counts_from_the_applied
         ctl.command(np.zeros(6), np.zeros((4, 6)), elapsed_steps=0)
 
 
+SIGMA = (4.0, math.radians(6.0), math.radians(6.0))  # thrust noise too: every column's σ is checked
+
+
+def default_sigma() -> np.ndarray:
+    return np.array(SIGMA)
+
+
+def noisy(**kwargs: Any) -> MppiConfig:
+    return MppiConfig(noise_std=SIGMA, **kwargs)
+
+
 def test_smoothed_noise_keeps_sigma_and_correlates_steps() -> None:
     """noise_smoothing β: every step's perturbation has the configured σ and neighbouring steps correlate by β;
     β = 0 with independent draws is plain white noise (the seed's standard normals times σ)."""
     w = WEIGHTS
-    sigma = np.array(MppiConfig().noise_std)
-    white = Mppi(score, H, w, 1.0, MICRO_LIMITS, MppiConfig(seed=3, antithetic=False)).sample_noise(20000, H)
+    sigma = default_sigma()
+    white = Mppi(score, H, w, 1.0, MICRO_LIMITS, noisy(seed=3, antithetic=False)).sample_noise(20000, H)
     np.testing.assert_array_equal(white, np.random.default_rng(3).standard_normal((20000, H, 3)) * sigma)
     for beta in (0.5, 0.9):
-        m = Mppi(score, H, w, 1.0, MICRO_LIMITS, MppiConfig(seed=3, noise_smoothing=beta, antithetic=False))
+        m = Mppi(score, H, w, 1.0, MICRO_LIMITS, noisy(seed=3, noise_smoothing=beta, antithetic=False))
         e = m.sample_noise(20000, H) / sigma
         np.testing.assert_allclose(e.std(axis=0), 1.0, atol=0.03)
         lag1 = np.mean(e[:, 1:] * e[:, :-1], axis=(0, 1))
@@ -146,17 +159,17 @@ def test_antithetic_noise_comes_in_pairs_around_the_nominal() -> None:
     """antithetic: sample 0 is the nominal (zero perturbation), then pairs ε, −ε; for an odd K the perturbations'
     mean is exactly zero, an even K has one unpaired draw; σ per step is kept."""
     for k in (101, 100, 2):
-        m = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, MppiConfig(samples=k, antithetic=True, seed=1))
+        m = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, noisy(samples=k, antithetic=True, seed=1))
         e = m.sample_noise(k, H)
         pairs = (k - 1) // 2
         assert e.shape == (k, H, 3) and not e[0].any()
         np.testing.assert_array_equal(e[1 : 1 + pairs], -e[1 + pairs : 1 + 2 * pairs])
         if k % 2:
             np.testing.assert_allclose(e.mean(axis=0), 0.0, atol=1e-15)
-    e = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, MppiConfig(antithetic=True)).sample_noise(40001, H)
-    np.testing.assert_allclose(e[1:].std(axis=0) / np.array(MppiConfig().noise_std), 1.0, atol=0.03)
+    e = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, noisy(antithetic=True)).sample_noise(40001, H)
+    np.testing.assert_allclose(e[1:].std(axis=0) / default_sigma(), 1.0, atol=0.03)
     # the controller still keeps the limits and the slew with paired noise
-    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, MppiConfig(samples=101, antithetic=True, seed=2))
+    ctl = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS, noisy(samples=101, antithetic=True, seed=2))
     step = ctl.command(np.zeros(6), np.tile([0, 0, 0.5, 0, 0, 0], (H, 1)))
     assert step.ok and np.all(np.abs(step.nominal) <= ctl.max + 1e-12)
     assert np.all(np.abs(np.diff(np.vstack([np.zeros(3), step.nominal]), axis=0)) <= ctl.max_step + 1e-12)
@@ -165,15 +178,25 @@ def test_antithetic_noise_comes_in_pairs_around_the_nominal() -> None:
 def test_noise_scales_are_given_to_the_samples_in_turn() -> None:
     """noise_scales (1, 0.25): every second sample's perturbation is drawn at σ/4 (the antithetic pairs share one
     scale); bad scales are refused."""
-    sigma = np.array(MppiConfig().noise_std)
+    sigma = default_sigma()
     e = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS,
-             MppiConfig(seed=4, noise_scales=(1.0, 0.25), antithetic=False)).sample_noise(20000, H) / sigma  # fmt: skip
+             noisy(seed=4, noise_scales=(1.0, 0.25), antithetic=False)).sample_noise(20000, H) / sigma  # fmt: skip
     np.testing.assert_allclose(e[0::2].std(axis=(0, 1)), 1.0, atol=0.03)
     np.testing.assert_allclose(e[1::2].std(axis=(0, 1)), 0.25, atol=0.01)
     a = Mppi(score, H, WEIGHTS, DT, MICRO_LIMITS,
-             MppiConfig(seed=4, noise_scales=(1.0, 0.25), antithetic=True)).sample_noise(201, H)  # fmt: skip
+             noisy(seed=4, noise_scales=(1.0, 0.25), antithetic=True)).sample_noise(201, H)  # fmt: skip
     np.testing.assert_array_equal(a[1:101], -a[101:201])
     np.testing.assert_allclose(np.abs(a[2:101:2]).mean() / np.abs(a[1:101:2]).mean(), 0.25, rtol=0.15)
     for bad in ((), (1.0, 0.0), (math.inf,), (11.0,)):
         with pytest.raises(MppiError, match="noise_scales="):
-            MppiConfig(noise_scales=bad)
+            noisy(noise_scales=bad)
+
+
+def test_the_default_sampling_noise_is_a_share_of_each_vehicles_fins() -> None:
+    """No σ set: none on the held thrust, FIN_NOISE_SHARE of each fin's range (the vehicle's, not one vehicle's)."""
+    for v in ("micro_auv", "remus100"):
+        limits = builtin(v).actuators
+        m = Mppi(score, H, WEIGHTS, DT, limits, MppiConfig(antithetic=False))
+        np.testing.assert_allclose(m.sigma, [0.0, *(FIN_NOISE_SHARE * limits.fin_max_rad)])
+    with pytest.raises(MppiError, match="noise_std="):
+        MppiConfig(noise_std=(1.0, -1.0, 0.0))

@@ -38,6 +38,7 @@ from export.checkpoint import load_checkpoint
 from export.export_model import ExportConfig, Provenance, export_graph, relative_error, rollout_cases
 from export.model import Pinn, PinnConfig
 from export.onnx_graphs import FoldedNet, RolloutGraph
+from runtime.config import ControllerSettings
 from runtime.core.cli import OneLineParser, fail, first_paragraph, int_arg
 from runtime.core.cost import CostWeights, angle_mask, wrap_errors
 from runtime.core.rollout import RolloutSpec, score
@@ -47,6 +48,7 @@ from runtime.mppi import Mppi, MppiConfig
 from runtime.onnx_model import Expectation, OnnxModel, SessionConfig, open_model
 
 log = logging.getLogger(__name__)
+RUNTIME = ControllerSettings()  # auv-runtime's defaults: the observer's and the trim's time constants
 TARGET_MS = 12.0
 # pause after each timed call: onnxruntime's multi-threaded sessions spin their workers for a while after a run, which
 # would otherwise take the core from the row timed next
@@ -215,9 +217,11 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     def offset_free_step(scorer: OnnxModel, samples: int) -> Callable[[], np.ndarray]:
         """Mppi.command with the disturbance observer (one K = 1 prediction a step) and the trim estimate."""
         n_nu = len(c.nu_names)
-        cfg = ObserverConfig(c.dt_s, tuple(float(v) for v in pinn.out_std[:n_nu]), (0.0,) * n_nu)
+        cfg = ObserverConfig(c.dt_s, tuple(float(v) for v in pinn.out_std[:n_nu]), (0.0,) * n_nu,
+                             RUNTIME.disturbance_time_constant_s)  # fmt: skip
         mppi = Mppi(scorer.score, horizon, weights, c.dt_s, limits, MppiConfig(samples=samples),
-                    observer=DisturbanceObserver(scorer.predict, cfg), trim=TrimEstimate(20.0, c.dt_s))  # fmt: skip
+                    observer=DisturbanceObserver(scorer.predict, cfg),
+                    trim=TrimEstimate(RUNTIME.trim_time_constant_s, c.dt_s))  # fmt: skip
         mppi.reset(feeds["a_prev"].astype(float))
         for _ in range(2):  # the first update after a reset measures the model's sensitivity (n_nu + 1 predictions)
             mppi.command(feeds["x0"].astype(float), feeds["reference"].astype(float))
