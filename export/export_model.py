@@ -7,11 +7,13 @@ writes DIR/<name>.dynamics.onnx (F_PINN, eq 11) and DIR/<name>.rollout.onnx (the
 
     dynamics  features (B, n_in) -> outputs (B, n_out)        ν̇ block then τ block, PinnConfig's names and order
     rollout   x0 (n,), actions (K, H, 3), reference (H, n), a_prev (3,), q_s (n,), q_a (3,), q_v (3,),
-              disturbance (n_nu,), a_ref (3,)
+              disturbance (n_nu,), a_ref (3,) [, spread_weight (1,): an ensemble's]
               -> costs (K,) [, states (K, H, n)]              H fixed at export (`horizon` in the metadata)
 
 `disturbance` is added to ν̇ at every RK4 stage and held over the horizon (offset-free MPPI,
 `runtime.disturbance`; zero: the model alone), `a_ref` centres eq (24)'s action cost (zero: eq 24 as written).
+An ensemble's rollout graph adds `spread_weight` × the members' spread over the horizon to each sample's cost
+(`export.onnx_graphs.member_spread`; zero: eq 24 alone).
 
 The metadata (ONNX metadata_props, strings; JSON where structured) describes the file, see `build_metadata`.
 Verification (on by default) runs each file on onnxruntime against the torch model on random inputs and, when a
@@ -48,7 +50,7 @@ import onnxruntime as ort
 import torch
 
 from export.checkpoint import load_checkpoint
-from export.model import Pinn
+from export.model import Pinn, PinnEnsemble
 from export.onnx_graphs import LAYOUTS, DynamicsGraph, LayoutError, RolloutGraph, rollout_graph
 from export.trajectories import TrainingDataError, trajectories
 from runtime.core.cli import OneLineParser, atomic_output, check_output_dir, int_arg, run_main
@@ -70,11 +72,10 @@ log = logging.getLogger(__name__)
 
 FORMAT = "auv-pinn-onnx"
 # 2: the vehicle file (Vehicle.as_dict) and its fingerprint in the metadata; 3: the rollout graph's disturbance and
-# a_ref inputs (offset-free MPPI). runtime.onnx_model reads 2 and 3.
-FORMAT_VERSION = 3
+# a_ref inputs (offset-free MPPI); 4: an ensemble's rollout graph takes spread_weight. runtime.onnx_model reads 2-4.
+FORMAT_VERSION = 4
 EXPORTERS = ("torchscript", "dynamo")
 KINDS = ("dynamics", "rollout")
-ROLLOUT_INPUTS = ("x0", "actions", "reference", "a_prev", "q_s", "q_a", "q_v", "disturbance", "a_ref")
 
 
 class ExportError(RuntimeError):
@@ -181,6 +182,8 @@ def io_spec(pinn: Pinn, kind: str, horizon: int, with_states: bool) -> tuple[Spe
         _tensor("disturbance", [len(c.nu_names)], list(NU_DOT_UNITS[-len(c.nu_names):]), list(c.nu_names)),
         _tensor("a_ref", [3], list(ACTION_UNITS), acts),
     ]
+    if isinstance(pinn, PinnEnsemble):
+        inputs.append(_tensor("spread_weight", [1], "1", None))
     outputs = [_tensor("costs", ["K"], "1", None)]
     if with_states:
         outputs.append(_tensor("states", ["K", h, n], list(units), list(names)))
@@ -265,8 +268,9 @@ def _trace_inputs(pinn: Pinn, kind: str, horizon: int) -> tuple[torch.Tensor, ..
     if kind == "dynamics":
         return (torch.zeros(4, c.n_in),)
     n = c.n_state
+    spread = (torch.ones(1),) if isinstance(pinn, PinnEnsemble) else ()
     return (torch.zeros(n), torch.zeros(4, horizon, 3), torch.zeros(horizon, n), torch.zeros(3), torch.ones(n),
-            torch.ones(3), torch.ones(3), torch.zeros(len(c.nu_names)), torch.zeros(3))  # fmt: skip
+            torch.ones(3), torch.ones(3), torch.zeros(len(c.nu_names)), torch.zeros(3), *spread)  # fmt: skip
 
 
 def export_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig, provenance: Provenance) -> Path:
@@ -405,6 +409,8 @@ def rollout_cases(pinn: Pinn, horizon: int, samples: int, seed: int,
                    "q_v": g.uniform(0, 1, 3) / scale**2,
                    # a disturbance of a tenth of the training data's ν̇ spread, an action reference in range
                    "disturbance": 0.1 * out_std * g.standard_normal(n_nu), "a_ref": g.uniform(-0.5, 0.5, 3) * scale}
+        if isinstance(pinn, PinnEnsemble):  # the spread term at a weight that makes it a visible part of the cost
+            weights["spread_weight"] = np.array([g.uniform(1.0, 10.0)])
         feeds = {"x0": x0, "actions": actions, "reference": reference, "a_prev": a_prev, **weights}
         return VerifyCase(label, {k: np.asarray(v, dtype=f32) for k, v in feeds.items()})
 

@@ -9,7 +9,10 @@ Layouts of the network inside the rollout graph (chosen at export, recorded in t
               CPU provider then runs its blocked (NCHWc) convolution kernels with tanh fused; Conv 1x1 is a standard
               op that the CUDA and TensorRT providers run too. Same fp32 arithmetic up to rounding. Needs a network
               that predicts ν̇ (not `nu_dot_from_tau`).
-Both score with `runtime.core.cost.rollout_cost` (eq 24), the runtime's own objective.
+Both score with `runtime.core.cost.rollout_cost` (eq 24), the runtime's own objective. An ensemble's graphs also
+take `spread_weight` (1,): the cost of each sample grows by spread_weight × its mean spread over the horizon, the
+variance over the members of their ν̇ (each component over the training data's ν̇ std, summed over components) at
+the state and action of every step (`member_spread`): MPPI then prefers where the members agree. 0: eq 24 alone.
 
 References:
     [paper] eq (11), (23), (24).
@@ -31,6 +34,13 @@ CHANNEL_PAD = 16
 
 class LayoutError(ValueError):
     """An unknown network layout, or a network the channel layout cannot fold."""
+
+
+def member_spread(outputs: list[Tensor], out_std: Tensor) -> Tensor:
+    """(…,) the members' ν̇ variance summed over components, each in units of the training data's ν̇ std, from the
+    members' (…, n_nu) physical ν̇ at the same inputs."""
+    stacked = torch.stack(outputs) / out_std
+    return stacked.var(0, unbiased=False).sum(-1)
 
 
 class DynamicsGraph(nn.Module):
@@ -159,6 +169,7 @@ class ChannelRollout(nn.Module):
         order = [c.input_names.index(n) for n in names]
         members = list(pinn.members) if isinstance(pinn, PinnEnsemble) else [pinn]
         self.nets = nn.ModuleList([FoldedNet(m, order) for m in members])  # an ensemble: one per member
+        self.register_buffer("nu_dot_std", members[0].out_std[: self.n_nu].reshape(1, self.n_nu, 1, 1).clone())
         # Z = [φ, θ, ν]: indices into the rollout state x
         self.z_index = [3, 4, *range(6, 12)] if self.six else [0, 1, 3, 4, 5]
         self.h = c.dt_s / c.substeps
@@ -183,8 +194,23 @@ class ChannelRollout(nn.Module):
         theta_dot = c_phi * q - s_phi * r
         return torch.cat([phi_dot, theta_dot, nu_dot], 1)
 
+    def _spread(self, stages: list[Tensor], a_rows: Tensor) -> Tensor:
+        """(K,) the members' mean spread over the horizon (`member_spread`) at each step's start state (its first
+        RK4 stage) and action, all steps in one batch per member."""
+        h, k = self.horizon, a_rows.shape[-1]
+        per_step = 4 * self.config.substeps
+        z = torch.cat([stages[per_step * t] for t in range(h)], -1)  # (1, n_z, 1, H K)
+        act = a_rows.permute(2, 1, 0, 3).reshape(1, a_rows.shape[1], 1, h * k)
+        trig_s, trig_c = torch.sin(z[:, 0:2]), torch.cos(z[:, 0:2])
+        parts = [z[:, 2:], trig_s, trig_c, act] if self.attitude_inputs else [z[:, 2:], act]
+        z_in = torch.cat(parts, 1)
+        outs = [net(z_in)[:, : self.n_nu] / self.nu_dot_std for net in self.nets]  # (1, n_nu, 1, H K) each
+        var = torch.stack(outs).var(0, unbiased=False).sum(1)  # (1, 1, H K)
+        return var.reshape(h, k).mean(0)
+
     def forward(self, x0: Tensor, actions: Tensor, reference: Tensor, a_prev: Tensor, q_s: Tensor, q_a: Tensor,
-                q_v: Tensor, disturbance: Tensor, a_ref: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+                q_v: Tensor, disturbance: Tensor, a_ref: Tensor,
+                *spread_weight: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
         k, n_z = actions.shape[0], len(self.z_index)
         d = disturbance.reshape(1, self.n_nu, 1, 1)
         a_rows = actions.permute(1, 2, 0)  # (H, 3, K)
@@ -231,6 +257,8 @@ class ChannelRollout(nn.Module):
             traj = torch.cat([z_end[:, 0:2], psi_end, z_end[:, 2:]], 1)
         traj = traj.permute(2, 0, 1)  # (H, n, K) -> (K, H, n)
         costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask, a_ref)
+        if spread_weight:
+            costs = costs + spread_weight[0][0] * self._spread(stages, a_rows)
         return (costs, traj) if self.with_states else (costs,)
 
 
@@ -254,19 +282,33 @@ class RolloutGraph(nn.Module):
         self.register_buffer("mask", torch.as_tensor(angle_mask(model.config.n_state), dtype=torch.float32))
 
     def forward(self, x0: Tensor, actions: Tensor, reference: Tensor, a_prev: Tensor, q_s: Tensor, q_a: Tensor,
-                q_v: Tensor, disturbance: Tensor, a_ref: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
+                q_v: Tensor, disturbance: Tensor, a_ref: Tensor,
+                *spread_weight: Tensor) -> tuple[Tensor, ...]:  # fmt: skip
         k = actions.shape[0]
         x = x0.unsqueeze(0).expand(k, -1)
         prev = a_prev.unsqueeze(0).expand(k, -1)
-        states = []
+        states, starts, prevs = [], [], []
         for t in range(self.horizon):
             a = actions[:, t]
+            starts.append(x)
+            prevs.append(prev)
             x = self.model.step(x, a, prev, disturbance=disturbance)
             states.append(x)
             prev = a
         traj = torch.stack(states, 1)
         costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask, a_ref)
+        if spread_weight:
+            costs = costs + spread_weight[0][0] * self.spread(torch.cat(starts), actions.transpose(0, 1).reshape(-1, 3),
+                                                            torch.cat(prevs)).reshape(self.horizon, k).mean(0)
         return (costs, traj) if self.with_states else (costs,)
+
+    def spread(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
+        """(B,) the members' spread (`member_spread`) at states x (B, n) under actions a after a_prev (B, 3)."""
+        model = self.model
+        assert isinstance(model, PinnEnsemble)
+        f = model.features(x, a, a_prev)
+        n_nu = len(model.config.nu_names)
+        return member_spread([m(f)[:, :n_nu] for m in model.members], model.out_std[:n_nu])
 
 
 def rollout_graph(pinn: Pinn, layout: str, horizon: int, with_states: bool = True) -> nn.Module:

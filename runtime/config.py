@@ -12,7 +12,7 @@ The file (deploy/runtime.example.toml shows every key with its default):
     [controller]  kind ("mppi" or "pid"), samples, temperature, seed, noise_thrust, noise_elevator_deg,
                   noise_rudder_deg, noise_smoothing, noise_scales, antithetic, q_s, q_a, q_v,
                   disturbance ("off" or "observer"), disturbance_time_constant_s, disturbance_bound,
-                  action_reference ("zero" or "trim"), trim_time_constant_s
+                  action_reference ("zero" or "trim"), trim_time_constant_s, spread_weight
                                               MPPI (runtime.mppi, runtime.core.cost), offset-free (runtime.disturbance)
     [mission]     name (zigzag, helix, steps, sysid or a .csv/.toml file), duration_s, thrust, seed, max_depth_m
     [logs]        step_csv, tlog, max_bytes, keep                 the step CSV, the .tlog, their rotation
@@ -393,6 +393,10 @@ class ControllerSettings(_Section):
         "trim", _OneOf(ACTION_REFERENCES), "centre of the action cost: trim (the running mean of the applied "
         "commands) or zero (eq 24 as written)", option="--action-reference")
     trim_time_constant_s: float = _setting(20.0, _Float(0.1, 3600.0), "time constant of the trim estimate, s")
+    spread_weight: float = _setting(
+        0.0, _Float(0.0, 1e6), "weight in the cost of an ensemble's spread (the variance of its members' nu_dot, in "
+        "units of the training data's nu_dot std, summed over components, mean over the horizon); 0: off; needs an "
+        "ensemble's rollout graph", option="--spread-weight")
 
     def noise_std(self, actuators: ActuatorLimits) -> tuple[float, float, float]:
         """σ of MppiConfig: (thrust in its unit, elevator rad, rudder rad); an unset fin σ is MPPI's default for the

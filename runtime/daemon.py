@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import functools
 import json
 import logging
 import math
@@ -633,7 +634,14 @@ def mppi_on_model(f: Flying) -> Controller:
     assert model is not None and model.metadata.horizon is not None
     check_offset_free(c, model)
     observer, trim = offset_free_parts(c, model.metadata.fields, f.dt_s, model.predict)
-    return Mppi(model.score, model.metadata.horizon, c.weights(f.variant, limits), f.dt_s, limits,
+    score = model.score
+    if c.spread_weight > 0:
+        if not model.spread_input:
+            raise MissionError(f"controller.spread_weight={c.spread_weight:g}: {model.path} is not an ensemble's "
+                               "rollout graph (no spread_weight input): train with auv-train --ensemble N and "
+                               "export it, or set it to 0")  # fmt: skip
+        score = functools.partial(model.score, spread_weight=c.spread_weight)
+    return Mppi(score, model.metadata.horizon, c.weights(f.variant, limits), f.dt_s, limits,
                 config=c.mppi_config(limits), observer=observer, trim=trim)  # fmt: skip
 
 

@@ -39,8 +39,9 @@ from runtime.core.vehicle import Vehicle
 log = logging.getLogger(__name__)
 
 FORMAT = "auv-pinn-onnx"
-FORMAT_VERSION = 3  # 3: the rollout graph's disturbance and a_ref inputs (offset-free MPPI)
-READ_VERSIONS = (2, 3)  # 2: the vehicle file and its fingerprint; its rollout graphs run with d = 0, a_ref = 0
+FORMAT_VERSION = 4  # 3: the rollout graph's disturbance and a_ref inputs (offset-free MPPI); 4: an ensemble's
+# rollout graph takes spread_weight (the members' spread as a cost term)
+READ_VERSIONS = (2, 3, 4)  # 2: the vehicle file and its fingerprint; its rollout graphs run with d = 0, a_ref = 0
 KINDS = ("dynamics", "rollout")
 VARIANTS = ("6dof", "attitude")
 LAYOUTS = ("batch", "channels")
@@ -315,16 +316,22 @@ class OnnxModel:
         """The rollout graph takes a disturbance and an action reference (format version 3)."""
         return "disturbance" in self._inputs and "a_ref" in self._inputs
 
+    @property
+    def spread_input(self) -> bool:
+        """The rollout graph takes spread_weight: an ensemble's (format version 4)."""
+        return "spread_weight" in self._inputs
+
     def score(self, x0: np.ndarray, actions: np.ndarray, reference: np.ndarray, a_prev: np.ndarray,
               weights: CostWeights, with_states: bool = False, disturbance: np.ndarray | None = None,
-              a_ref: np.ndarray | None = None) -> Any:  # fmt: skip
+              a_ref: np.ndarray | None = None, spread_weight: float = 0.0) -> Any:  # fmt: skip
         """Rollout model: eq (24) costs of K action sequences, in one call per session (`shards`).
 
         Args:
             x0: (n,) current state; actions: (K, H, 3) sampled sequences (N, rad, rad); reference: (H, n) desired
             states S_1..S_H; a_prev: (3,) the action applied last; weights: Q_s, Q_A, Q_V diagonals;
             disturbance: (n_nu,) added to ν̇ over the horizon, a_ref: (3,) the action cost's centre (None: zero;
-            a graph of format version 2 has neither and refuses a value that is not zero).
+            a graph of format version 2 has neither and refuses a value that is not zero); spread_weight: the
+            weight of the members' spread in the cost (an ensemble's graph; another refuses a value that is not zero).
         Returns:
             (K,) float32 costs, or a tuple ((K,) costs, (K, H, n) predicted states) when with_states.
         """
@@ -343,6 +350,13 @@ class OnnxModel:
             elif value is not None and np.any(np.asarray(value) != 0):
                 raise ModelInputError(f"{self.path}: a graph of format version 2 has no {name} input: re-export "
                                       "the model with auv-export for offset-free control")  # fmt: skip
+        if self.spread_input:
+            feeds["spread_weight"] = np.array([spread_weight])
+        elif spread_weight != 0:
+            raise ModelInputError(f"{self.path}: not an ensemble's rollout graph (no spread_weight input): the spread "
+                                  "cost needs an ensemble (auv-train --ensemble N) exported with auv-export")
+        if not (math.isfinite(spread_weight) and spread_weight >= 0):
+            raise ModelInputError(f"spread_weight={spread_weight!r}: expected a finite number >= 0")
         feeds = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in feeds.items()}
         want = {"x0": (n,), "reference": (h, n), "a_prev": (3,), "q_s": (n,), "q_a": (3,), "q_v": (3,)}
         if self.offset_free:

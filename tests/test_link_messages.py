@@ -383,12 +383,16 @@ def test_fault_wrapper_injects_at_the_set_rates() -> None:
 
 
 def test_firmware_bridge_imports_only_its_own_layer() -> None:
-    """Beyond the standard library: pymavlink (and its fastcrc), pyserial, numpy; never tools, runtime, export."""
+    """Beyond the standard library: pymavlink (and its fastcrc), pyserial, numpy and the core below it
+    (runtime.core: the vehicle and its actuators); never the daemon's runtime, tools, export."""
     code = (
         "import json, sys, firmware_bridge.board, firmware_bridge.link, firmware_bridge.sensors; "
-        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules} - set(sys.stdlib_module_names))))"
+        "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] not in sys.stdlib_module_names)))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    imported = {m for m in json.loads(out.stdout) if not m.startswith("_")}  # _-names: site and editable-install hooks
-    assert "firmware_bridge" in imported
-    assert imported <= {"firmware_bridge", "pymavlink", "fastcrc", "serial", "numpy"}, imported
+    modules = [m for m in json.loads(out.stdout) if not m.startswith("_")]  # _-names: site and editable-install hooks
+    tops = {m.split(".")[0] for m in modules}
+    assert "firmware_bridge" in tops
+    assert tops <= {"firmware_bridge", "runtime", "pymavlink", "fastcrc", "serial", "numpy"}, tops
+    ours = [m for m in modules if m.split(".")[0] == "runtime"]
+    assert ours and all(m in ("runtime", "runtime.core") or m.startswith("runtime.core.") for m in ours), ours

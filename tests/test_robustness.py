@@ -12,7 +12,7 @@ from tests.vehicles import MICRO
 from tools.bench import robustness as bench
 from tools.datagen import GeneratorConfig, generate
 from tools.eigen import fewest_stable_substeps
-from tools.sim.params import perturbed_vehicle
+from tools.sim.params import GEOMETRY, perturbed_vehicle
 from tools.train import choose_substeps, plant_modes
 
 
@@ -23,13 +23,13 @@ def test_a_perturbed_plant_moves_every_coefficient_within_30_percent_seeded():
     assert a.body == base.body and a.actuators.as_dict() == base.actuators.as_dict()
     moved = 0
     for key, value in base.hydrodynamics.items():
-        if key in bench.GEOMETRY:
+        if key in GEOMETRY:
             assert a.hydrodynamics[key] == value
             continue
         ratio = np.asarray(a.hydrodynamics[key], dtype=float) / np.asarray(value, dtype=float)
         assert np.all((0.7 <= ratio) & (ratio <= 1.3)), key
         moved += int(np.any(ratio != 1.0))
-    assert moved == len(set(base.hydrodynamics) - bench.GEOMETRY)
+    assert moved == len(set(base.hydrodynamics) - GEOMETRY)
     with pytest.raises(ValueError, match="no \\[hydrodynamics\\]"):
         perturbed_vehicle(base.__class__(name="x", description="", body=base.body, actuators=base.actuators), 0)
 

@@ -235,7 +235,7 @@ def test_the_ground_station_starts_steers_and_stops_the_vehicle(tmp_path: Path) 
     (["--mission", "gcs", "--port", "/dev/null"], "no model"),
     (["--mission", "nowhere.csv", "--controller", "pid", "--vehicle", "micro_auv", "--port", "/dev/null"],
      "nowhere.csv"),
-    (["--gcs", "udp:1.2.3.4", "--controller", "pid", "--vehicle", "micro_auv"], "gcs.url=\"udp:1.2.3.4\""),
+    (["--gcs", "udp:1.2.3.4", "--controller", "pid", "--vehicle", "micro_auv"], "--gcs udp:1.2.3.4: expected"),
 ])  # fmt: skip
 def test_bad_service_settings_are_one_line(argv: list[str], message: str) -> None:
     run = subprocess.run([*DAEMON, *argv], capture_output=True, text=True, timeout=60, cwd=ROOT)

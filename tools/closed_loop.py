@@ -48,7 +48,7 @@ CONTROLLERS = ("pinn-mppi", "oracle-mppi", "pid")
 # auv-runtime's settings this tool takes as options and passes on (runtime.config's table: one declaration)
 PASSED = ("controller.samples", "controller.temperature", "controller.antithetic", "controller.noise_smoothing",
           "controller.disturbance", "controller.disturbance_time_constant_s", "controller.action_reference",
-          "model.ort_threads", "model.shards", "model.providers")  # fmt: skip
+          "controller.spread_weight", "model.ort_threads", "model.shards", "model.providers")  # fmt: skip
 
 
 def passed_settings(args: argparse.Namespace) -> RuntimeConfig:
