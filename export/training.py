@@ -429,6 +429,8 @@ class Trainer:
         first = self.epoch
         bar = Progress(f"train {self.mc.variant}", tc.epochs - first, "epochs", enabled=progress)
         completed = self._snapshot()
+        lowest = completed  # the snapshot of the lowest-loss epoch (at the current horizon), where a spike that
+        # repeats from the last epoch's weights goes back to: those weights may be what went wrong
         if monitor is None and self.val_carved:
             monitor = self.validation_monitor
         self.model.train()
@@ -441,6 +443,9 @@ class Trainer:
                     if len(self.rollbacks) >= tc.max_rollbacks:
                         stopped = self._give_up(rec, completed, first)
                         break
+                    again = bool(self.rollbacks) and self.rollbacks[-1]["epoch"] == self.epoch
+                    if again and lowest["epoch"] < completed["epoch"]:
+                        completed = lowest  # the same epoch spiked again from the last weights at a lower step
                     self._roll_back(rec, completed)
                     continue
                 score = None
@@ -471,6 +476,9 @@ class Trainer:
                 if checkpoint_path is not None and self.epoch % tc.checkpoint_every == 0:
                     self.save(last_checkpoint_path(checkpoint_path))
                 completed = self._snapshot()
+                same = [h["loss"] for h in self.history if h.get("steps") == rec["steps"]]
+                if rec["loss"] <= min(same) or rec["steps"] != lowest.get("steps"):
+                    lowest = {**completed, "steps": rec["steps"]}
                 if tc.time_budget_s > 0 and self.wall_s >= tc.time_budget_s:
                     log.info("time budget of %.0f s spent after %d epochs", tc.time_budget_s, self.epoch)
                     stopped = f"time budget of {tc.time_budget_s:g} s spent"
@@ -561,9 +569,12 @@ class Trainer:
         self.epoch, self.history = good["epoch"], list(good["history"])
         self.wall_s = wall_s
         self.lr_scale *= tc.spike_lr_factor
-        self.rollbacks.append({"epoch": float(self.epoch + 1), "loss": rec["loss"], "lr_scale": self.lr_scale})
-        log.warning("epoch %d: loss %.4g is a spike: back to epoch %d's weights, step size x%g from here",
-                    self.epoch + 1, rec["loss"], self.epoch, self.lr_scale)  # fmt: skip
+        self.rollbacks.append({"epoch": float(rec["epoch"]), "loss": rec["loss"], "lr_scale": self.lr_scale,
+                               "back_to": float(self.epoch)})  # fmt: skip
+        log.warning("epoch %d: loss %.4g is a spike: back to epoch %d's weights%s, step size x%g from here",
+                    rec["epoch"], rec["loss"], self.epoch,
+                    " (the lowest loss so far: it spiked again from the last epoch's)" if rec["epoch"] > self.epoch + 1
+                    else "", self.lr_scale)  # fmt: skip
 
     def _give_up(self, rec: dict[str, float], good: dict[str, Any], first: int) -> str:
         """max_rollbacks are spent: undo the epoch just run and stop there (the best validated weights, or the last

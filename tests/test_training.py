@@ -164,6 +164,31 @@ def test_train_cli_selects_on_the_validation_split(tmp_path, capsys):
     assert load_checkpoint(tmp_path / "m.pt").selection == {}
 
 
+def test_a_spike_that_repeats_from_the_last_weights_goes_back_to_the_lowest_loss(sim_ds, monkeypatch, caplog):
+    """The loss rises over epochs 2-3 (the weights going bad), epoch 4 spikes, and spikes again when retried from
+    epoch 3's weights at half the step: the guard then goes back to epoch 1's, the lowest loss so far, instead of
+    spending its rollbacks on weights that are themselves the fault; the run still ends at its last epoch."""
+    tc = TrainConfig(steps=2, epochs=4, batch_size=64, seed=3)
+    real = Trainer.window_loss
+    value = {0: 1.0, 1: 1.5, 2: 1.8}  # each epoch's loss, set (the gradient is the real one, scaled)
+
+    def rising(self, *args):
+        loss, parts = real(self, *args)
+        want = value.get(self.epoch, 1.2)
+        if self.epoch == 3 and self.rollbacks_at_4 < 2:
+            want = 100.0
+        return loss / loss.detach() * want, parts
+
+    monkeypatch.setattr(Trainer, "window_loss", rising)
+    monkeypatch.setattr(Trainer, "rollbacks_at_4", property(lambda self: sum(r["epoch"] == 4 for r in self.rollbacks)),
+                        raising=False)  # fmt: skip
+    with caplog.at_level("WARNING"):
+        res = Trainer(SMALL, tc, sim_ds).run(progress=False)
+    assert [(r["epoch"], r["back_to"]) for r in res.rollbacks] == [(4.0, 3.0), (4.0, 1.0)]
+    assert res.epochs_done == 4 and [round(h["loss"], 6) for h in res.history] == [1.0, 1.5, 1.8, 1.2]
+    assert "back to epoch 1's weights (the lowest loss so far" in caplog.text
+
+
 def test_a_loss_spike_rolls_back_to_the_last_good_epoch_and_lowers_the_step(sim_ds, tmp_path, monkeypatch):
     """Epoch 3's loss is made 100 x larger once: it is undone (epoch 2's weights and Adam state), the step size
     halves from there, and the run still ends at its last epoch with the rollback recorded."""
