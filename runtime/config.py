@@ -722,9 +722,9 @@ class Setting:
         return str(value)
 
     def help(self) -> str:
-        default = self.to_text(self.default) if self.default is not None else None
-        return self.doc + (f" (default: {default})" if default is not None and self.option else "") + \
-            f" [{self.key}]"
+        """The option's help: the doc, the default as the option spells it, the file's key in brackets."""
+        shown = f" (default: {self.to_text(self.default)})" if self.default is not None else ""
+        return f"{self.doc}{shown} [{self.key}]"
 
 
 def settings() -> tuple[Setting, ...]:
