@@ -348,15 +348,17 @@ class LoopSettings:
 
 class BoardClock:
     """Control ticks on board time, once per dt from the first record's time t0: `due(now)` says whether a tick
-    is due and counts the ticks missed before it (a slow step or a telemetry gap), which the warm start skips."""
+    is due, `tick(now)` takes it and counts the ticks missed before it (a slow step or a telemetry gap), which the
+    warm start skips."""
 
     def __init__(self, t0: float, dt_s: float) -> None:
         self.t0, self.dt_s, self.next_tick = t0, dt_s, t0
 
-    def due(self, now: float) -> int | None:
-        """None when no tick is due at board time `now`; else the number of ticks missed before this one."""
-        if now < self.next_tick - TIME_EPS_S:
-            return None
+    def due(self, now: float) -> bool:
+        return now >= self.next_tick - TIME_EPS_S
+
+    def tick(self, now: float) -> int:
+        """Take the tick due at board time `now`; the number of ticks missed before it."""
         missed = int((now - self.next_tick + TIME_EPS_S) // self.dt_s)
         self.next_tick += (missed + 1) * self.dt_s
         return missed
@@ -543,11 +545,11 @@ def run_loop(link: RuntimeLink, controller: Controller, mission: str | Plan, set
         if station.poll(bool(records), latest):
             break
         now = latest.board_time_s
-        if now < clock.next_tick - TIME_EPS_S:
+        if not clock.due(now):
             continue
         if now - clock.t0 >= s.duration_s - TIME_EPS_S:
             break
-        missed = clock.due(now) or 0
+        missed = clock.tick(now)
         stats.skipped_ticks += missed
         step.skip(missed)
         t = now - clock.t0

@@ -20,7 +20,7 @@ from export.model import Pinn, PinnConfig
 from firmware_bridge.messages import ActuatorCommand, TelemetryRecord
 from runtime.config import default_weights
 from runtime.core.vehicle import builtin
-from runtime.daemon import ControlLimits, LoopSettings, LoopStats, MissionError, run_loop, state_of
+from runtime.daemon import BoardClock, ControlLimits, LoopSettings, LoopStats, MissionError, run_loop, state_of
 from runtime.mppi import Mppi, MppiConfig
 from tests.board_fixtures import ROOT, running_board
 from tests.test_onnx_model import version_2
@@ -270,3 +270,11 @@ def test_control_lost_when_the_attitude_leaves_its_envelope_or_an_error_lasts() 
     tumbling.track(12.0, x, "attitude", 0.0, math.nan, limits)
     assert tumbling.control_lost == "control lost at t = 12 s: |pitch| 75° beyond 60°"
     assert tumbling.as_dict()["control_lost"] == tumbling.control_lost and LoopStats().as_dict()["control_lost"] is None
+
+
+def test_the_board_clock_ticks_once_per_step_and_counts_the_missed_ones() -> None:
+    clock = BoardClock(10.0, 1.0)
+    assert clock.due(10.0) and clock.tick(10.0) == 0 and clock.next_tick == 11.0
+    assert not clock.due(10.5) and clock.due(11.0 - 1e-9)  # board times are sums of float steps: a slack
+    assert clock.tick(11.0) == 0
+    assert clock.tick(14.6) == 2 and clock.next_tick == 15.0  # ticks 12 and 13 were missed, 14 is taken late

@@ -2,8 +2,9 @@
 
     python -m tools.oracle_runtime --port /tmp/auv-board --vehicle micro_auv --variant attitude --mission zigzag
 
-The same daemon (`runtime.daemon.build` and `fly`: the same loop, link, mission, statistics and verdict), the same
-MPPI (K, λ, noise, seed, cost weights, limits), but each step's K sampled sequences are scored by a batched rollout
+The same daemon (`runtime.daemon.build` and `fly`: the same loop, link, mission, statistics and verdict; its
+controller made through build's seam, `oracle_mppi`), the same MPPI (K, λ, noise, seed, cost weights, limits),
+but each step's K sampled sequences are scored by a batched rollout
 of the board's own plant (`tools.sim.Simulator.for_vehicle`, at the board's plant step, through the board's fin
 slew drive and the plant's actuator lags) and eq (24)'s cost (`runtime.core.cost.rollout_cost`, as the ONNX graph
 computes it). So it is the best this MPPI can do with a perfect model of the vehicle, from the state the runtime
