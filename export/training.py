@@ -523,26 +523,32 @@ class Trainer:
         order = self.windows[rng.permutation(len(self.windows))]
         sums = {"loss": 0.0, "data": 0.0, "phys": 0.0, "state": 0.0}
         norms: list[float] = []
-        n_batches = 0
         params = list(self.model.parameters())
-        for b in range(0, len(order), tc.batch_size):
-            idx = torch.as_tensor(order[b : b + tc.batch_size])
+        # batches of equal size (within one window) rather than full ones and a remainder: a remainder of a few
+        # windows takes a whole Adam step on their gradient alone, and a mean of batch means weighs its windows
+        # 16x more than the others. Window losses are heavy-tailed (REMUS 100 6dof, auv-bench-robustness's
+        # layout, after 15 epochs: median 2.3, p99 67, max 332 over 1544 windows = 12 x 128 + 8), so with the
+        # weights fixed, the shuffle alone moved the mean of batch means over 5.9-7.7 (200 shuffles): drift the
+        # spike guard took for spikes
+        n_windows = len(order)
+        for part in np.array_split(order, max(1, -(-n_windows // tc.batch_size))):
+            idx = torch.as_tensor(part)
             loss, parts = self.window_loss(idx[:, 0], idx[:, 1], steps)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip if tc.grad_clip > 0 else math.inf)
             norms.append(float(norm))
-            sums["loss"] += float(loss.detach())
+            share = len(part) / n_windows  # the epoch's losses are means over its windows
+            sums["loss"] += share * float(loss.detach())
             for k, v in parts.items():
-                sums[k] += v
-            n_batches += 1
+                sums[k] += share * v
             if not (math.isfinite(sums["loss"]) and math.isfinite(norms[-1])):
                 sums["loss"] = math.nan
                 break
             self.opt.step()
         self.epoch += 1
         self.wall_s = time.perf_counter() - t0
-        rec = {k: v / n_batches for k, v in sums.items()}
+        rec = dict(sums)
         rec.update(epoch=float(self.epoch), wall_s=self.wall_s, epoch_s=time.perf_counter() - start, lr=lr,
                    steps=float(steps),
                    grad_norm=float(np.mean(norms)), grad_norm_max=float(np.max(norms)))  # fmt: skip
