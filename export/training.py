@@ -524,14 +524,14 @@ class Trainer:
         sums = {"loss": 0.0, "data": 0.0, "phys": 0.0, "state": 0.0}
         norms: list[float] = []
         params = list(self.model.parameters())
-        # batches of equal size (within one window) rather than full ones and a remainder: a remainder of a few
-        # windows takes a whole Adam step on their gradient alone, and a mean of batch means weighs its windows
-        # 16x more than the others. Window losses are heavy-tailed (REMUS 100 6dof, auv-bench-robustness's
-        # layout, after 15 epochs: median 2.3, p99 67, max 332 over 1544 windows = 12 x 128 + 8), so with the
-        # weights fixed, the shuffle alone moved the mean of batch means over 5.9-7.7 (200 shuffles): drift the
-        # spike guard took for spikes
+        # the epoch's losses are means over its windows, not means of batch means: window losses are heavy-tailed
+        # (REMUS 100 6dof, auv-bench-robustness's layout, after 15 epochs: median 2.3, p99 67, max 332 over 1544
+        # windows = 12 x 128 + 8), and a mean of batch means weighs the remainder batch's few windows 16x more, so
+        # that with the weights fixed the shuffle alone moved it over 5.9-7.7 (200 shuffles): drift the spike
+        # guard took for spikes. (The remainder batch still takes an Adam step of its own.)
         n_windows = len(order)
-        for part in np.array_split(order, max(1, -(-n_windows // tc.batch_size))):
+        for start in range(0, n_windows, tc.batch_size):
+            part = order[start : start + tc.batch_size]
             idx = torch.as_tensor(part)
             loss, parts = self.window_loss(idx[:, 0], idx[:, 1], steps)
             self.opt.zero_grad(set_to_none=True)

@@ -296,26 +296,17 @@ def test_train_cli_picks_the_substeps_from_the_vehicle_and_records_them(tmp_path
     assert load_checkpoint(tmp_path / "m.pt").model.config.substeps == 3
 
 
-def test_an_epochs_loss_is_the_mean_over_its_windows_in_batches_of_equal_size(sim_ds, monkeypatch):
+def test_an_epochs_loss_is_the_mean_over_its_windows_whatever_the_shuffle(sim_ds):
     """With the weights held (a step size of 1e-12) two epochs' shuffles give the same loss, the mean of the
-    windows' own losses; the batches differ in size by at most one window (no remainder batch of a few)."""
+    windows' own losses, though the last batch holds a remainder of the windows (a mean of batch means would weigh
+    those more and move with the shuffle)."""
     tc = TrainConfig(steps=2, epochs=2, batch_size=48, lr=1e-12, lr_min=1e-12, seed=1)
     trainer = Trainer(SMALL, tc, sim_ds)
     n = len(trainer.windows)
     assert n % tc.batch_size, "the test needs a window count that batch_size does not divide"
-    sizes: list[int] = []
-    real = Trainer.window_loss
-
-    def recording(self, traj, k0, steps=None):
-        sizes.append(len(traj))
-        return real(self, traj, k0, steps)
-
-    monkeypatch.setattr(Trainer, "window_loss", recording)
     a = trainer._epoch(time.perf_counter())
     b = trainer._epoch(time.perf_counter())
-    assert max(sizes) - min(sizes) <= 1 and sum(sizes) == 2 * n and len(sizes) == 2 * -(-n // tc.batch_size)
-    monkeypatch.setattr(Trainer, "window_loss", real)
     w = torch.as_tensor(trainer.windows)
     with torch.no_grad():
-        each = [float(real(trainer, w[i : i + 1, 0], w[i : i + 1, 1])[0]) for i in range(n)]
+        each = [float(trainer.window_loss(w[i : i + 1, 0], w[i : i + 1, 1])[0]) for i in range(n)]
     assert a["loss"] == pytest.approx(b["loss"], rel=1e-5) == pytest.approx(float(np.mean(each)), rel=1e-4)
