@@ -530,8 +530,8 @@ class Trainer:
         # that with the weights fixed the shuffle alone moved it over 5.9-7.7 (200 shuffles): drift the spike
         # guard took for spikes. (The remainder batch still takes an Adam step of its own.)
         n_windows = len(order)
-        for start in range(0, n_windows, tc.batch_size):
-            part = order[start : start + tc.batch_size]
+        for b0 in range(0, n_windows, tc.batch_size):
+            part = order[b0 : b0 + tc.batch_size]
             idx = torch.as_tensor(part)
             loss, parts = self.window_loss(idx[:, 0], idx[:, 1], steps)
             self.opt.zero_grad(set_to_none=True)

@@ -310,3 +310,4 @@ def test_an_epochs_loss_is_the_mean_over_its_windows_whatever_the_shuffle(sim_ds
     with torch.no_grad():
         each = [float(trainer.window_loss(w[i : i + 1, 0], w[i : i + 1, 1])[0]) for i in range(n)]
     assert a["loss"] == pytest.approx(b["loss"], rel=1e-5) == pytest.approx(float(np.mean(each)), rel=1e-4)
+    assert 0 < a["epoch_s"] < 600 and 0 < b["epoch_s"] < 600  # the epoch's own time, not a clock reading
