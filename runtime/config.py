@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import enum
+import functools
 import json
 import math
 import os
@@ -150,7 +151,7 @@ class _Int:
         try:
             return int(text)
         except ValueError:
-            raise _Bad(f"expected an integer in [{self.lo}, {self.hi}]") from None
+            return text  # refused by check, with its message
 
     def check(self, v: Any) -> int:
         if not (_is_int(v) and self.lo <= v <= self.hi):
@@ -168,7 +169,7 @@ class _Float:
         try:
             return float(text)
         except ValueError:
-            raise _Bad(f"expected a finite number in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]") from None
+            return text  # refused by check, with its message
 
     def check(self, v: Any) -> float:
         ok = _is_number(v) and math.isfinite(v) and (v > self.lo if self.lo_open else v >= self.lo) and v <= self.hi
@@ -179,9 +180,6 @@ class _Float:
 
 @dataclass(frozen=True)
 class _Bool:
-    def parse(self, text: str) -> Any:
-        return {"true": True, "false": False}.get(text, text)
-
     def check(self, v: Any) -> bool:
         if not isinstance(v, bool):
             raise _Bad("expected true or false")
@@ -203,9 +201,6 @@ class _Scales:
 @dataclass(frozen=True)
 class _Floats:
     lengths: tuple[int, ...]
-
-    def parse(self, text: str) -> Any:
-        return _numbers(text)
 
     def check(self, v: Any) -> tuple[float, ...]:
         n = " or ".join(str(n) for n in self.lengths)
@@ -682,7 +677,6 @@ class Setting:
     default: Any
     check: Any
     doc: str
-    optional: bool
     option: str | None  # "--name", a positional's name, or None (the file only)
     words: Mapping[str, Any]  # the option's words for values (e.g. "plain" for antithetic = false), or none
 
@@ -727,11 +721,12 @@ class Setting:
         return f"{self.doc}{shown} [{self.key}]"
 
 
+@functools.cache
 def settings() -> tuple[Setting, ...]:
     """Every setting of RuntimeConfig, in the file's order (the top-level keys, then each section's)."""
     def of(cls: type[_Section], prefix: str) -> list[Setting]:
-        return [Setting(prefix + f.name, f.default, f.metadata["check"], f.metadata["doc"], f.metadata["optional"],
-                        f.metadata["option"], f.metadata["words"])
+        return [Setting(prefix + f.name, f.default, f.metadata["check"], f.metadata["doc"], f.metadata["option"],
+                        f.metadata["words"])
                 for f in fields(cls) if "check" in f.metadata]  # type: ignore[arg-type]  # fmt: skip
     out = of(RuntimeConfig, "")
     for name, cls in _SECTIONS.items():
@@ -739,32 +734,35 @@ def settings() -> tuple[Setting, ...]:
     return tuple(out)
 
 
+@functools.cache
+def setting(key: str) -> Setting:
+    """The table's setting of a dotted key (KeyError for another)."""
+    return {s.key: s for s in settings()}[key]
+
+
 def option_type(key: str) -> Any:
     """argparse `type=` of a setting's value (its check), for a tool's own option that stands for it."""
-    return {s.key: s for s in settings()}[key].from_text
+    return setting(key).from_text
 
 
 def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, keys: Sequence[str] | None = None) -> None:
     """The command-line options of the settings (those with an option; `keys` picks some), each with its check as
     its type, its doc and default as its help, and no default of its own: an option not given leaves the file's
     value (overrides_of skips it)."""
-    table = {s.key: s for s in settings()}
-    for key in keys if keys is not None else [s.key for s in table.values() if s.option]:
-        s = table[key]
+    for key in keys if keys is not None else [s.key for s in settings() if s.option]:
+        s = setting(key)
         if s.option is None:
             raise KeyError(f"{key}: a setting of the file only")
-        choices = s.choices
-        kwargs: dict[str, Any] = {"help": s.help()}
-        if choices is not None:
-            kwargs["choices"] = choices
+        kwargs: dict[str, Any] = {"help": s.help(), "default": None}
+        if s.choices is not None:
+            kwargs["choices"] = s.choices
         else:
             kwargs["type"] = s.from_text
-            kwargs["metavar"] = s.option.lstrip("-").replace("-", "_").upper()
         if s.option.startswith("-"):
-            parser.add_argument(s.option, dest=s.dest, default=None, **kwargs)
+            metavar = None if s.choices is not None else s.option.lstrip("-").replace("-", "_").upper()
+            parser.add_argument(s.option, dest=s.dest, metavar=metavar, **kwargs)
         else:
-            kwargs.pop("metavar", None)
-            parser.add_argument(s.dest, nargs="?", default=None, metavar=s.option, **kwargs)
+            parser.add_argument(s.dest, nargs="?", metavar=s.option, **kwargs)
 
 
 def overrides_of(args: argparse.Namespace, keys: Sequence[str] | None = None) -> dict[str, Any]:
@@ -780,10 +778,9 @@ def overrides_of(args: argparse.Namespace, keys: Sequence[str] | None = None) ->
 def argv_of(overrides: Mapping[str, Any]) -> list[str]:
     """The command-line options that give these settings (dotted key: value; None skipped), e.g. to pass them on
     to an auv-runtime process."""
-    table = {s.key: s for s in settings()}
     argv: list[str] = []
     for key, value in overrides.items():
-        s = table[key]
+        s = setting(key)
         if value is None:
             continue
         if s.option is None or not s.option.startswith("-"):
