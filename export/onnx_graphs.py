@@ -36,11 +36,11 @@ class LayoutError(ValueError):
     """An unknown network layout, or a network the channel layout cannot fold."""
 
 
-def member_spread(outputs: list[Tensor], out_std: Tensor) -> Tensor:
-    """(…,) the members' ν̇ variance summed over components, each in units of the training data's ν̇ std, from the
-    members' (…, n_nu) physical ν̇ at the same inputs."""
+def member_spread(outputs: list[Tensor], out_std: Tensor, axis: int = -1) -> Tensor:
+    """The members' ν̇ variance summed over components (the `axis` of each output), each in units of the training
+    data's ν̇ std (out_std, broadcast against an output), from the members' physical ν̇ at the same inputs."""
     stacked = torch.stack(outputs) / out_std
-    return stacked.var(0, unbiased=False).sum(-1)
+    return stacked.var(0, unbiased=False).sum(axis)
 
 
 class DynamicsGraph(nn.Module):
@@ -178,14 +178,20 @@ class ChannelRollout(nn.Module):
         self.register_buffer("m_step", m_step)
         self.register_buffer("mask", torch.as_tensor(angle_mask(c.n_state), dtype=torch.float32))
 
-    def _rate(self, z: Tensor, act: Tensor, d: Tensor) -> Tensor:
+    def _rate(self, z: Tensor, act: Tensor, d: Tensor, members: list[list[Tensor]] | None = None) -> Tensor:
         """(1, n_z, 1, K) Z, (1, 3 or 6, 1, K) actions and (1, n_nu, 1, 1) disturbance -> (1, n_z, 1, K) Ż: eq (3)
-        for φ, θ and the network's ν̇ plus the disturbance."""
+        for φ, θ and the network's ν̇ plus the disturbance. An ensemble's members' ν̇ go to `members` when given."""
         trig_s, trig_c = torch.sin(z[:, 0:2]), torch.cos(z[:, 0:2])
         nu = z[:, 2:]
         parts = [nu, trig_s, trig_c, act] if self.attitude_inputs else [nu, act]
         z_in = torch.cat(parts, 1)
-        out = self.nets[0](z_in) if len(self.nets) == 1 else torch.stack([n(z_in) for n in self.nets]).mean(0)
+        if len(self.nets) == 1:
+            out = self.nets[0](z_in)
+        else:
+            outs = [n(z_in) for n in self.nets]
+            out = torch.stack(outs).mean(0)
+            if members is not None:
+                members.append([o[:, : self.n_nu] for o in outs])
         nu_dot = out[:, : self.n_nu] + d
         s_phi, s_theta, c_phi, c_theta = trig_s[:, 0:1], trig_s[:, 1:2], trig_c[:, 0:1], trig_c[:, 1:2]
         p, q, r = nu[:, -3:-2], nu[:, -2:-1], nu[:, -1:]
@@ -194,19 +200,10 @@ class ChannelRollout(nn.Module):
         theta_dot = c_phi * q - s_phi * r
         return torch.cat([phi_dot, theta_dot, nu_dot], 1)
 
-    def _spread(self, stages: list[Tensor], a_rows: Tensor) -> Tensor:
-        """(K,) the members' mean spread over the horizon (`member_spread`) at each step's start state (its first
-        RK4 stage) and action, all steps in one batch per member."""
-        h, k = self.horizon, a_rows.shape[-1]
-        per_step = 4 * self.config.substeps
-        z = torch.cat([stages[per_step * t] for t in range(h)], -1)  # (1, n_z, 1, H K)
-        act = a_rows.permute(2, 1, 0, 3).reshape(1, a_rows.shape[1], 1, h * k)
-        trig_s, trig_c = torch.sin(z[:, 0:2]), torch.cos(z[:, 0:2])
-        parts = [z[:, 2:], trig_s, trig_c, act] if self.attitude_inputs else [z[:, 2:], act]
-        z_in = torch.cat(parts, 1)
-        outs = [net(z_in)[:, : self.n_nu] / self.nu_dot_std for net in self.nets]  # (1, n_nu, 1, H K) each
-        var = torch.stack(outs).var(0, unbiased=False).sum(1)  # (1, 1, H K)
-        return var.reshape(h, k).mean(0)
+    def _spread(self, step_starts: list[list[Tensor]]) -> Tensor:
+        """(K,) the members' mean spread over the horizon (`member_spread`) at each step's start state and action:
+        the members' ν̇ of each step's first RK4 stage, which the rollout computed already."""
+        return torch.stack([member_spread(outs, self.nu_dot_std, axis=1)[0, 0] for outs in step_starts]).mean(0)
 
     def forward(self, x0: Tensor, actions: Tensor, reference: Tensor, a_prev: Tensor, q_s: Tensor, q_a: Tensor,
                 q_v: Tensor, disturbance: Tensor, a_ref: Tensor,
@@ -221,9 +218,13 @@ class ChannelRollout(nn.Module):
         z = x0[self.z_index].reshape(1, n_z, 1, 1).expand(1, n_z, 1, k)
         stages: list[Tensor] = []
 
+        per_step = 4 * self.config.substeps
+        step_starts: list[list[Tensor]] = []  # an ensemble's members' ν̇ at each step's first stage (the spread)
+
         def f(zz: Tensor, aa: Tensor) -> Tensor:
+            first = len(stages) % per_step == 0 and bool(spread_weight)
             stages.append(zz)
-            return self._rate(zz, aa, d)
+            return self._rate(zz, aa, d, step_starts if first else None)
 
         ends = []
         for t in range(self.horizon):
@@ -258,7 +259,7 @@ class ChannelRollout(nn.Module):
         traj = traj.permute(2, 0, 1)  # (H, n, K) -> (K, H, n)
         costs = rollout_cost(traj, actions, reference, a_prev, q_s, q_a, q_v, self.mask, a_ref)
         if spread_weight:
-            costs = costs + spread_weight[0][0] * self._spread(stages, a_rows)
+            costs = costs + spread_weight[0][0] * self._spread(step_starts)
         return (costs, traj) if self.with_states else (costs,)
 
 

@@ -371,9 +371,8 @@ class GroundStationHandling:
 
     def __init__(self, gcs: GroundStation | None, setpoints: Setpoints, gcs_lost: str) -> None:
         self.gcs, self.gcs_lost = gcs, gcs_lost
-        self.targets_mission = setpoints if isinstance(setpoints, GcsMission) else None
-        self.flies_targets = self.targets_mission is not None
-        self.waiting = self.flies_targets
+        self.targets_mission = setpoints if isinstance(setpoints, GcsMission) else None  # the gcs mission's
+        self.waiting = self.targets_mission is not None
         self.last_forward = time.monotonic()
 
     def poll(self, new_records: bool, latest: TelemetryRecord) -> bool:
@@ -385,10 +384,10 @@ class GroundStationHandling:
             self.gcs.send_telemetry(latest)
             self.last_forward = time.monotonic()
         if GcsCommand.STOP in targets.commands:
-            if not self.flies_targets:
+            if self.targets_mission is None:
                 return True
             self.waiting = True
-        if GcsCommand.START in targets.commands and self.flies_targets:
+        if GcsCommand.START in targets.commands and self.targets_mission is not None:
             self.waiting = False
         if self.targets_mission is not None and not self.waiting:
             if targets.stale and self.gcs_lost == "end":
@@ -484,7 +483,6 @@ class ControlStep:
         a_ref = getattr(step, "a_ref", None)
         a_ref = (0.0, 0.0, 0.0) if a_ref is None else a_ref
         extra = dict(zip(self.d_names, [*d, a_ref[1], a_ref[2]], strict=True))
-        self.ms, self.cost_min = ms, step.cost_min
         return {"t_s": t, "board_time_s": record.board_time_s, "heading_ref_rad": psi_ref,
                 "heading_rad": float(x[self.i_psi]), "second_ref": ref_2nd, "second": float(x[self.i_2nd]),
                 "thrust": command.thrust, "elevator_rad": command.elevator_rad, "rudder_rad": command.rudder_rad,
@@ -564,7 +562,8 @@ def run_loop(link: RuntimeLink, controller: Controller, mission: str | Plan, set
         row = step(latest, t, wall0)
         if row is None:
             continue
-        station.status(running=True, mppi_ms=step.ms, cost=step.cost_min if math.isfinite(step.cost_min) else None)
+        cost = row["cost_min"]
+        station.status(running=True, mppi_ms=row["compute_ms"], cost=cost if math.isfinite(cost) else None)
         if on_step is not None:
             on_step(row)
     return stats
