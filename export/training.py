@@ -538,7 +538,7 @@ class Trainer:
             loss.backward()
             norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip if tc.grad_clip > 0 else math.inf)
             norms.append(float(norm))
-            share = len(part) / n_windows  # the epoch's losses are means over its windows
+            share = len(part) / n_windows
             sums["loss"] += share * float(loss.detach())
             for k, v in parts.items():
                 sums[k] += share * v

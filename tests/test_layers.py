@@ -24,9 +24,6 @@ FLOORS: dict[str, set[str]] = {
 # nested imports that are there to keep a heavy or optional dependency out of a light path (not a loop); each with
 # the module that imports it and why
 LAZY = {
-    ("tools.bench.inference", "export.training"): "torch only where the benchmark builds a model",
-    ("tools.bench.inference", "runtime.core.dataset"): "beside the torch imports of the same function",
-    ("tools.bench.inference", "tools.datagen"): "beside the torch imports of the same function",
     ("tools.board_emulator", "runtime.onnx_model"): "onnxruntime only for a board whose --vehicle is a model",
     ("tools.eigen", "export.checkpoint"): "torch only when a model is given",
 }

@@ -38,14 +38,17 @@ from export.checkpoint import load_checkpoint
 from export.export_model import ExportConfig, Provenance, export_graph, relative_error, rollout_cases
 from export.model import Pinn, PinnConfig
 from export.onnx_graphs import FoldedNet, RolloutGraph
+from export.training import fit_scaling, trajectories
 from runtime.config import ControllerSettings
 from runtime.core.cli import OneLineParser, fail, first_paragraph, int_arg
 from runtime.core.cost import CostWeights, angle_mask, wrap_errors
+from runtime.core.dataset import VELOCITY_PROFILES
 from runtime.core.rollout import RolloutSpec, score
 from runtime.core.vehicle import load_vehicle
 from runtime.disturbance import DisturbanceObserver, ObserverConfig, TrimEstimate
 from runtime.mppi import Mppi, MppiConfig
 from runtime.onnx_model import Expectation, OnnxModel, SessionConfig, open_model
+from tools.datagen import GeneratorConfig, generate
 
 log = logging.getLogger(__name__)
 RUNTIME = ControllerSettings()  # auv-runtime's defaults: the observer's and the trim's time constants
@@ -106,10 +109,6 @@ def _pytorch_mppi(pinn: Pinn, feeds: dict[str, np.ndarray], k: int, horizon: int
 def bench_model(checkpoint: str | None) -> tuple[Pinn, dict[str, np.ndarray]]:
     """The model (a checkpoint's, or a random one of the default shape with the scaling fitted on a small simulated
     dataset, so that its outputs are of physical size) and recorded states and actions to roll out from."""
-    from export.training import fit_scaling, trajectories
-    from runtime.core.dataset import VELOCITY_PROFILES
-    from tools.datagen import GeneratorConfig, generate
-
     # the checkpoint's vehicle, or the built-in micro-AUV for a random model
     vehicle = load_checkpoint(checkpoint).model.vehicle if checkpoint else load_vehicle("micro_auv")
     ds = generate(GeneratorConfig(n_trajectories=2, duration_s=60.0, n_train=1, seed=0), vehicle)
