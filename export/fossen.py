@@ -15,14 +15,22 @@ Learned, constrained to be physical:
     D(ν, ·) = diag(d_lin + d_quad |ν|)           dissipative: νᵀ D ν >= 0 for every input
               + S (A Aᵀ / n + B − Bᵀ) S          A, B (n × n) from the network; S = diag(√(σ_τ / σ_ν)) keeps the
                                                  congruence (PSD stays PSD, skew stays skew)
+              + |u| / σ_u S (A' A'ᵀ / n + B' − B'ᵀ) S   6dof: the lift-like terms that grow with the surge speed
+                                                 (Y_uv u v, M_uq u q, …), from a second pair A', B'
     τ = diag(σ_τ) G(·) ã                         control forces, linear in the normalised actions ã (held and
                                                  previous command) with gains G (n × n_act) from the network:
                                                  τ = 0 at zero command, and bounded for bounded commands (tanh
                                                  network: G is bounded whatever the state)
 
-The damping network (the paper's tanh MLP) reads all the normalised features and outputs (A, B); the gain network
-(2 layers of half the width) reads the surge speed (6dof) and the commands only, and outputs G: a gain that read
-the rates or the attitude would be a learned state feedback, free to destabilise the forecast.
+The damping network (the paper's tanh MLP) reads the normalised commands only and outputs (A, B[, A', B']); the
+gain network (2 layers of half the width) reads the surge speed (6dof) and the commands, and outputs G: a gain
+that read the rates or the attitude would be a learned state feedback, free to destabilise the forecast. Nor does
+the damping read the velocities or the attitude: a D(ν) keeps νᵀ D(ν) ν >= 0, but its Jacobian D + (∂D/∂ν) ν is
+not bounded by it. Trained so (a perturbed micro-AUV, 6dof, epochs 1-5), the field's Jacobian reached eigenvalues
+of +64 1/s at states of the data, an RK4 step's Jacobian 10⁴, and one window's gradient norm 3·10¹¹ with the
+forecast still bounded; and a D read from the attitude let RK4's step raise the energy by up to 3 % in 3 of 10
+random attitude models. Here D depends on ν only through the fixed structure (|ν| on the diagonal, |u| times a
+matrix of the commands for the lift-like terms), whose size the stiffness bound below limits.
 
 Passivity: with E = ½ νᵀ M ν + V(η), V the restoring potential (`potential`), dE/dt = νᵀ τ − νᵀ D ν, so with
 zero command the energy can only fall, and under a bounded command ν stays bounded (D >= d_lin > 0, τ bounded).
@@ -126,11 +134,15 @@ class FossenField(nn.Module):
         self.register_buffer("floor", torch.full((n_nu,), DAMPING_FLOOR))
         self.register_buffer("eye", torch.eye(n_nu), persistent=False)
         layers: list[nn.Module] = []
-        n = n_in
+        n = n_act
         for _ in range(hidden_layers):
             layers += [nn.Linear(n, width), activation()]
             n = width
-        head = nn.Linear(n, 2 * n_nu * n_nu)
+        # the damping network reads the commands only: hydrodynamic damping does not depend on the attitude, and its
+        # dependence on ν is the fixed structure's (|ν| on the diagonal, |u| for the lift-like terms)
+        self.damping_index = list(range(n_nu, n_nu + 3)) + list(range(n_nu + 7, n_in))
+        self.n_pairs = 2 if n_nu == 6 else 1  # (A, B), and (A', B') of the |u| term in 6dof
+        head = nn.Linear(n, 2 * self.n_pairs * n_nu * n_nu)
         # the control gains read the surge speed (6dof; the attitude model has none) and the commands only: a gain
         # that read the rates or the attitude would be a learned state feedback, free to destabilise whatever the
         # passivity of the rest (fin lift is k u|u| δ; the cross-flow terms are damping, in D)
@@ -210,15 +222,17 @@ class FossenField(nn.Module):
         nu = f[:, 0:n]
         actions = torch.cat([f[:, n:n + 3], f[:, n + 7:n + 7 + n_act - 3]], -1) / sigma_a
         trig = f[:, n + 3:n + 7]
-        y = self.trunk(z)
+        y = self.trunk(z[:, self.damping_index])
         b = y.shape[0]
-        fac = y[:, : n * n].reshape(b, n, n)
-        skew = y[:, n * n :].reshape(b, n, n)
         gains = self.gain_net(z[:, self.gain_index]).reshape(b, n, n_act)
         s = torch.sqrt(sigma_tau / sigma_nu)
         m = self.mass()
-        # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ) S
-        d_l = (fac @ fac.transpose(1, 2)) / n + skew - skew.transpose(1, 2)
+        # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S
+        pairs = y.reshape(b, 2 * self.n_pairs, n, n)
+        d_l = (pairs[:, 0] @ pairs[:, 0].transpose(1, 2)) / n + pairs[:, 1] - pairs[:, 1].transpose(1, 2)
+        if self.n_pairs == 2:
+            lift = (pairs[:, 2] @ pairs[:, 2].transpose(1, 2)) / n + pairs[:, 3] - pairs[:, 3].transpose(1, 2)
+            d_l = d_l + (nu[:, 0].abs() / sigma_nu[0])[:, None, None] * lift
         d_l = d_l * (s[:, None] * s[None, :])
         d_diag = self.diagonal_damping(nu)
         # stiffness: h (‖M^-½ D M^-½‖_F + 2 ‖M^-½ C(ν) M^-½‖_F), the damping's and the Coriolis terms' fastest rates

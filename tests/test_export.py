@@ -273,9 +273,12 @@ def test_fossen_model_exports_with_parity_and_runs_in_the_runtime(variant: str, 
     torch.manual_seed(4)
     c = PinnConfig(variant=variant, model="fossen", substeps=2, hidden_layers=2, width=16)
     pinn = Pinn(c, *fit_scaling(c, trajectories(ds, "train", variant), ds.vehicle), vehicle=ds.vehicle)
-    with torch.no_grad():  # away from the near-zero initial heads, so that the check compares a working model
+    # away from the near-zero initial heads (4x their scale), so that the check compares a working model; at 0.3
+    # three of eight seeds' random forces drive the sway to 2.7 m/s in 3 steps, where the stiffness bound acts and
+    # RK4's fp32 rollouts (torch's and onnxruntime's alike) part from float64 by 1e-4: a chaotic model, not a check
+    with torch.no_grad():
         for net in (pinn.field.trunk, pinn.field.gain_net):
-            net[-1].weight.normal_(0.0, 0.3)
+            net[-1].weight.normal_(0.0, 0.1)
     pinn.eval()
     with pytest.raises(LayoutError, match="batch"):
         rollout_graph(pinn, "channels", H)

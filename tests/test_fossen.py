@@ -105,11 +105,13 @@ def test_energy_cannot_grow_without_input(variant, seed, sim_ds):
     assert torch.allclose(((c * weight) ** 2).sum((1, 2)), m.field.coriolis_norm2(nu, mass), rtol=1e-4)
 
 
-@pytest.mark.parametrize(("variant", "seed"), [("6dof", 0), ("attitude", 1)])
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_forecast_energy_falls_and_stays_bounded(variant, seed, sim_ds):
     """Along RK4 forecasts (the model's own step): with zero command the energy never rises beyond rounding; under
-    any command inside the actuator ranges a 1000-step forecast stays finite and its velocities bounded. 128 random
-    states of one random model."""
+    random commands inside the actuator ranges a 2000-step forecast stays finite and does not grow (its velocities'
+    peak over the last quarter within 2x the first quarter's: a stationary response, where a growing one, even
+    linearly, gives 4x). 128 random states of one random model a seed."""
     n = 128
     m = random_model(variant, sim_ds, seed, gain=5.0)
     x = random_states(variant, sim_ds, n, seed)
@@ -127,12 +129,13 @@ def test_forecast_energy_falls_and_stays_bounded(variant, seed, sim_ds):
         amax = torch.tensor([act.thrust.max, act.elevator.max, act.rudder.max])
         g = torch.Generator().manual_seed(seed)
         xx, prev = x, torch.zeros(n, 3)
-        peak = 0.0
-        for _ in range(1000):
+        peaks = []
+        for _ in range(2000):
             a = (torch.rand(n, 3, generator=g) * 2 - 1) * amax
             xx, prev = m.step(xx, a, prev), a
-            peak = max(peak, float(xx[:, -len(m.config.nu_names):].abs().max()))
-        assert np.isfinite(peak) and peak < 100.0
+            peaks.append(float(xx[:, -len(m.config.nu_names):].abs().max()))
+        assert np.isfinite(peaks).all()
+        assert max(peaks[1500:]) <= 2.0 * max(peaks[:500]), (max(peaks[:500]), max(peaks[1500:]))
 
 
 def test_zero_command_gives_zero_control_force(sim_ds):
