@@ -63,6 +63,9 @@ from runtime.core.restoring import potential, restoring_rows
 from runtime.core.vehicle import VehicleConstants
 
 STIFFNESS_LIMIT = 2.5
+# the terms that read the commands only (`FossenField.command_terms`): the damping network's output, and the gains
+# where they read nothing else (attitude)
+CommandTerms = tuple[Tensor, Tensor | None]
 # The smallest diagonal linear damping, as a share of its initial value: keeps D positive definite, so that a
 # bounded command gives a bounded velocity.
 DAMPING_FLOOR = 1e-3
@@ -217,22 +220,35 @@ class FossenField(nn.Module):
         rows = restoring_rows(trig[:, 0], trig[:, 1], trig[:, 2], trig[:, 3], self.body)
         return torch.stack(rows[6 - self.n:], -1)
 
-    def forward(self, f: Tensor, z: Tensor, sigma_nu: Tensor, sigma_tau: Tensor, sigma_a: Tensor) -> Tensor:
+    def command_terms(self, z_cmd: Tensor) -> CommandTerms:
+        """From the (B, n_act) normalised commands: the damping matrices' (B, n_pairs, n, n) learned parts before
+        the congruence S, and in attitude the (B, n, n_act) gains (they read the commands only there; None in 6dof,
+        whose gains read the surge speed). A step holds its commands, so its evaluations share these."""
+        n = self.n
+        b = z_cmd.shape[0]
+        pairs = self.trunk(z_cmd).reshape(b, self.n_pairs, 2, n, n)
+        fac, skew = pairs[:, :, 0], pairs[:, :, 1]
+        # A Aᵀ / n + B − Bᵀ for each pair: (A, B), and (A', B') of the |u| term
+        parts = fac @ fac.transpose(-1, -2) / n + skew - skew.transpose(-1, -2)
+        gains = self.gain_net(z_cmd).reshape(b, n, self.n_act) if n == 3 else None
+        return parts, gains
+
+    def forward(self, f: Tensor, z: Tensor, sigma_nu: Tensor, sigma_tau: Tensor, sigma_a: Tensor,
+                held: CommandTerms | None = None) -> Tensor:  # fmt: skip
         n, n_act = self.n, self.n_act
         nu = f[:, 0:n]
         actions = torch.cat([f[:, n:n + 3], f[:, n + 7:n + 7 + n_act - 3]], -1) / sigma_a
         trig = f[:, n + 3:n + 7]
-        y = self.trunk(z[:, self.damping_index])
-        b = y.shape[0]
-        gains = self.gain_net(z[:, self.gain_index]).reshape(b, n, n_act)
+        parts, gains = held if held is not None else self.command_terms(z[:, self.damping_index])
+        b = nu.shape[0]
+        if gains is None:
+            gains = self.gain_net(z[:, self.gain_index]).reshape(b, n, n_act)
         s = torch.sqrt(sigma_tau / sigma_nu)
         m = self.mass()
         # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S
-        pairs = y.reshape(b, 2 * self.n_pairs, n, n)
-        d_l = (pairs[:, 0] @ pairs[:, 0].transpose(1, 2)) / n + pairs[:, 1] - pairs[:, 1].transpose(1, 2)
+        d_l = parts[:, 0]
         if self.n_pairs == 2:
-            lift = (pairs[:, 2] @ pairs[:, 2].transpose(1, 2)) / n + pairs[:, 3] - pairs[:, 3].transpose(1, 2)
-            d_l = d_l + (nu[:, 0].abs() / sigma_nu[0])[:, None, None] * lift
+            d_l = d_l + (nu[:, 0].abs() / sigma_nu[0])[:, None, None] * parts[:, 1]
         d_l = d_l * (s[:, None] * s[None, :])
         d_diag = self.diagonal_damping(nu)
         # stiffness: h (‖M^-½ D M^-½‖_F + 2 ‖M^-½ C(ν) M^-½‖_F), the damping's and the Coriolis terms' fastest rates

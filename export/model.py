@@ -38,7 +38,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from export.fossen import FossenField
+from export.fossen import CommandTerms, FossenField
 from runtime.core.integrators import rk4_step
 from runtime.core.kinematics import attitude_rate, eta_rate
 from runtime.core.state import ACTION_NAMES, NU_NAMES, TAU_NAMES
@@ -48,6 +48,8 @@ VARIANTS = ("6dof", "attitude")
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU, "silu": nn.SiLU, "softplus": nn.Softplus}
 FIN_INPUTS = ("held", "held+previous")
 MODELS = ("mlp", "fossen")
+# what a step's evaluations share (`Pinn.held`): a fossen model's command terms, an ensemble's members' own, or None
+Held = CommandTerms | tuple[CommandTerms, ...] | None
 
 
 class ConfigError(ValueError):
@@ -219,12 +221,15 @@ class Pinn(nn.Module):
             self.field.init_scales(self.in_std[:n_nu], self.out_std[n_nu:])
 
     # -- the network ---------------------------------------------------------------------------------------------
-    def forward(self, features: Tensor) -> Tensor:
-        """(B, n_in) physical features -> (B, n_out) physical (ν̇ block, τ block), ordered as config.output_names."""
+    def forward(self, features: Tensor, held: Held = None) -> Tensor:
+        """(B, n_in) physical features -> (B, n_out) physical (ν̇ block, τ block), ordered as config.output_names.
+        held: `held(a, a_prev)` of the features' commands, when the caller has it (the fossen model's terms that
+        read the commands only, shared by the evaluations of one step)."""
         z = (features - self.in_mean) / self.in_std
         if self.field is not None:
             n_nu = len(self.config.nu_names)
-            return self.field(features, z, self.in_std[:n_nu], self.out_std[n_nu:], self.in_std[self._action_index])
+            return self.field(features, z, self.in_std[:n_nu], self.out_std[n_nu:], self.in_std[self._action_index],
+                              held)  # fmt: skip
         assert self.net is not None
         y = self.net(z) * self.out_std + self.out_mean
         if not self.config.nu_dot_from_tau:
@@ -265,15 +270,26 @@ class Pinn(nn.Module):
             parts.append(a_prev)
         return torch.cat(parts, -1)
 
-    def rate(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None) -> Tensor:
-        """ẋ of the rollout state, (B, n_state): kinematics eq (1)/(3) and the network's ν̇ (plus the disturbance
-        estimate of offset-free control, (n_nu,), when given). Pure and batched."""
-        return self.rate_and_output(x, a, a_prev, disturbance)[0]
+    def held(self, a: Tensor, a_prev: Tensor) -> Held:
+        """What the vector field reads from the commands alone, computed once for the evaluations of a step that
+        holds them (the fossen model's damping network, and its gains in attitude: 8 of a step's 8 evaluations at
+        2 sub-steps share them); None for the mlp, whose network reads everything at once."""
+        if self.field is None:
+            return None
+        cmd = torch.cat([a, a_prev], -1) if self.config.fin_inputs == "held+previous" else a
+        idx = self._action_index
+        return self.field.command_terms((cmd - self.in_mean[idx]) / self.in_std[idx])
 
-    def rate_and_output(self, x: Tensor, a: Tensor, a_prev: Tensor,
-                        disturbance: Tensor | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+    def rate(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None,
+             held: Held = None) -> Tensor:  # fmt: skip
+        """ẋ of the rollout state, (B, n_state): kinematics eq (1)/(3) and the network's ν̇ (plus the disturbance
+        estimate of offset-free control, (n_nu,), when given). Pure and batched. held: `held(a, a_prev)`."""
+        return self.rate_and_output(x, a, a_prev, disturbance, held)[0]
+
+    def rate_and_output(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None,
+                        held: Held = None) -> tuple[Tensor, Tensor]:  # fmt: skip
         """(ẋ, network output (B, n_out)) at x; training uses both from one network evaluation."""
-        out = self.forward(self.features(x, a, a_prev))
+        out = self.forward(self.features(x, a, a_prev), held)
         n_nu = len(self.config.nu_names)
         nu_dot = out[:, 0:n_nu] if disturbance is None else out[:, 0:n_nu] + disturbance
         if self.config.variant == "6dof":
@@ -281,20 +297,23 @@ class Pinn(nn.Module):
         return torch.cat([attitude_rate(x[:, 0:3], x[:, 3:6]), nu_dot], -1), out
 
     def step(self, x: Tensor, a: Tensor, a_prev: Tensor, rate0: Tensor | None = None,
-             disturbance: Tensor | None = None) -> Tensor:  # fmt: skip
+             disturbance: Tensor | None = None, held: Held = None) -> Tensor:  # fmt: skip
         """Eq (23): x after dt_s, RK4 with config.substeps sub-steps, the actions held over the step.
 
         rate0, optional: ẋ at x when the caller has it already (saves one network evaluation); disturbance,
-        optional: (n_nu,) added to ν̇ at every stage (offset-free control, `runtime.disturbance`).
+        optional: (n_nu,) added to ν̇ at every stage (offset-free control, `runtime.disturbance`); held,
+        optional: `held(a, a_prev)` when the caller has it (else computed here, once for the step's evaluations).
         """
         h = self.config.dt_s / self.config.substeps
         both = torch.cat([a, a_prev], -1)
         cached = [] if rate0 is None else [rate0]
+        if held is None:
+            held = self.held(a, a_prev)
 
         def f(xx: Tensor, aa: Tensor) -> Tensor:
             if cached:
                 return cached.pop()
-            return self.rate(xx, aa[:, 0:3], aa[:, 3:6], disturbance)
+            return self.rate(xx, aa[:, 0:3], aa[:, 3:6], disturbance, held)
 
         for _ in range(self.config.substeps):
             x = rk4_step(f, x, both, h)
@@ -322,8 +341,16 @@ class PinnEnsemble(nn.Module):
         self.vehicle = first.vehicle
         self.body = first.body
 
-    def forward(self, features: Tensor) -> Tensor:
-        return torch.stack([m(features) for m in self.members]).mean(0)
+    def forward(self, features: Tensor, held: Held = None) -> Tensor:
+        if held is None:
+            return torch.stack([m(features) for m in self.members]).mean(0)
+        return torch.stack([m(features, h) for m, h in zip(self.members, held, strict=True)]).mean(0)
+
+    def held(self, a: Tensor, a_prev: Tensor) -> Held:
+        """The members' `Pinn.held`, in member order (None for mlp members)."""
+        if self.members[0].field is None:
+            return None
+        return tuple(m.held(a, a_prev) for m in self.members)
 
     @property
     def in_mean(self) -> Tensor:

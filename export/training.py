@@ -395,12 +395,13 @@ class Trainer:
         terms = {"data": torch.zeros(()), "phys": torch.zeros(()), "state": torch.zeros(())}
         for j in range(steps):
             a, ap = self.a[traj, k0 + j], self.a_prev[traj, k0 + j]
-            rate0, out = m.rate_and_output(x, a, ap)
+            held = m.held(a, ap)  # what the step's evaluations share (the fossen model's command terms)
+            rate0, out = m.rate_and_output(x, a, ap, held=held)
             nu_dot, tau = out[:, :n_nu], out[:, n_nu:]
             terms["data"] = terms["data"] + (((nu_dot - self.nu_dot[traj, k0 + j]) / out_std_nu) ** 2).sum(-1).mean()
             if tc.w_phys > 0 and m.config.model == "mlp":  # zero by construction in the fossen model
                 terms["phys"] = terms["phys"] + physics_loss(x[:, nu_slice], nu_dot, tau, m.body)
-            x = m.step(x, a, ap, rate0)
+            x = m.step(x, a, ap, rate0, held=held)
             if tc.w_state > 0:
                 err = x - self.x[traj, k0 + j + 1]
                 err = torch.where(self.angle_mask, wrap(err), err)

@@ -40,19 +40,27 @@ def evaluations_per_epoch(trainer: Trainer) -> int:
 
 def floor_seconds(trainer: Trainer, n_eval: int, repeats: int = 3) -> float:
     """Median seconds of one batched forward and backward of the vector field over n_eval states drawn from the
-    training set (the same arithmetic as an epoch's evaluations, in one call)."""
+    training set (the same arithmetic as an epoch's evaluations, in one call: the fossen model's command terms
+    once for each step's evaluations, as in training)."""
     g = np.random.default_rng(0)
     n_state = trainer.mc.n_state
     x = trainer.x.reshape(-1, n_state)
     pick = torch.as_tensor(g.integers(0, x.shape[0], n_eval))
     xs = x[pick].clone().requires_grad_(True)
-    a = trainer.a.reshape(-1, 3)[pick]
-    ap = trainer.a_prev.reshape(-1, 3)[pick]
+    # one command for each step's 4 x substeps evaluations: the fossen model's command terms (`Pinn.held`) are
+    # computed once a step in training, and so here
+    per_step = 4 * trainer.mc.substeps
+    cmd = pick[::per_step].repeat_interleave(per_step)[:n_eval]
+    a = trainer.a.reshape(-1, 3)[cmd]
+    ap = trainer.a_prev.reshape(-1, 3)[cmd]
     model = trainer.model
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        rate, out = model.rate_and_output(xs, a, ap)
+        terms = model.held(a[::per_step], ap[::per_step])
+        held = None if terms is None else tuple(t if t is None else t.repeat_interleave(per_step, 0)[:n_eval]
+                                                for t in terms)  # fmt: skip
+        rate, out = model.rate_and_output(xs, a, ap, held=held)  # type: ignore[arg-type]
         (rate.square().sum() + out.square().sum()).backward()
         times.append(time.perf_counter() - t0)
         model.zero_grad(set_to_none=True)
