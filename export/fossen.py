@@ -63,9 +63,9 @@ from runtime.core.restoring import potential, restoring_rows
 from runtime.core.vehicle import VehicleConstants
 
 STIFFNESS_LIMIT = 2.5
-# the terms that read the commands only (`FossenField.command_terms`): the damping network's output, and the gains
-# where they read nothing else (attitude)
-CommandTerms = tuple[Tensor, Tensor | None]
+# what a step's RK4 evaluations share (`FossenField.command_terms`): the damping network's matrices and, in
+# attitude, the gains (they read the commands only), the normalised commands, and the constants of the structure
+CommandTerms = tuple[Tensor, ...]
 # The smallest diagonal linear damping, as a share of its initial value: keeps D positive definite, so that a
 # bounded command gives a bounded velocity.
 DAMPING_FLOOR = 1e-3
@@ -77,8 +77,9 @@ _PAIRS_I, _PAIRS_J = [1, 2, 0, 2, 0, 1, 4, 3, 3], [5, 4, 5, 3, 4, 3, 5, 5, 4]
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
-    """(B, 3) a × b, as two permutations (fewer graph nodes than six products of components)."""
-    return a[:, _P1] * b[:, _P2] - a[:, _P2] * b[:, _P1]
+    """(B, 3) a × b, from the cyclic shifts (a_{i+1} b_{i+2} − a_{i+2} b_{i+1}; fewer graph nodes than six products
+    of components, and no index tensors built at each call)."""
+    return torch.roll(a, -1, 1) * torch.roll(b, 1, 1) - torch.roll(a, 1, 1) * torch.roll(b, -1, 1)
 
 
 def _skew(a: Tensor) -> Tensor:
@@ -86,6 +87,14 @@ def _skew(a: Tensor) -> Tensor:
     zero = torch.zeros_like(a[:, 0])
     return torch.stack([torch.stack([zero, -a[:, 2], a[:, 1]], -1), torch.stack([a[:, 2], zero, -a[:, 0]], -1),
                         torch.stack([-a[:, 1], a[:, 0], zero], -1)], -2)  # fmt: skip
+
+
+def _restoring_map(body: VehicleConstants) -> Tensor:
+    """(3, 6) R with g(η) = (sin θ, cos θ sin φ, cos θ cos φ) R: `restoring_rows` (Fossen 4.6), each of whose rows
+    is a combination of these three products, evaluated where one of them is 1 and the others 0."""
+    #            sin φ  cos φ  sin θ  cos θ
+    points = [(0.0, 1.0, 1.0, 0.0), (1.0, 0.0, 0.0, 1.0), (0.0, 1.0, 0.0, 1.0)]
+    return torch.tensor([[float(r) for r in restoring_rows(*p, body)] for p in points], dtype=torch.float32)
 
 
 def _inverse_softplus(y: Tensor) -> Tensor:
@@ -122,6 +131,8 @@ class FossenField(nn.Module):
         k_rot = body.buoyancy * sum(abs(c) for c in body.r_bg_m)
         need = torch.tensor([0.0] * 3 + [k_rot * (h_s / STIFFNESS_LIMIT) ** 2] * 3)[6 - n_nu:]
         self.register_buffer("mass_floor", torch.clamp(need - m_rb, min=0.0))
+        # g(η) = (sin θ, cos θ sin φ, cos θ cos φ) @ restoring_map: Fossen's rows (`restoring_rows`) at the basis
+        self.register_buffer("restoring_map", _restoring_map(body)[:, 6 - n_nu:], persistent=False)
         ma0 = 0.1 * m_rb
         self._prior_damping: tuple[Tensor, Tensor] | None = None
         if prior:
@@ -202,36 +213,54 @@ class FossenField(nn.Module):
         zero = torch.zeros_like(s_a)
         return torch.cat([torch.cat([zero, -s_a], 2), torch.cat([-s_a, -s_b], 2)], 1)
 
-    def coriolis_norm2(self, nu: Tensor, m: Tensor) -> Tensor:
-        """‖M^-½ C(ν) M^-½‖_F², (B,), in closed form (each entry of S(·) is one component of M ν)."""
+    def _coriolis_weights(self, m: Tensor) -> Tensor:
+        """(n,) w with ‖M^-½ C(ν) M^-½‖_F² = 2 Σ_k w_k (M ν)_k² (each entry of S(·) is one component of M ν)."""
         if self.n == 3:
-            w = 1.0 / (m[_P1] * m[_P2])  # b_k enters S(b) at (i, j) and (j, i), {i, j} the other two axes
-            return 2.0 * ((m * nu) ** 2 * w).sum(-1)
+            return 1.0 / (m[_P1] * m[_P2])  # b_k enters S(b) at (i, j) and (j, i), {i, j} the other two axes
         inv = 1.0 / (m[_PAIRS_I] * m[_PAIRS_J])
-        w = torch.cat([inv[:6].reshape(3, 2).sum(-1), inv[6:]])
-        return 2.0 * ((m * nu) ** 2 * w).sum(-1)
+        return torch.cat([inv[:6].reshape(3, 2).sum(-1), inv[6:]])
+
+    def coriolis_norm2(self, nu: Tensor, m: Tensor) -> Tensor:
+        """‖M^-½ C(ν) M^-½‖_F², (B,), in closed form."""
+        return 2.0 * ((m * nu) ** 2 * self._coriolis_weights(m)).sum(-1)
 
     def coriolis_rigid_body(self, nu: Tensor) -> Tensor:
         """C_RB(ν) ν, (B, n) (eq 8-9's rigid-body terms)."""
         return self.coriolis(nu, self.m_rb)
 
     def restoring(self, trig: Tensor) -> Tensor:
-        """g(η), (B, n), from the (B, 4) features (sin φ, cos φ, sin θ, cos θ)."""
-        rows = restoring_rows(trig[:, 0], trig[:, 1], trig[:, 2], trig[:, 3], self.body)
-        return torch.stack(rows[6 - self.n:], -1)
+        """g(η), (B, n), from the (B, 4) features (sin φ, cos φ, sin θ, cos θ): Fossen's rows are linear in
+        (sin θ, cos θ sin φ, cos θ cos φ), so g(η) is that basis times the (3, n) `restoring_map`."""
+        s_phi, c_phi, s_theta, c_theta = trig[:, 0:1], trig[:, 1:2], trig[:, 2:3], trig[:, 3:4]
+        basis = torch.cat([s_theta, c_theta * s_phi, c_theta * c_phi], -1)
+        return basis @ self.restoring_map
 
-    def command_terms(self, z_cmd: Tensor) -> CommandTerms:
-        """From the (B, n_act) normalised commands: the damping matrices' (B, n_pairs, n, n) learned parts before
-        the congruence S, and in attitude the (B, n, n_act) gains (they read the commands only there; None in 6dof,
-        whose gains read the surge speed). A step holds its commands, so its evaluations share these."""
+    def command_terms(self, z_cmd: Tensor, sigma_nu: Tensor, sigma_tau: Tensor) -> CommandTerms:
+        """What the evaluations of one step share, from its (B, n_act) normalised commands: the learned damping's
+        (B, n_pairs, n, n) matrices S (A Aᵀ / n + B − Bᵀ) S [and S (A' A'ᵀ / n + B' − B'ᵀ) S], the same weighted
+        by M^-½ on both sides, the (B, n, n_act) gains in attitude (they read the commands only there; a (0,)
+        placeholder in 6dof, whose gains read the surge speed), the commands, and the structure's constants (M,
+        the diagonal damping's d_lin and d_quad, the weights of ‖M^-½ D M^-½‖ and ‖M^-½ C M^-½‖)."""
         n = self.n
         b = z_cmd.shape[0]
         pairs = self.trunk(z_cmd).reshape(b, self.n_pairs, 2, n, n)
         fac, skew = pairs[:, :, 0], pairs[:, :, 1]
-        # A Aᵀ / n + B − Bᵀ for each pair: (A, B), and (A', B') of the |u| term
-        parts = fac @ fac.transpose(-1, -2) / n + skew - skew.transpose(-1, -2)
-        gains = self.gain_net(z_cmd).reshape(b, n, self.n_act) if n == 3 else None
-        return parts, gains
+        s = torch.sqrt(sigma_tau / sigma_nu)
+        parts = (fac @ fac.transpose(-1, -2) / n + skew - skew.transpose(-1, -2)) * (s[:, None] * s[None, :])
+        m = self.mass()
+        inv_sqrt_m = torch.rsqrt(m)
+        weight = inv_sqrt_m[:, None] * inv_sqrt_m[None, :]
+        gains = self.gain_net(z_cmd).reshape(b, n, self.n_act) if n == 3 else z_cmd.new_zeros(0)
+        d_lin = self.damping_unit * (nn.functional.softplus(self.linear_damping_raw) + self.floor)
+        d_quad = self.quadratic_unit * nn.functional.softplus(self.quadratic_damping_raw)
+        return (parts, parts * weight, gains, z_cmd, m, d_lin, d_quad, weight.diagonal(), self._coriolis_weights(m))
+
+    @staticmethod
+    def repeat_terms(terms: CommandTerms, k: int) -> CommandTerms:
+        """`command_terms` of B commands for B·k evaluations, each command's k in a row (the per-command entries
+        repeated, the constants as they are)."""
+        per_command = 4  # parts, weighted parts, gains (or the empty placeholder), commands
+        return tuple(t.repeat_interleave(k, 0) if i < per_command and t.numel() else t for i, t in enumerate(terms))
 
     def forward(self, f: Tensor, z: Tensor, sigma_nu: Tensor, sigma_tau: Tensor, sigma_a: Tensor,
                 held: CommandTerms | None = None) -> Tensor:  # fmt: skip
@@ -239,24 +268,25 @@ class FossenField(nn.Module):
         nu = f[:, 0:n]
         actions = torch.cat([f[:, n:n + 3], f[:, n + 7:n + 7 + n_act - 3]], -1) / sigma_a
         trig = f[:, n + 3:n + 7]
-        parts, gains = held if held is not None else self.command_terms(z[:, self.damping_index])
-        b = nu.shape[0]
-        if gains is None:
-            gains = self.gain_net(z[:, self.gain_index]).reshape(b, n, n_act)
-        s = torch.sqrt(sigma_tau / sigma_nu)
-        m = self.mass()
-        # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S
-        d_l = parts[:, 0]
+        if held is None:
+            z_cmd = torch.cat([z[:, n:n + 3], z[:, n + 7:n + 7 + n_act - 3]], -1)
+            held = self.command_terms(z_cmd, sigma_nu, sigma_tau)
+        parts, parts_w, gains, z_cmd, m, d_lin, d_quad, w_diag, c_weights = held
+        if n == 6:
+            gains = self.gain_net(torch.cat([z[:, 0:1], z_cmd], -1)).reshape(nu.shape[0], n, n_act)
+        # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S, and M^-½ D_L M^-½
+        d_l, d_w = parts[:, 0], parts_w[:, 0]
         if self.n_pairs == 2:
-            d_l = d_l + (nu[:, 0].abs() / sigma_nu[0])[:, None, None] * parts[:, 1]
-        d_l = d_l * (s[:, None] * s[None, :])
-        d_diag = self.diagonal_damping(nu)
+            lift = (nu[:, 0:1].abs() / sigma_nu[0])[:, :, None]
+            d_l, d_w = d_l + lift * parts[:, 1], d_w + lift * parts_w[:, 1]
+        d_diag = d_lin + d_quad * nu.abs()
         # stiffness: h (‖M^-½ D M^-½‖_F + 2 ‖M^-½ C(ν) M^-½‖_F), the damping's and the Coriolis terms' fastest rates
-        # (the Jacobian of C(ν)ν is C(ν) plus a term of the same size)
-        inv_sqrt_m = torch.rsqrt(m)
-        weight = inv_sqrt_m[:, None] * inv_sqrt_m[None, :]
-        d_norm = torch.sqrt((((d_l + d_diag[:, :, None] * self.eye) * weight) ** 2).sum((1, 2)) + 1e-12)
-        c_norm = torch.sqrt(self.coriolis_norm2(nu, m) + 1e-12)
+        # (the Jacobian of C(ν)ν is C(ν) plus a term of the same size); the diagonal part enters through
+        # ‖X + diag(e)‖² = ‖X‖² + 2 Σ X_ii e_i + Σ e_i²
+        e = d_diag * w_diag
+        d_norm2 = (d_w**2).sum((1, 2)) + (2.0 * d_w.diagonal(0, 1, 2) * e + e * e).sum(-1)
+        d_norm = torch.sqrt(d_norm2 + 1e-12)
+        c_norm = torch.sqrt(2.0 * ((m * nu) ** 2 * c_weights).sum(-1) + 1e-12)
         kappa = self.h_s * (d_norm + 2.0 * c_norm)
         # a smooth min(1, limit/κ): ≈ 1 below the limit; a positive factor keeps D dissipative and C skew
         shrink = (1.0 + (kappa / STIFFNESS_LIMIT) ** 4) ** -0.25

@@ -277,8 +277,9 @@ class Pinn(nn.Module):
         if self.field is None:
             return None
         cmd = torch.cat([a, a_prev], -1) if self.config.fin_inputs == "held+previous" else a
-        idx = self._action_index
-        return self.field.command_terms((cmd - self.in_mean[idx]) / self.in_std[idx])
+        idx, n_nu = self._action_index, len(self.config.nu_names)
+        return self.field.command_terms((cmd - self.in_mean[idx]) / self.in_std[idx], self.in_std[:n_nu],
+                                        self.out_std[n_nu:])  # fmt: skip
 
     def rate(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None,
              held: Held = None) -> Tensor:  # fmt: skip

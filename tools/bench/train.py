@@ -22,6 +22,7 @@ import time
 import numpy as np
 import torch
 
+from export.fossen import FossenField
 from export.model import MODELS, PinnConfig
 from export.training import TrainConfig, Trainer
 from runtime.core.cli import OneLineParser, int_arg, run_main
@@ -47,10 +48,10 @@ def floor_seconds(trainer: Trainer, n_eval: int, repeats: int = 3) -> float:
     x = trainer.x.reshape(-1, n_state)
     pick = torch.as_tensor(g.integers(0, x.shape[0], n_eval))
     xs = x[pick].clone().requires_grad_(True)
-    # one command for each step's 4 x substeps evaluations: the fossen model's command terms (`Pinn.held`) are
-    # computed once a step in training, and so here
+    # one command for each step's 4 x substeps evaluations (n_eval counts whole steps): the fossen model's command
+    # terms (`Pinn.held`) are computed once a step in training, and so here
     per_step = 4 * trainer.mc.substeps
-    cmd = pick[::per_step].repeat_interleave(per_step)[:n_eval]
+    cmd = pick[::per_step].repeat_interleave(per_step)
     a = trainer.a.reshape(-1, 3)[cmd]
     ap = trainer.a_prev.reshape(-1, 3)[cmd]
     model = trainer.model
@@ -58,8 +59,7 @@ def floor_seconds(trainer: Trainer, n_eval: int, repeats: int = 3) -> float:
     for _ in range(repeats):
         t0 = time.perf_counter()
         terms = model.held(a[::per_step], ap[::per_step])
-        held = None if terms is None else tuple(t if t is None else t.repeat_interleave(per_step, 0)[:n_eval]
-                                                for t in terms)  # fmt: skip
+        held = None if terms is None else FossenField.repeat_terms(terms, per_step)  # type: ignore[arg-type]
         rate, out = model.rate_and_output(xs, a, ap, held=held)  # type: ignore[arg-type]
         (rate.square().sum() + out.square().sum()).backward()
         times.append(time.perf_counter() - t0)
