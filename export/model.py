@@ -290,7 +290,8 @@ class Pinn(nn.Module):
     def rate_and_output(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None,
                         held: Held = None) -> tuple[Tensor, Tensor]:  # fmt: skip
         """(ẋ, network output (B, n_out)) at x; training uses both from one network evaluation."""
-        out = self.forward(self.features(x, a, a_prev), held)
+        features = self.features(x, a, a_prev)
+        out = self.forward(features) if held is None else self.forward(features, held)
         n_nu = len(self.config.nu_names)
         nu_dot = out[:, 0:n_nu] if disturbance is None else out[:, 0:n_nu] + disturbance
         if self.config.variant == "6dof":
