@@ -200,3 +200,24 @@ def test_state_rate_uses_the_kinematics(sim_ds):
             assert torch.allclose(r[:, :6], eta_rate(x[:, :6], x[:, 6:]))
         else:
             assert torch.allclose(r[:, :3], attitude_rate(x[:, :3], x[:, 3:]))
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_a_steps_shared_command_terms_change_nothing(variant, sim_ds):
+    """`Pinn.held`: the terms that read the commands only, computed once a step, give the RK4 step of the field
+    evaluated afresh at every stage; for a single model and for an ensemble (each member its own terms)."""
+    from export.model import PinnEnsemble
+    from runtime.core.integrators import rk4_step
+
+    members = [random_model(variant, sim_ds, s) for s in (0, 1)]
+    x = random_states(variant, sim_ds, 16, 0)
+    g = torch.Generator().manual_seed(0)
+    a, ap = torch.rand(16, 3, generator=g), torch.rand(16, 3, generator=g)
+    for model in (members[0], PinnEnsemble(members).eval()):
+        with torch.no_grad():
+            shared = model.step(x, a, ap)
+            both, h, fresh = torch.cat([a, ap], -1), model.config.dt_s / model.config.substeps, x
+            for _ in range(model.config.substeps):
+                fresh = rk4_step(lambda s, aa, m=model: m.rate(s, aa[:, :3], aa[:, 3:]), fresh, both, h)
+        assert torch.allclose(shared, fresh, rtol=1e-6, atol=1e-6)
+        assert float(shared.abs().max()) > 0.0
