@@ -169,6 +169,32 @@ def test_inference_benchmark_runs_and_prints_its_floor() -> None:
     assert "network arithmetic alone:" in out.stdout and "best onnxruntime rollout scoring:" in out.stdout
 
 
+def test_inference_benchmark_times_a_fossen_model_in_its_batch_layout(tmp_path: Path) -> None:
+    """A fossen checkpoint (nothing to fold: auv-export writes it in the batch layout): the same rows but the
+    channel layout's, the runtime's MPPI step on the batch graph, and no folded-network floor."""
+    from export.checkpoint import save_checkpoint
+    from export.model import Pinn, PinnConfig
+    from export.training import fit_scaling, trajectories
+    from tests.vehicles import MICRO
+    from tools.datagen import GeneratorConfig, generate
+
+    ds = generate(GeneratorConfig(n_trajectories=2, duration_s=20.0, n_train=1, seed=3), MICRO)
+    torch.manual_seed(0)
+    c = PinnConfig(model="fossen", substeps=2, hidden_layers=2, width=16)
+    pinn = Pinn(c, *fit_scaling(c, trajectories(ds, "train", "6dof"), ds.vehicle), vehicle=ds.vehicle)
+    ckpt = save_checkpoint(tmp_path / "f.pt", pinn, dataset={}, train_config={}, epoch=1)
+    out = subprocess.run([sys.executable, "-m", "tools.bench.inference", str(ckpt), "--repeats", "1", "--samples",
+                          "40", "--horizon", "2", "--torch-threads", "1"], capture_output=True, text=True,
+                         timeout=300, cwd=Path(__file__).parents[1])  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rows = [line for line in out.stdout.splitlines() if line.startswith(("model evaluation", "rollout", "arithmetic"))]
+    assert len(rows) == 11 and not any("channels" in line for line in rows), out.stdout
+    assert sum("runtime Mppi.command" in line and "batch scoring" in line for line in rows) == 2, out.stdout
+    errors = [float(line.split()[-1]) for line in rows if "Mppi.command" not in line]
+    assert max(errors) < 1e-5, out.stdout
+    assert "network arithmetic alone:" not in out.stdout and "best onnxruntime rollout scoring:" in out.stdout
+
+
 def version_2(src: Path, dst: Path) -> Path:
     """A graph as format version 2 wrote it: no disturbance and a_ref inputs (here: the same graph with both bound
     to zero constants, so that it computes the model alone), metadata format_version 2."""

@@ -138,11 +138,15 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     features = (pinn.in_mean.numpy() + pinn.in_std.numpy() * g.standard_normal((batch, c.n_in))).astype(np.float32)
     paths = {}
     t0 = time.perf_counter()
-    # channels_states: the graph auv-export writes by default (with the states output the observer's prediction
-    # reads), for the runtime's own MPPI step with and without offset-free control
-    for name, kind, layout, states in (("dyn", "dynamics", "batch", False), ("batch", "rollout", "batch", False),
-                                       ("channels", "rollout", "channels", False),
-                                       ("channels_states", "rollout", "channels", True)):  # fmt: skip
+    # the layout auv-export writes by default: channels for the MLP (a folded network), batch for the fossen model
+    # (nothing to fold); "runtime": that graph with the states output the observer's prediction reads, for the
+    # runtime's own MPPI step with and without offset-free control
+    folds = c.model == "mlp"
+    graphs = [("dyn", "dynamics", "batch", False), ("batch", "rollout", "batch", False),
+              ("runtime", "rollout", "channels" if folds else "batch", True)]
+    if folds:
+        graphs.append(("channels", "rollout", "channels", False))
+    for name, kind, layout, states in graphs:
         cfg = ExportConfig(horizon=horizon, layout=layout, with_states=states)
         paths[name] = export_graph(pinn, kind, folder / f"{name}.onnx", cfg, Provenance())
     log.info("exported the graphs in %.1f s", time.perf_counter() - t0)
@@ -193,13 +197,18 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
             lambda: score(spec, per_stage.evaluate, *args[:4], *weights.arrays(np.float64))[0]),  # fmt: skip
         Row("rollout", "fused graph, batch layout, 1 thread", fused(model(paths["batch"], exp_r))),
         Row("rollout", "fused graph, batch layout, 2 shards x 1 thread", fused(model(paths["batch"], exp_r, shards=2))),
-        Row("rollout", "fused channels layout, ORT_ENABLE_EXTENDED (no NCHWc), 1 thread",
-            fused(model(paths["channels"], exp_r, optimization="extended"))),  # fmt: skip
-        Row("rollout", "fused channels layout, ORT_ENABLE_ALL, 1 thread", fused(model(paths["channels"], exp_r))),
-        Row("rollout", "fused channels layout, 2 intra-op threads",
-            fused(model(paths["channels"], exp_r, intra_op_threads=2))),  # fmt: skip
-        Row("rollout", "fused channels layout, 2 shards x 1 thread", fused(model(paths["channels"], exp_r, shards=2))),
     ]
+    if folds:
+        rows += [
+            Row("rollout", "fused channels layout, ORT_ENABLE_EXTENDED (no NCHWc), 1 thread",
+                fused(model(paths["channels"], exp_r, optimization="extended"))),  # fmt: skip
+            Row("rollout", "fused channels layout, ORT_ENABLE_ALL, 1 thread", fused(model(paths["channels"], exp_r))),
+            Row("rollout", "fused channels layout, 2 intra-op threads",
+                fused(model(paths["channels"], exp_r, intra_op_threads=2))),  # fmt: skip
+            Row("rollout", "fused channels layout, 2 shards x 1 thread",
+                fused(model(paths["channels"], exp_r, shards=2))),  # fmt: skip
+        ]
+    layout = "channels" if folds else "batch"
     # the whole step of the runtime's MPPI (sampling, feasibility, the fused channels scoring, the update), as
     # pytorch_mppi's MPPI.command above: the same K, H, weights
     limits = load_vehicle("micro_auv").actuators
@@ -230,15 +239,15 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
 
         return call
 
-    channels = model(paths["channels_states"], exp_r)
-    rows.append(Row("rollout", "runtime Mppi.command (sampling, feasibility, channels scoring, update), 1 thread",
-                    mppi_step(channels, k)))  # fmt: skip
+    runtime = model(paths["runtime"], exp_r)
+    rows.append(Row("rollout", f"runtime Mppi.command (sampling, feasibility, {layout} scoring, update), 1 thread",
+                    mppi_step(runtime, k)))  # fmt: skip
     rows.append(Row("rollout", "runtime Mppi.command, offset-free (observer's prediction, trim), 1 thread",
-                    offset_free_step(channels, k)))  # fmt: skip
-    rows.append(Row("rollout", "runtime Mppi.command, channels scoring in 2 shards x 1 thread",
-                    mppi_step(model(paths["channels"], exp_r, shards=2), k)))  # fmt: skip
+                    offset_free_step(runtime, k)))  # fmt: skip
+    rows.append(Row("rollout", f"runtime Mppi.command, {layout} scoring in 2 shards x 1 thread",
+                    mppi_step(model(paths[layout], exp_r, shards=2), k)))  # fmt: skip
     ref = {"eval": threads(1, torch_eval)(), "rollout": threads(1, torch_score)(), "mppi": threads(1, mppi_scoring)()}
-    if not c.nu_dot_from_tau:
+    if folds and not c.nu_dot_from_tau:
         floor_call, ref["floor"] = _network_floor(pinn, folder, 4 * horizon * c.substeps, k)
         rows.append(Row("floor", "channels network alone: 4 H evaluations of K samples, one call, 1 thread",
                         floor_call))  # fmt: skip
