@@ -107,7 +107,6 @@ class FossenField(nn.Module):
     Args:
         n_nu: 6 (6dof, ν = (u, v, w, p, q, r)) or 3 (attitude, ν = (p, q, r)).
         n_act: 3 (held command) or 6 (held and previous command).
-        n_in: the length of the feature vector (ν, action, sin φ, cos φ, sin θ, cos θ[, previous action]).
         body: the vehicle's rigid body (mass, inertia, CG, CB, weight, buoyancy).
         hidden_layers, width, activation: the damping network (the paper's 8 x 64 tanh by default); the gain
             network has 2 hidden layers of width / 2.
@@ -115,11 +114,12 @@ class FossenField(nn.Module):
         prior: optional initial hydrodynamics, each a sequence of six (surge … yaw) magnitudes > 0:
             "added_mass" (kg, kg m²), "linear_damping", "quadratic_damping"; without it M_A starts at 10 % of
             M_RB and the linear damping at the scale the data imply.
-    forward(features (B, n_in) physical, z (B, n_in) normalised, σ_ν (n,), σ_τ (n,), σ_a (n_act,))
+    forward(features (B, n_in) physical (ν, action, sin φ, cos φ, sin θ, cos θ[, previous action]), z (B, n_in)
+        normalised, σ_ν (n,), σ_τ (n,), σ_a (n_act,), held: `command_terms` of the commands, optional)
         -> (B, 2n): ν̇ and the rigid-body force τ_RB = M_RB ν̇ + C_RB(ν) ν (eq 8-9's left-hand side).
     """
 
-    def __init__(self, n_nu: int, n_act: int, n_in: int, body: VehicleConstants, hidden_layers: int, width: int,
+    def __init__(self, n_nu: int, n_act: int, body: VehicleConstants, hidden_layers: int, width: int,
                  activation: type[nn.Module], h_s: float, prior: dict[str, Sequence[float]] | None = None) -> None:
         super().__init__()
         self.n, self.n_act, self.h_s = n_nu, n_act, h_s
@@ -146,21 +146,18 @@ class FossenField(nn.Module):
         self.register_buffer("damping_unit", torch.ones(n_nu))  # N s/m or N m s: the scale of d_lin
         self.register_buffer("quadratic_unit", torch.ones(n_nu))
         self.register_buffer("floor", torch.full((n_nu,), DAMPING_FLOOR))
-        self.register_buffer("eye", torch.eye(n_nu), persistent=False)
         layers: list[nn.Module] = []
         n = n_act
         for _ in range(hidden_layers):
             layers += [nn.Linear(n, width), activation()]
             n = width
-        # the damping network reads the commands only: hydrodynamic damping does not depend on the attitude, and its
-        # dependence on ν is the fixed structure's (|ν| on the diagonal, |u| for the lift-like terms)
-        self.damping_index = list(range(n_nu, n_nu + 3)) + list(range(n_nu + 7, n_in))
+        # the damping network reads the commands only (`_commands`): hydrodynamic damping does not depend on the
+        # attitude, and its dependence on ν is the fixed structure's (|ν| on the diagonal, |u| for the lift-like terms)
         self.n_pairs = 2 if n_nu == 6 else 1  # (A, B), and (A', B') of the |u| term in 6dof
         head = nn.Linear(n, 2 * self.n_pairs * n_nu * n_nu)
         # the control gains read the surge speed (6dof; the attitude model has none) and the commands only: a gain
         # that read the rates or the attitude would be a learned state feedback, free to destabilise whatever the
         # passivity of the rest (fin lift is k u|u| δ; the cross-flow terms are damping, in D)
-        self.gain_index = ([0] if n_nu == 6 else []) + list(range(n_nu, n_nu + 3)) + list(range(n_nu + 7, n_in))
         gain_width = max(width // 2, 1)
         gain_head = nn.Linear(gain_width, n_nu * n_act)
         with torch.no_grad():  # start near a linear, diagonal model: small gains and couplings
@@ -168,7 +165,8 @@ class FossenField(nn.Module):
                 lin.weight.mul_(0.1)
                 lin.bias.zero_()
         self.trunk = nn.Sequential(*layers, head)
-        self.gain_net = nn.Sequential(nn.Linear(len(self.gain_index), gain_width), activation(),
+        n_gain_inputs = (1 if n_nu == 6 else 0) + n_act  # (u,) and the commands
+        self.gain_net = nn.Sequential(nn.Linear(n_gain_inputs, gain_width), activation(),
                                       nn.Linear(gain_width, gain_width), activation(), gain_head)  # fmt: skip
 
     def init_scales(self, sigma_nu: Tensor, sigma_tau: Tensor) -> None:
@@ -191,10 +189,14 @@ class FossenField(nn.Module):
         stability region at h_s)."""
         return self.m_rb * (1.0 + nn.functional.softplus(self.added_mass_raw)) + self.mass_floor
 
+    def damping_coefficients(self) -> tuple[Tensor, Tensor]:
+        """(n,) d_lin (> 0) and (n,) d_quad (> 0) of D's fixed-structure diagonal d_lin + d_quad |ν|."""
+        d_lin = self.damping_unit * (nn.functional.softplus(self.linear_damping_raw) + self.floor)
+        return d_lin, self.quadratic_unit * nn.functional.softplus(self.quadratic_damping_raw)
+
     def diagonal_damping(self, nu: Tensor) -> Tensor:
         """(B, n) diagonal of D's fixed-structure part at ν: d_lin + d_quad |ν| (> 0)."""
-        d_lin = self.damping_unit * (nn.functional.softplus(self.linear_damping_raw) + self.floor)
-        d_quad = self.quadratic_unit * nn.functional.softplus(self.quadratic_damping_raw)
+        d_lin, d_quad = self.damping_coefficients()
         return d_lin + d_quad * nu.abs()
 
     def coriolis(self, nu: Tensor, m: Tensor) -> Tensor:
@@ -220,9 +222,10 @@ class FossenField(nn.Module):
         inv = 1.0 / (m[_PAIRS_I] * m[_PAIRS_J])
         return torch.cat([inv[:6].reshape(3, 2).sum(-1), inv[6:]])
 
-    def coriolis_norm2(self, nu: Tensor, m: Tensor) -> Tensor:
-        """‖M^-½ C(ν) M^-½‖_F², (B,), in closed form."""
-        return 2.0 * ((m * nu) ** 2 * self._coriolis_weights(m)).sum(-1)
+    def coriolis_norm2(self, nu: Tensor, m: Tensor, weights: Tensor | None = None) -> Tensor:
+        """‖M^-½ C(ν) M^-½‖_F², (B,), in closed form; weights: `_coriolis_weights(m)` when the caller has them."""
+        w = self._coriolis_weights(m) if weights is None else weights
+        return 2.0 * ((m * nu) ** 2 * w).sum(-1)
 
     def coriolis_rigid_body(self, nu: Tensor) -> Tensor:
         """C_RB(ν) ν, (B, n) (eq 8-9's rigid-body terms)."""
@@ -234,6 +237,11 @@ class FossenField(nn.Module):
         s_phi, c_phi, s_theta, c_theta = trig[:, 0:1], trig[:, 1:2], trig[:, 2:3], trig[:, 3:4]
         basis = torch.cat([s_theta, c_theta * s_phi, c_theta * c_phi], -1)
         return basis @ self.restoring_map
+
+    def _commands(self, features: Tensor) -> Tensor:
+        """(B, n_act) the held (and previous) commands of a (B, n_in) feature row (ν, action, trig[, previous])."""
+        n = self.n
+        return torch.cat([features[:, n:n + 3], features[:, n + 7:n + 7 + self.n_act - 3]], -1)
 
     def command_terms(self, z_cmd: Tensor, sigma_nu: Tensor, sigma_tau: Tensor) -> CommandTerms:
         """What the evaluations of one step share, from its (B, n_act) normalised commands: the learned damping's
@@ -251,8 +259,7 @@ class FossenField(nn.Module):
         inv_sqrt_m = torch.rsqrt(m)
         weight = inv_sqrt_m[:, None] * inv_sqrt_m[None, :]
         gains = self.gain_net(z_cmd).reshape(b, n, self.n_act) if n == 3 else z_cmd.new_zeros(0)
-        d_lin = self.damping_unit * (nn.functional.softplus(self.linear_damping_raw) + self.floor)
-        d_quad = self.quadratic_unit * nn.functional.softplus(self.quadratic_damping_raw)
+        d_lin, d_quad = self.damping_coefficients()
         return (parts, parts * weight, gains, z_cmd, m, d_lin, d_quad, weight.diagonal(), self._coriolis_weights(m))
 
     @staticmethod
@@ -266,11 +273,10 @@ class FossenField(nn.Module):
                 held: CommandTerms | None = None) -> Tensor:  # fmt: skip
         n, n_act = self.n, self.n_act
         nu = f[:, 0:n]
-        actions = torch.cat([f[:, n:n + 3], f[:, n + 7:n + 7 + n_act - 3]], -1) / sigma_a
+        actions = self._commands(f) / sigma_a
         trig = f[:, n + 3:n + 7]
         if held is None:
-            z_cmd = torch.cat([z[:, n:n + 3], z[:, n + 7:n + 7 + n_act - 3]], -1)
-            held = self.command_terms(z_cmd, sigma_nu, sigma_tau)
+            held = self.command_terms(self._commands(z), sigma_nu, sigma_tau)
         parts, parts_w, gains, z_cmd, m, d_lin, d_quad, w_diag, c_weights = held
         if n == 6:
             gains = self.gain_net(torch.cat([z[:, 0:1], z_cmd], -1)).reshape(nu.shape[0], n, n_act)
@@ -286,7 +292,7 @@ class FossenField(nn.Module):
         e = d_diag * w_diag
         d_norm2 = (d_w**2).sum((1, 2)) + (2.0 * d_w.diagonal(0, 1, 2) * e + e * e).sum(-1)
         d_norm = torch.sqrt(d_norm2 + 1e-12)
-        c_norm = torch.sqrt(2.0 * ((m * nu) ** 2 * c_weights).sum(-1) + 1e-12)
+        c_norm = torch.sqrt(self.coriolis_norm2(nu, m, c_weights) + 1e-12)
         kappa = self.h_s * (d_norm + 2.0 * c_norm)
         # a smooth min(1, limit/κ): ≈ 1 below the limit; a positive factor keeps D dissipative and C skew
         shrink = (1.0 + (kappa / STIFFNESS_LIMIT) ** 4) ** -0.25

@@ -191,7 +191,7 @@ class Pinn(nn.Module):
         self.field: FossenField | None = None
         if c.model == "fossen":
             n_act = 6 if c.fin_inputs == "held+previous" else 3
-            self.field = FossenField(len(c.nu_names), n_act, c.n_in, self.body, c.hidden_layers, c.width,
+            self.field = FossenField(len(c.nu_names), n_act, self.body, c.hidden_layers, c.width,
                                      ACTIVATIONS[c.activation], c.dt_s / c.substeps, prior)  # fmt: skip
         else:
             layers: list[nn.Module] = []
