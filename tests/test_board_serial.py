@@ -256,24 +256,26 @@ def test_signing_rejects_unsigned_wrong_key_and_replayed_commands(tmp_path) -> N
     key_file.write_text(key.hex() + "\n")
     log = tmp_path / "applied.csv"
     args = ("--speed", str(SPEED), "--failsafe-timeout", "100", "--signing-key", str(key_file))
-    with running_board(*args, "--log", str(log)) as board:
+    # the other senders' ports are opened before the runtime's: pyserial's open() flushes the pty's input queue,
+    # which the runtime's end shares, and opened mid-stream it cut the board's frame the runtime was reading
+    with running_board(*args, "--log", str(log)) as board, \
+            RawClient(board.path, component_id=192, key=key) as good, \
+            RawClient(board.path, component_id=193) as unsigned, \
+            RawClient(board.path, component_id=194, key=bytes(32)) as wrong:  # fmt: skip
         with _link(board.path, signing_key=key) as link:
             wait_for(lambda: link.read_state(0.05), 10.0)
             link.send_actuators(ActuatorCommand(3.0, 0.0, 0.0))
             wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1540, 5.0, lambda: _pump(link))
-            with RawClient(board.path, component_id=192, key=key) as good:
-                good.heartbeat()
-                captured = good.command(thrust_controls(0.15))  # 4.5 N, validly signed: applied
+            good.heartbeat()
+            captured = good.command(thrust_controls(0.15))  # 4.5 N, validly signed: applied
             wait_for(lambda: link.servo_output.pwm_us[0] == 1560, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
             link.send_actuators(ActuatorCommand(3.0, 0.0, 0.0))
             wait_for(lambda: link.servo_output.pwm_us[0] == 1540, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
-            with RawClient(board.path, component_id=193) as unsigned:
-                unsigned.heartbeat()
-                unsigned.command(thrust_controls(0.3))
-                unsigned.serial.write(captured)  # the replay
-            with RawClient(board.path, component_id=194, key=bytes(32)) as wrong:
-                wrong.heartbeat()
-                wrong.command(thrust_controls(0.4))
+            unsigned.heartbeat()
+            unsigned.command(thrust_controls(0.3))
+            unsigned.serial.write(captured)  # the replay
+            wrong.heartbeat()
+            wrong.command(thrust_controls(0.4))
             end = time.monotonic() + 0.3
             while time.monotonic() < end:
                 link.poll(0.01)
