@@ -48,6 +48,10 @@ VARIANTS = ("6dof", "attitude")
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU, "silu": nn.SiLU, "softplus": nn.Softplus}
 FIN_INPUTS = ("held", "held+previous")
 MODELS = ("mlp", "fossen")
+# the fossen model's command unit (`Pinn.action_scale`): std floored at this share of the RMS. Below every command's
+# share measured on the built-in vehicles' data (thrust 0.048-0.315, fins 0.30-1), so it acts only where a command
+# barely varies: a constant command then enters the gains at 25 times its size at most.
+ACTION_SCALE_FLOOR = 0.04
 # what a step's evaluations share (`Pinn.held`): a fossen model's command terms, an ensemble's members' own, or None
 Held = CommandTerms | tuple[CommandTerms, ...] | None
 
@@ -228,8 +232,7 @@ class Pinn(nn.Module):
         z = (features - self.in_mean) / self.in_std
         if self.field is not None:
             n_nu = len(self.config.nu_names)
-            return self.field(features, z, self.in_std[:n_nu], self.out_std[n_nu:], self.in_std[self._action_index],
-                              held)  # fmt: skip
+            return self.field(features, z, self.in_std[:n_nu], self.out_std[n_nu:], self.action_scale(), held)
         assert self.net is not None
         y = self.net(z) * self.out_std + self.out_mean
         if not self.config.nu_dot_from_tau:
@@ -237,6 +240,15 @@ class Pinn(nn.Module):
         n_nu = len(self.config.nu_names)
         tau = y[:, n_nu:]
         return torch.cat([self.nu_dot_from_tau(features[:, :n_nu], tau), tau], -1)
+
+    def action_scale(self) -> Tensor:
+        """(n_act,) the unit of the fossen model's commands in τ = σ_τ G ã (ã = command / scale; not centred, so that
+        τ is zero at zero command): the training data's std of each command, floored at ACTION_SCALE_FLOOR of its
+        RMS. A command held constant over the data (a sysid flight at one rpm) has a std of ~0 (clamped to 1e-3):
+        without the floor ã was ~10⁶ and the first step's forces ~10⁴ times the data's, a NaN loss from epoch 1."""
+        i = self._action_index
+        rms = torch.sqrt(self.in_mean[i] ** 2 + self.in_std[i] ** 2)
+        return torch.maximum(self.in_std[i], ACTION_SCALE_FLOOR * rms)
 
     def nu_dot_from_tau(self, nu: Tensor, tau: Tensor) -> Tensor:
         """Eq (8)-(9) solved for ν̇: (B, 6) or (B, 3) velocities and τ -> ν̇ (origin at the centre of mass)."""

@@ -64,6 +64,11 @@ log = logging.getLogger(__name__)
 SCHEDULES = ("constant", "cosine")
 
 
+# Each model's default epochs (`TrainConfig.for_model`): the structured model's 6dof forecasts at 100 are past the
+# paper's model's at 300 (docs/robustness.md, "The default model"); its epochs cost about twice as much.
+EPOCHS = {"mlp": 300, "fossen": 100}
+
+
 class TrainConfigError(ValueError):
     """A training setting is outside its allowed range."""
 
@@ -81,8 +86,9 @@ class TrainingInterrupted(KeyboardInterrupt):
 class TrainConfig:
     """Training settings, settled at construction.
 
-    Defaults are this project's fast schedule (cosine decay from lr 3e-3, 300 epochs, batch 128); `paper()` gives
-    §3.3's settings (constant lr 1e-4, batch 128, 10,000 epochs).
+    Defaults are this project's fast schedule (cosine decay from lr 3e-3, 300 epochs, batch 128); `for_model`
+    gives a model's default budget (EPOCHS), `paper()` §3.3's settings (constant lr 1e-4, batch 128, 10,000
+    epochs).
 
     The guards (module docstring; 0 turns each off): grad_clip, the largest global gradient norm; spike_factor,
     the loss ratio to the best epoch that counts as a spike, spike_lr_factor the step-size factor after one, at
@@ -149,6 +155,12 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise TrainConfigError(f"{name}={v!r}: expected an integer >= 0")
+
+    @classmethod
+    def for_model(cls, model: str, **overrides: Any) -> TrainConfig:
+        """The fast schedule at the model's default budget (EPOCHS: the structured model needs a third of the
+        paper's model's epochs)."""
+        return replace(cls(epochs=EPOCHS[model]), **overrides)
 
     @classmethod
     def paper(cls, **overrides: Any) -> TrainConfig:

@@ -89,7 +89,7 @@ def test_train_cli_ensemble(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     f = torch.randn(3, model.config.n_in)
     with torch.no_grad():
         torch.testing.assert_close(model(f), (m0(f) + m1(f)) / 2)
-    assert not np.allclose(m0.net[0].weight.detach().numpy(), m1.net[0].weight.detach().numpy())  # other seeds
+    assert any(not torch.allclose(p0, p1) for p0, p1 in zip(m0.parameters(), m1.parameters(), strict=True))  # seeds
     assert train_cli.main([*argv, "--resume", str(tmp_path / "e.pt")]) == 2
     assert "cannot be combined with --ensemble" in capsys.readouterr().err
     # auv-eval reports the spread against the error (printed, and in --out)

@@ -56,7 +56,7 @@ def test_ray_ensemble_equals_the_sequential_one(tmp_path: Path, capsys: pytest.C
         assert a.keys() == b.keys()
         for k in a:
             assert torch.equal(a[k], b[k]), f"member {i}: {k} differs between the Ray and the sequential run"
-    assert not torch.equal(*(_member_weights(tmp_path / f"ray.member{i}.pt")["net.0.weight"] for i in range(2)))
+    assert not torch.equal(*(_member_weights(tmp_path / f"ray.member{i}.pt")["field.trunk.0.weight"] for i in range(2)))
     ended: list[tuple[int, object]] = []
     out = tasks.run_tasks(json.loads, [{"s": "[1]"}, {"s": "2"}, {"s": "3"}], workers=2, announce=lambda _: None,
                           on_result=lambda i, r: ended.append((i, r)))  # fmt: skip

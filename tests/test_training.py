@@ -96,6 +96,35 @@ def test_train_config_validated():
     assert TrainConfig.paper().epochs == 10_000 and TrainConfig.paper().steps == 7
 
 
+def test_the_default_model_is_the_structured_one_and_the_papers_options_select_the_papers():
+    """auv-train's default: the fossen model at its budget (EPOCHS); the paper's network with --structure mlp or
+    with one of its own options (--paper, --paper-inputs, --no-attitude-inputs, --nu-dot-from-tau) and no
+    --structure; --short the demo budget of the model chosen."""
+    import argparse
+
+    from export.training import EPOCHS
+
+    def parsed(*argv: str) -> tuple[PinnConfig, TrainConfig]:
+        parser = argparse.ArgumentParser()
+        train_cli.add_model_args(parser)
+        train_cli.add_train_args(parser)
+        args = parser.parse_args(list(argv))
+        return train_cli.model_config(args, 1.0, 2), train_cli.train_config(args)
+
+    mc, tc = parsed()
+    assert mc.model == "fossen" and tc.epochs == EPOCHS["fossen"] == 100 and tc.lr == TrainConfig().lr
+    assert parsed("--structure", "mlp")[1].epochs == EPOCHS["mlp"] == 300
+    for option in ("--paper-inputs", "--no-attitude-inputs", "--nu-dot-from-tau"):
+        mc, tc = parsed(option)
+        assert mc.model == "mlp" and tc.epochs == 300, option
+    mc, tc = parsed("--paper")
+    assert mc.model == "mlp" and tc.epochs == 10_000 and tc.lr == 1e-4
+    assert parsed("--structure", "fossen", "--paper")[0].model == "fossen"
+    assert parsed("--short")[1].epochs == train_cli.SHORT_EPOCHS["fossen"]["6dof"]
+    assert parsed("--short", "--variant", "attitude", "--structure", "mlp")[1].epochs == 150
+    assert parsed("--epochs", "7")[1].epochs == 7
+
+
 def test_cli_one_line_errors(sim_ds, field_ds, tmp_path, capsys):
     field_path = save_dataset(field_ds, tmp_path / "field.npz")
     assert train_cli.main([str(field_path), "--out", str(tmp_path / "x.pt"), "--variant", "6dof"]) == 2

@@ -1,7 +1,12 @@
 """auv-train: train a PINN (§2.2, Algorithm 1) on a dataset's train split and save a checkpoint.
 
-Default: this project's fast schedule (Adam, cosine decay from lr 3e-3 to 1e-5, batch 128, 300 epochs, N = 7);
-`--paper` gives §3.3's settings (constant lr 1e-4, batch 128, 10,000 epochs). While training, every
+The model (`--structure`): by default the structured one (fossen: Fossen's equations of motion with the rigid body
+and restoring forces from the vehicle file, learned passive hydrodynamics; it cannot run away), or the paper's
+network (mlp), which `--paper`, `--paper-inputs`, `--no-attitude-inputs` and `--nu-dot-from-tau` select when
+`--structure` is not given (they are the paper's model's options).
+Default schedule: this project's fast one (Adam, cosine decay from lr 3e-3 to 1e-5, batch 128, N = 7; 100 epochs
+for fossen, 300 for mlp); `--paper` gives §3.3's settings (constant lr 1e-4, batch 128, 10,000 epochs). While
+training, every
 `--monitor-every` epochs the model forecasts the validation split, if the dataset has one, and the test split.
 The weights of the monitored epoch with the best validation forecast are the ones saved (`--select last` keeps the
 last epoch's); the test forecast is monitoring only, nothing is selected on it: it gives the wall time at which
@@ -36,6 +41,7 @@ from export.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from export.evaluation import evaluate, noise_levels
 from export.model import ACTIVATIONS, MODELS, Pinn, PinnConfig, PinnEnsemble
 from export.training import (
+    EPOCHS,
     TrainConfig,
     TrainConfigError,
     Trainer,
@@ -55,7 +61,18 @@ from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
-SHORT_EPOCHS = {"6dof": 60, "attitude": 150}
+# the demo's budget (--short), per model and variant
+SHORT_EPOCHS = {"fossen": {"6dof": 40, "attitude": 60}, "mlp": {"6dof": 60, "attitude": 150}}
+# the options only the paper's network has: given without --structure, they select it
+MLP_OPTIONS = ("paper", "paper_inputs", "no_attitude_inputs", "nu_dot_from_tau")
+
+
+def structure_of(args: argparse.Namespace) -> str:
+    """The model the command line asks for: --structure, else mlp where an option of the paper's network is given
+    (MLP_OPTIONS), else fossen."""
+    if args.structure is not None:
+        return str(args.structure)
+    return "mlp" if any(getattr(args, name, False) for name in MLP_OPTIONS) else "fossen"
 
 
 def substeps_arg(text: str) -> str | int:
@@ -70,10 +87,11 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model (PinnConfig)")
     g.add_argument("--variant", choices=("6dof", "attitude"), default="6dof",
                    help="6dof: [η, ν] from a simulation-profile dataset; attitude: [φ, θ, ψ, p, q, r] (no DVL)")
-    g.add_argument("--structure", choices=MODELS, default="mlp",
-                   help="mlp: the paper's network (ν̇ and τ as outputs); fossen: Fossen's equations of motion with "
-                        "the rigid body and restoring forces from the vehicle file, added mass, damping and control "
-                        "forces learned and passive (cannot run away)")
+    g.add_argument("--structure", choices=MODELS,
+                   help="fossen: Fossen's equations of motion with the rigid body and restoring forces from the "
+                        "vehicle file, added mass, damping and control forces learned and passive (cannot run "
+                        "away); mlp: the paper's network (ν̇ and τ as outputs) (default: fossen, or mlp with "
+                        "--paper, --paper-inputs, --no-attitude-inputs or --nu-dot-from-tau)")
     g.add_argument("--prior", choices=("vehicle", "none"), default="vehicle",
                    help="fossen: start the added mass and damping at the vehicle file's [hydrodynamics] (where it "
                         "has them) or from the data's scales only")
@@ -96,11 +114,12 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("training (TrainConfig)")
     g.add_argument("--paper", action="store_true",
                    help=f"§3.3: constant lr {paper.lr:g}, batch {paper.batch_size}, {paper.epochs:,} epochs")
+    short = ", ".join(f"{m} {e['6dof']} (6dof) or {e['attitude']} (attitude)" for m, e in SHORT_EPOCHS.items())
+    default = ", ".join(f"{m} {e}" for m, e in EPOCHS.items())
     g.add_argument("--short", action="store_true",
-                   help=f"demo budget: {SHORT_EPOCHS['6dof']} epochs (6dof) or {SHORT_EPOCHS['attitude']} (attitude) "
-                        f"instead of {d.epochs}; the model is not converged (--epochs overrides it)")  # fmt: skip
+                   help=f"demo budget: {short} epochs; the model is not converged (--epochs overrides it)")
     g.add_argument("--epochs", type=int_arg(1, 1_000_000),
-                   help=f"epochs to train to (default {d.epochs}; {paper.epochs} with --paper; see --short)")
+                   help=f"epochs to train to (default {default}; {paper.epochs} with --paper; see --short)")
     g.add_argument("--steps", type=int_arg(1, 100),
                    help=f"N of Algorithm 1, 1..100 (default {d.steps}; 1 = one-step training)")
     g.add_argument("--batch-size", type=int_arg(1, 65536), help=f"windows per Adam step (default {d.batch_size})")
@@ -128,16 +147,18 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
 def model_config(args: argparse.Namespace, dt_s: float, substeps: int | None = None) -> PinnConfig:
     """The model settings of the command line; `substeps` replaces --substeps (needed where it is "auto")."""
     paper = args.paper_inputs
-    return PinnConfig(variant=args.variant, model=args.structure, hidden_layers=args.hidden_layers, width=args.width,
-                      activation=args.activation, attitude_inputs=not (paper or args.no_attitude_inputs),
+    return PinnConfig(variant=args.variant, model=structure_of(args), hidden_layers=args.hidden_layers,
+                      width=args.width, activation=args.activation,
+                      attitude_inputs=not (paper or args.no_attitude_inputs),
                       fin_inputs="held" if paper else args.fin_inputs, nu_dot_from_tau=args.nu_dot_from_tau,
                       substeps=args.substeps if substeps is None else substeps, dt_s=dt_s)  # fmt: skip
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
-    base = TrainConfig.paper() if args.paper else TrainConfig()
+    model = structure_of(args)
+    base = TrainConfig.paper() if args.paper else TrainConfig.for_model(model)
     if args.short:
-        base = dataclasses.replace(base, epochs=SHORT_EPOCHS[args.variant])
+        base = dataclasses.replace(base, epochs=SHORT_EPOCHS[model][args.variant])
     over: dict[str, Any] = {}
     for name in ("epochs", "steps", "batch_size", "lr", "schedule", "w_data", "w_phys", "w_state", "patience"):
         v = getattr(args, name)
@@ -311,6 +332,8 @@ def train(args: argparse.Namespace) -> int:
     if resume is not None and resume.epoch >= tc.epochs:
         raise TrainConfigError(f"--resume {args.resume}: already trained {resume.epoch} epochs, --epochs is "
                                f"{tc.epochs}: nothing to train")  # fmt: skip
+    kind = "the paper's network" if mc.model == "mlp" else "Fossen's structure, passive"
+    print(f"auv-train: model {mc.model} ({kind}), variant {mc.variant}, {tc.epochs} epochs")
     if args.short:
         print(f"auv-train: SHORT budget ({tc.epochs} epochs) for the demo; the model is not converged")
     t0 = time.perf_counter()
