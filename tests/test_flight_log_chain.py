@@ -25,18 +25,17 @@ from tools import evaluate, import_log, train
 REMUS = builtin("remus100")
 # board time per wall time: at 20 the board and a runtime parsing 400 telemetry sets a wall second share 2 cores
 # so closely that a stall of 0.1 wall s (2 board s without a command) cuts the flights into short segments
-SPEED = 10.0
-# the dvl profile's telemetry (its DVL and IMU messages beside the field profile's) at 10x the board's time is more
-# than the paced 115200-baud line carries in wall time: the runtime then reads a third of it and skips a fifth of
-# its ticks (20 of 100, the import cutting the flights at each gap); at 5x it skips none
-DVL_SPEED = 5.0
+# The board's telemetry at 10x its time is more than the paced 115200-baud line carries in wall time: the runtime
+# then reads a third of it and skips ticks (dvl profile 20 of 100, field 3 of 100), and the import cuts the flights
+# at each command gap of 2 s, too few segments left on a busy machine; at 5x none are skipped.
+SPEED = 5.0
 FLIGHT_S = 100  # board s per sysid flight (of its first segment: composite sines)
 DEPTH_M = 20.0
 
 @contextmanager
 def board_at_depth(*args: str) -> Iterator[BoardProcess]:
     """auv-board with its plant started DEPTH_M down and the surface modelled; its command timeout well above a busy
-    CPU's stall (3 board s are 0.3 wall s at --speed 10): these flights test the chain, not the failsafe."""
+    CPU's stall (3 board s are 0.6 wall s at --speed 5): these flights test the chain, not the failsafe."""
     with running_board("--initial-depth", str(DEPTH_M), "--free-surface", "--failsafe-timeout", "30", *args,
                        exit_after_s=120.0) as board:  # fmt: skip
         yield board
@@ -109,7 +108,7 @@ def test_dvl_flights_import_train_a_6dof_model_scored_against_the_truth_and_fly_
     the truth → auv-export → MPPI on the board's dvl profile."""
     tlogs = [tmp_path / f"sysid_{k}.tlog" for k in range(2)]
     truth = tmp_path / "truth.csv"
-    with board_at_depth("--profile", "dvl", "--speed", str(DVL_SPEED), "--truth-log", str(truth)) as board:
+    with board_at_depth("--profile", "dvl", "--speed", str(SPEED), "--truth-log", str(truth)) as board:
         for seed, tlog in enumerate(tlogs):
             config = tmp_path / f"sysid_{seed}.toml"
             config.write_text(f"[mission]\nseed = {seed}\n")

@@ -229,3 +229,35 @@ def test_a_steps_shared_command_terms_change_nothing(variant, sim_ds):
                 fresh = rk4_step(lambda s, aa, m=model: m.rate(s, aa[:, :3], aa[:, 3:]), fresh, both, h)
         assert torch.allclose(shared, fresh, rtol=1e-6, atol=1e-6)
         assert float(shared.abs().max()) > 0.0
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_a_command_held_constant_over_the_data_keeps_the_forces_at_the_datas_scale(variant, sim_ds):
+    """A sysid flight at one rpm: the thrust's std over the data is ~0. The command unit of τ = σ_τ G ã is floored
+    at ACTION_SCALE_FLOOR of its RMS (ã of a constant command ≤ 25, not ~10⁶), so a random model's first step
+    stays of the data's size and a training epoch's loss is finite."""
+    from export.model import ACTION_SCALE_FLOOR
+    from export.training import TrainConfig, Trainer
+    from runtime.core.dataset import Dataset
+
+    arrays = {k: v.copy() for k, v in sim_ds.arrays.items()}
+    for key in ("action", "action_prev"):
+        if key in arrays:
+            arrays[key][..., 0] = 15.0  # N, over every sample of every run
+    ds = Dataset(header=sim_ds.header, arrays=arrays)
+    c = PinnConfig(variant=variant, model="fossen", hidden_layers=2, width=16, substeps=1, dt_s=ds.dt_s)
+    tr = trajectories(ds, "train", variant)
+    torch.manual_seed(0)
+    m = Pinn(c, *fit_scaling(c, tr, ds.vehicle), vehicle=ds.vehicle)
+    scale = m.action_scale()
+    assert float(scale[0]) >= ACTION_SCALE_FLOOR * 15.0 * (1 - 1e-6) and float(m.in_std[m._action_index][0]) < 1e-2
+    n_state = c.n_state
+    x = torch.as_tensor(tr.x[:, :-1].reshape(-1, n_state), dtype=torch.float32)
+    a = torch.as_tensor(tr.a[:, :-1].reshape(-1, 3), dtype=torch.float32)
+    ap = torch.as_tensor(tr.a_prev[:, :-1].reshape(-1, 3), dtype=torch.float32)
+    with torch.no_grad():
+        nxt = m.step(x, a, ap)
+    nu = slice(n_state - len(c.nu_names), n_state)
+    assert float((nxt[:, nu] - x[:, nu]).abs().max()) < 10.0 * float(x[:, nu].abs().max())
+    res = Trainer(c, TrainConfig(steps=2, epochs=1, batch_size=64, seed=0), ds).run(progress=False)
+    assert res.epochs_done == 1 and np.isfinite(res.history[-1]["loss"])
