@@ -27,9 +27,9 @@ def remus_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     data = d / "field.npz"
     assert datagen.main(["--vehicle", "remus100", "--profile", "field", "--trajectories", "4", "--train", "2",
                          "--duration", "30", "--out", str(data), "--no-progress"]) == 0  # fmt: skip
-    ckpt = d / "att.pt"
+    ckpt = d / "att.pt"  # one RK4 step per dt (the REMUS's own is 4): the structured graph's export traces 4x less
     assert train.main([str(data), "--variant", "attitude", "--out", str(ckpt), "--epochs", "2", "--hidden-layers",
-                       "2", "--width", "16", "--steps", "3", "--no-progress"]) == 0  # fmt: skip
+                       "2", "--width", "16", "--steps", "3", "--substeps", "1", "--no-progress"]) == 0  # fmt: skip
     assert export_main([str(ckpt), "--dataset", str(data), "--out-dir", str(d), "--horizon", "10"]) == 0
     return d / "att.rollout.onnx"
 
