@@ -59,6 +59,23 @@ def test_resume_continues_where_it_stopped(sim_ds, tmp_path):
     np.testing.assert_allclose([h["loss"] for h in resumed], [h["loss"] for h in full], rtol=1e-5)
 
 
+def test_a_resumed_run_keeps_its_model_and_its_models_budget(sim_ds, tmp_path, capsys):
+    """--resume without --structure continues the checkpoint's model at that model's default epochs (an MLP run
+    stopped at epoch 2 of 300 goes on to 300, not to the structured model's 100); another --structure is refused."""
+    path = save_dataset(sim_ds, tmp_path / "d.npz")
+    tiny = ["--hidden-layers", "1", "--width", "8", "--steps", "2", "--no-progress", "--substeps", "1"]
+    assert train_cli.main([str(path), "--out", str(tmp_path / "m.pt"), "--structure", "mlp", "--epochs", "2",
+                           *tiny]) == 0  # fmt: skip
+    capsys.readouterr()
+    resumed = [str(path), "--out", str(tmp_path / "r.pt"), "--resume", str(tmp_path / "m.pt"), *tiny]
+    assert train_cli.main([*resumed, "--time-budget", "0.001"]) == 0  # stops after its first epoch
+    assert "auv-train: model mlp (the paper's network), variant 6dof, 300 epochs" in capsys.readouterr().out
+    assert load_checkpoint(tmp_path / "r.pt").model.config.model == "mlp"
+    assert train_cli.main([*resumed, "--structure", "fossen"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--structure fossen" in err and "holds a mlp model" in err
+
+
 def test_resume_refuses_other_dataset_or_variant(sim_ds, field_ds, tmp_path):
     tc = TrainConfig(steps=2, epochs=1, batch_size=64)
     Trainer(SMALL, tc, sim_ds).run(tmp_path / "m.pt", progress=False)

@@ -273,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-data", help="dataset whose test split monitors training (default: the same file)")
     parser.add_argument("--out", required=True,
                         help="checkpoint to write (M; M.last.pt beside it holds the last epoch, to resume from)")
-    parser.add_argument("--resume", help="checkpoint to continue from (same dataset and variant)")
+    parser.add_argument("--resume", help="checkpoint to continue from (same dataset and variant; its model, and that "
+                             "model's default epochs, unless given)")
     parser.add_argument("--monitor-every", type=int_arg(1), default=25,
                         help="epochs between validation and test forecasts")  # fmt: skip
     parser.add_argument("--select", choices=("val", "last"), default="val",
@@ -316,6 +317,11 @@ def train(args: argparse.Namespace) -> int:
         raise TrainConfigError("--resume continues one network; it cannot be combined with --ensemble")
     out = check_output_file(args.out, inputs=(args.data, args.test_data))
     resume = load_checkpoint(args.resume, variant=args.variant) if args.resume else None
+    if resume is not None:  # a run continues with its own model (and so its own default budget)
+        held = resume.model.config.model
+        if args.structure not in (None, held):
+            raise TrainConfigError(f"--structure {args.structure}: --resume {args.resume} holds a {held} model")
+        args.structure = held
     torch.set_num_threads(args.torch_threads)
     ds, test_ds = load_pair(args.data, args.test_data, args.variant)
     notes: dict[str, Any] = dict(resume.train_config.get("notes", {})) if resume is not None else {}
