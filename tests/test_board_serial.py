@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 import tty
+from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
@@ -382,6 +383,23 @@ def test_field_profile_on_a_given_port_has_no_velocity_and_noisy_sensors() -> No
     assert stats["telemetry_sets"] >= 10
 
 
+def _logged(tlog: Path, kind: str) -> bool:
+    """Whether the telemetry log holds a message of ``kind`` yet (read afresh: the file is still being written)."""
+    if not tlog.exists() or tlog.stat().st_size == 0:
+        return False
+    return mavutil.mavlink_connection(str(tlog)).recv_match(type=kind) is not None
+
+
+def _kinds(tlog: Path) -> dict[str, int]:
+    """How many messages of each type (and sender) the telemetry log holds: what a failed check prints."""
+    log = mavutil.mavlink_connection(str(tlog))
+    counts: dict[str, int] = {}
+    while (m := log.recv_match()) is not None:
+        key = f"{m.get_type()}@{m.get_srcSystem()}"
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
 def test_mavproxy_headless_detects_the_board_and_logs_its_attitude(tmp_path) -> None:  # type: ignore[no-untyped-def]
     pytest.importorskip("MAVProxy")
     mavproxy = ROOT / ".venv" / "bin" / "mavproxy.py"
@@ -390,7 +408,7 @@ def test_mavproxy_headless_detects_the_board_and_logs_its_attitude(tmp_path) -> 
     tlog = tmp_path / "mav.tlog"
     with running_board("--speed", "2") as board:
         cmd = [sys.executable, str(mavproxy), f"--master={board.path}", "--baudrate", "115200", "--non-interactive",
-               f"--state-basedir={tmp_path}", f"--logfile={tlog}"]  # fmt: skip
+               f"--state-basedir={tmp_path}", f"--logfile={tlog}", "--cmd=set flushlogs True"]  # fmt: skip
         proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             assert proc.stdout is not None
@@ -401,7 +419,11 @@ def test_mavproxy_headless_detects_the_board_and_logs_its_attitude(tmp_path) -> 
                 if ready:
                     lines.append(proc.stdout.readline())
             assert any("Detected vehicle 1:1" in line for line in lines), "".join(lines)
-            time.sleep(0.5)  # a few telemetry sets into the log
+            # MAVProxy's log thread writes in batches: wait until the log holds an attitude, not a fixed time
+            start = time.monotonic()
+            while time.monotonic() < start + 20.0 and not _logged(tlog, "ATTITUDE"):
+                time.sleep(0.2)
+            waited = time.monotonic() - start
         finally:
             proc.terminate()
             try:
@@ -412,4 +434,4 @@ def test_mavproxy_headless_detects_the_board_and_logs_its_attitude(tmp_path) -> 
     log = mavutil.mavlink_connection(str(tlog))
     heartbeat = log.recv_match(type="HEARTBEAT", condition="HEARTBEAT.get_srcSystem()==1")
     assert heartbeat is not None and heartbeat.type == mavlink2.MAV_TYPE_SUBMARINE
-    assert log.recv_match(type="ATTITUDE") is not None
+    assert log.recv_match(type="ATTITUDE") is not None, f"the log after {waited:.1f} s: {_kinds(tlog)}"
