@@ -54,7 +54,7 @@ References:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -63,9 +63,33 @@ from runtime.core.restoring import potential, restoring_rows
 from runtime.core.vehicle import VehicleConstants
 
 STIFFNESS_LIMIT = 2.5
-# what a step's RK4 evaluations share (`FossenField.command_terms`): the damping network's matrices and, in
-# attitude, the gains (they read the commands only), the normalised commands, and the constants of the structure
-CommandTerms = tuple[Tensor, ...]
+
+
+class CommandTerms(NamedTuple):
+    """What a step's RK4 evaluations share (`FossenField.command_terms`): everything the field reads from the
+    commands alone, which the step holds. Per command (B rows): the learned damping's matrices, stacked
+    (B, n_pairs·n, n) [S (A Aᵀ / n + B − Bᵀ) S; the |u| pair's]; the squared norms of their M^-½ · M^-½ weighting,
+    (B, 3) (‖W₀‖², 2⟨W₀, W₁⟩, ‖W₁‖²; (B, 1) in attitude) and its diagonals (B, n_pairs, n); the control force's
+    parts: in 6dof, whose gains read the surge speed, the gain network's first layer on the commands (B, w) and
+    its head contracted with the normalised commands (B, n, w) and (B, n), in attitude the force itself ((B, 0),
+    (B, n, 0), (B, n)). Constants of the structure: M (n,), d_lin, d_quad (n,), the weights of ‖M^-½ D M^-½‖'s
+    diagonal (n,) and of ‖M^-½ C M^-½‖ (n,)."""
+
+    damping: Tensor
+    norms: Tensor
+    diagonals: Tensor
+    gain_in: Tensor
+    gain_out: Tensor
+    force: Tensor
+    mass: Tensor
+    d_lin: Tensor
+    d_quad: Tensor
+    w_diag: Tensor
+    c_weights: Tensor
+
+
+# how many of CommandTerms' fields are per command (the rest are the structure's constants)
+_PER_COMMAND = 6
 # The smallest diagonal linear damping, as a share of its initial value: keeps D positive definite, so that a
 # bounded command gives a bounded velocity.
 DAMPING_FLOOR = 1e-3
@@ -74,6 +98,23 @@ DAMPING_FLOOR = 1e-3
 _P1, _P2 = [1, 2, 0], [2, 0, 1]
 # the pairs (i, j) of 1 / (M_i M_j) in ‖M^-½ C(ν) M^-½‖_F²: three pairs of two for a = M11 ν1, three for b = M22 ν2
 _PAIRS_I, _PAIRS_J = [1, 2, 0, 2, 0, 1, 4, 3, 3], [5, 4, 5, 3, 4, 3, 5, 5, 4]
+
+
+def _cross_indices(n: int) -> tuple[list[int], list[int], list[int], list[int]]:
+    """Gather indices of C(ν) ν's cross products for the diagonal M, as u₁ ⊙ v₁ − u₂ ⊙ v₂ of columns of ν (u) and
+    M ν (v): (p × q)_i = p_{i+1} q_{i+2} − p_{i+2} q_{i+1}. Attitude: ν × Mν. 6dof: the blocks ν₂ × M₁₁ν₁,
+    ν₁ × M₁₁ν₁, ν₂ × M₂₂ν₂ (9 columns; `_CORIOLIS_SUM` adds the last two)."""
+    blocks = [(0, 0)] if n == 3 else [(3, 0), (0, 0), (3, 3)]
+    u1 = [op + (i + 1) % 3 for op, _ in blocks for i in range(3)]
+    v1 = [oq + (i + 2) % 3 for _, oq in blocks for i in range(3)]
+    u2 = [op + (i + 2) % 3 for op, _ in blocks for i in range(3)]
+    v2 = [oq + (i + 1) % 3 for _, oq in blocks for i in range(3)]
+    return u1, v1, u2, v2
+
+
+# (9, 6): [ν₂ × a, ν₁ × a + ν₂ × b] from the three 6dof cross-product blocks
+_CORIOLIS_SUM = [[1.0 if (r < 3 and c == r) or (r >= 3 and c == 3 + r % 3) else 0.0 for c in range(6)]
+                 for r in range(9)]  # fmt: skip
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
@@ -133,6 +174,10 @@ class FossenField(nn.Module):
         self.register_buffer("mass_floor", torch.clamp(need - m_rb, min=0.0))
         # g(η) = (sin θ, cos θ sin φ, cos θ cos φ) @ restoring_map: Fossen's rows (`restoring_rows`) at the basis
         self.register_buffer("restoring_map", _restoring_map(body)[:, 6 - n_nu:], persistent=False)
+        for name, idx in zip(("_cu1", "_cv1", "_cu2", "_cv2"), _cross_indices(n_nu), strict=True):
+            self.register_buffer(name, torch.tensor(idx), persistent=False)
+        self.register_buffer("_coriolis_sum", torch.tensor(_CORIOLIS_SUM) if n_nu == 6 else torch.zeros(0),
+                             persistent=False)  # fmt: skip
         ma0 = 0.1 * m_rb
         self._prior_damping: tuple[Tensor, Tensor] | None = None
         if prior:
@@ -200,12 +245,12 @@ class FossenField(nn.Module):
         return d_lin + d_quad * nu.abs()
 
     def coriolis(self, nu: Tensor, m: Tensor) -> Tensor:
-        """C(ν) ν, (B, n), for the diagonal M (m (n,)): skew-symmetric, does no work."""
-        if self.n == 3:
-            return _cross(nu, m * nu)
-        nu1, nu2 = nu[:, 0:3], nu[:, 3:6]
-        a, b = m[0:3] * nu1, m[3:6] * nu2
-        return torch.cat([_cross(nu2, a), _cross(nu1, a) + _cross(nu2, b)], -1)
+        """C(ν) ν, (B, n), for the diagonal M (m (n,)): skew-symmetric, does no work. Attitude ν × Mν; 6dof
+        [ν₂ × M₁₁ν₁, ν₁ × M₁₁ν₁ + ν₂ × M₂₂ν₂] (the cross products as gathers of ν and Mν: a few large operations,
+        not a dozen column ones)."""
+        mnu = m * nu
+        c = nu[:, self._cu1] * mnu[:, self._cv1] - nu[:, self._cu2] * mnu[:, self._cv2]
+        return c if self.n == 3 else c @ self._coriolis_sum
 
     def coriolis_matrix(self, nu: Tensor, m: Tensor) -> Tensor:
         """C(ν), (B, n, n), for the diagonal M (m (n,)): C(ν) ν = `coriolis`; skew-symmetric."""
@@ -243,14 +288,10 @@ class FossenField(nn.Module):
         n = self.n
         return torch.cat([features[:, n:n + 3], features[:, n + 7:n + 7 + self.n_act - 3]], -1)
 
-    def command_terms(self, z_cmd: Tensor, sigma_nu: Tensor, sigma_tau: Tensor) -> CommandTerms:
-        """What the evaluations of one step share, from its (B, n_act) normalised commands: the learned damping's
-        (B, n_pairs, n, n) matrices S (A Aᵀ / n + B − Bᵀ) S [and S (A' A'ᵀ / n + B' − B'ᵀ) S], the same weighted
-        by M^-½ on both sides, the (B, n, n_act) gains in attitude (they read the commands only there; a (0,)
-        placeholder in 6dof, whose gains read the surge speed), the commands, and the structure's constants (M,
-        the diagonal damping's d_lin and d_quad, the weights of ‖M^-½ D M^-½‖ and ‖M^-½ C M^-½‖)."""
-        n = self.n
-        b = z_cmd.shape[0]
+    def command_terms(self, z_cmd: Tensor, a_cmd: Tensor, sigma_nu: Tensor, sigma_tau: Tensor) -> CommandTerms:
+        """What the evaluations of one step share (`CommandTerms`), from its (B, n_act) commands, normalised
+        (z_cmd, the networks' input) and in the control force's unit (a_cmd = ã)."""
+        n, b = self.n, z_cmd.shape[0]
         pairs = self.trunk(z_cmd).reshape(b, self.n_pairs, 2, n, n)
         fac, skew = pairs[:, :, 0], pairs[:, :, 1]
         s = torch.sqrt(sigma_tau / sigma_nu)
@@ -258,50 +299,85 @@ class FossenField(nn.Module):
         m = self.mass()
         inv_sqrt_m = torch.rsqrt(m)
         weight = inv_sqrt_m[:, None] * inv_sqrt_m[None, :]
-        gains = self.gain_net(z_cmd).reshape(b, n, self.n_act) if n == 3 else z_cmd.new_zeros(0)
+        w = parts * weight  # M^-½ D_L M^-½ of each pair
+        if self.n_pairs == 2:  # ‖W₀ + l W₁‖² = ‖W₀‖² + l 2⟨W₀, W₁⟩ + l² ‖W₁‖²
+            norms = torch.stack([(w[:, 0] ** 2).sum((1, 2)), 2.0 * (w[:, 0] * w[:, 1]).sum((1, 2)),
+                                 (w[:, 1] ** 2).sum((1, 2))], -1)  # fmt: skip
+        else:
+            norms = (w[:, 0] ** 2).sum((1, 2))[:, None]
+        first, act, second, _, head = self.gain_net
+        if n == 6:  # the gains read (u, commands): the first layer's command part, the head contracted with ã
+            gain_in = nn.functional.linear(z_cmd, first.weight[:, 1:], first.bias)
+            w_head = head.weight.reshape(n, self.n_act, -1)
+            gain_out = torch.einsum("bj,ijk->bik", a_cmd, w_head)
+            force = sigma_tau * (a_cmd @ head.bias.reshape(n, self.n_act).T)
+            gain_out = gain_out * sigma_tau[:, None]
+        else:  # the gains read the commands only: the force is the step's
+            gains = self.gain_net(z_cmd).reshape(b, n, self.n_act)
+            force = sigma_tau * (gains @ a_cmd[:, :, None])[:, :, 0]
+            gain_in, gain_out = z_cmd.new_zeros(b, 0), z_cmd.new_zeros(b, n, 0)
         d_lin, d_quad = self.damping_coefficients()
-        return (parts, parts * weight, gains, z_cmd, m, d_lin, d_quad, weight.diagonal(), self._coriolis_weights(m))
+        return CommandTerms(parts.reshape(b, self.n_pairs * n, n), norms, w.diagonal(0, 2, 3), gain_in, gain_out,
+                            force, m, d_lin, d_quad, weight.diagonal(), self._coriolis_weights(m))  # fmt: skip
 
     @staticmethod
     def repeat_terms(terms: CommandTerms, k: int) -> CommandTerms:
         """`command_terms` of B commands for B·k evaluations, each command's k in a row (the per-command entries
         repeated, the constants as they are)."""
-        per_command = 4  # parts, weighted parts, gains (or the empty placeholder), commands
-        return tuple(t.repeat_interleave(k, 0) if i < per_command and t.numel() else t for i, t in enumerate(terms))
+        return CommandTerms(*(t.repeat_interleave(k, 0) if i < _PER_COMMAND else t for i, t in enumerate(terms)))
+
+    @staticmethod
+    def split_terms(terms: CommandTerms, steps: int) -> list[CommandTerms]:
+        """`command_terms` of B·steps commands, each window's steps in a row, as each step's terms (B rows each):
+        training computes a window batch's terms in one call."""
+        per = [t.reshape(t.shape[0] // steps, steps, *t.shape[1:]) for t in terms[:_PER_COMMAND]]
+        return [CommandTerms(*(t[:, j] for t in per), *terms[_PER_COMMAND:]) for j in range(steps)]
+
+    def terms_of(self, f: Tensor, z: Tensor, sigma_nu: Tensor, sigma_tau: Tensor, sigma_a: Tensor) -> CommandTerms:
+        """`command_terms` of the commands in (B, n_in) feature rows (physical f and normalised z)."""
+        return self.command_terms(self._commands(z), self._commands(f) / sigma_a, sigma_nu, sigma_tau)
 
     def forward(self, f: Tensor, z: Tensor, sigma_nu: Tensor, sigma_tau: Tensor, sigma_a: Tensor,
                 held: CommandTerms | None = None) -> Tensor:  # fmt: skip
-        n, n_act = self.n, self.n_act
-        nu = f[:, 0:n]
-        actions = self._commands(f) / sigma_a
-        trig = f[:, n + 3:n + 7]
+        n = self.n
         if held is None:
-            held = self.command_terms(self._commands(z), sigma_nu, sigma_tau)
-        parts, parts_w, gains, z_cmd, m, d_lin, d_quad, w_diag, c_weights = held
-        if n == 6:
-            gains = self.gain_net(torch.cat([z[:, 0:1], z_cmd], -1)).reshape(nu.shape[0], n, n_act)
-        # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S, and M^-½ D_L M^-½
-        d_l, d_w = parts[:, 0], parts_w[:, 0]
+            held = self.terms_of(f, z, sigma_nu, sigma_tau, sigma_a)
+        nu_dot = self.acceleration(f[:, 0:n], f[:, n + 3:n + 7], z[:, 0:1], sigma_nu, held)
+        tau_rb = self.m_rb * nu_dot + self.coriolis_rigid_body(f[:, 0:n])
+        return torch.cat([nu_dot, tau_rb], -1)
+
+    def acceleration(self, nu: Tensor, trig: Tensor, z_u: Tensor, sigma_nu: Tensor, held: CommandTerms) -> Tensor:
+        """ν̇ (B, n) at velocities ν (B, n) and attitude (B, 4) (sin φ, cos φ, sin θ, cos θ) under a step's
+        commands (held); z_u (B, 1), the normalised surge speed the 6dof gains read (unused in attitude)."""
+        n = self.n
+        m = held.mass
+        # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S times ν, and the
+        # diagonal of M^-½ D_L M^-½
+        dl_nu = (held.damping * nu[:, None, :]).sum(-1)  # a batched matrix-vector product (faster than bmm here)
         if self.n_pairs == 2:
-            lift = (nu[:, 0:1].abs() / sigma_nu[0])[:, :, None]
-            d_l, d_w = d_l + lift * parts[:, 1], d_w + lift * parts_w[:, 1]
-        d_diag = d_lin + d_quad * nu.abs()
+            lift = nu[:, 0:1].abs() / sigma_nu[0]
+            dl_nu = dl_nu[:, :n] + lift * dl_nu[:, n:]
+            diag = held.diagonals[:, 0] + lift * held.diagonals[:, 1]
+            w_norm2 = held.norms[:, 0] + lift[:, 0] * (held.norms[:, 1] + lift[:, 0] * held.norms[:, 2])
+        else:
+            diag, w_norm2 = held.diagonals[:, 0], held.norms[:, 0]
+        d_diag = held.d_lin + held.d_quad * nu.abs()
         # stiffness: h (‖M^-½ D M^-½‖_F + 2 ‖M^-½ C(ν) M^-½‖_F), the damping's and the Coriolis terms' fastest rates
         # (the Jacobian of C(ν)ν is C(ν) plus a term of the same size); the diagonal part enters through
         # ‖X + diag(e)‖² = ‖X‖² + 2 Σ X_ii e_i + Σ e_i²
-        e = d_diag * w_diag
-        d_norm2 = (d_w**2).sum((1, 2)) + (2.0 * d_w.diagonal(0, 1, 2) * e + e * e).sum(-1)
-        d_norm = torch.sqrt(d_norm2 + 1e-12)
-        c_norm = torch.sqrt(self.coriolis_norm2(nu, m, c_weights) + 1e-12)
+        e = d_diag * held.w_diag
+        d_norm = torch.sqrt(w_norm2 + (e * (2.0 * diag + e)).sum(-1) + 1e-12)
+        c_norm = torch.sqrt(self.coriolis_norm2(nu, m, held.c_weights) + 1e-12)
         kappa = self.h_s * (d_norm + 2.0 * c_norm)
         # a smooth min(1, limit/κ): ≈ 1 below the limit; a positive factor keeps D dissipative and C skew
         shrink = (1.0 + (kappa / STIFFNESS_LIMIT) ** 4) ** -0.25
-        damping = (d_l @ nu[:, :, None])[:, :, 0] + d_diag * nu
-        passive = shrink[:, None] * (damping + self.coriolis(nu, m))
-        tau = sigma_tau * (gains @ actions[:, :, None])[:, :, 0]
-        nu_dot = (tau - passive - self.restoring(trig)) / m
-        tau_rb = self.m_rb * nu_dot + self.coriolis_rigid_body(nu)
-        return torch.cat([nu_dot, tau_rb], -1)
+        passive = shrink[:, None] * (dl_nu + d_diag * nu + self.coriolis(nu, m))
+        tau = held.force
+        if n == 6:  # τ = σ_τ G(u, commands) ã, the head already contracted with ã (`command_terms`)
+            first, act, second, act2, _ = self.gain_net
+            hidden = act2(second(act(held.gain_in + z_u * first.weight[:, 0])))
+            tau = tau + (held.gain_out * hidden[:, None, :]).sum(-1)
+        return (tau - passive - self.restoring(trig)) / m
 
     def energy(self, x: Tensor) -> Tensor:
         """E = ½ νᵀ M ν + V(η) (J), (B,), for the (B, 12) or (B, 6) rollout state."""

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from export.fossen import CommandTerms, FossenField
 from runtime.core.integrators import rk4_step
-from runtime.core.kinematics import attitude_rate, eta_rate
+from runtime.core.kinematics import attitude_rate_trig, position_rate
 from runtime.core.state import ACTION_NAMES, NU_NAMES, TAU_NAMES
 from runtime.core.vehicle import Vehicle
 
@@ -267,17 +267,22 @@ class Pinn(nn.Module):
         return torch.stack(trans + rot, -1)
 
     # -- features, vector field, step ----------------------------------------------------------------------------
+    @staticmethod
+    def _trig(att: Tensor) -> Tensor:
+        """(B, 4) sin φ, cos φ, sin θ, cos θ of (B, >= 2) attitudes (φ, θ, …), in one operation."""
+        both = att[:, 0:2]
+        return torch.cat([torch.sin(both), torch.cos(both)], -1)[:, [0, 2, 1, 3]]
+
     def features(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
         """(B, n_state) rollout state, (B, 3) held action, (B, 3) previous action -> (B, n_in) physical features."""
+        n_nu = len(self.config.nu_names)
+        return self._features(x[:, -n_nu:], a, a_prev, self._trig(x[:, -n_nu - 3:]))
+
+    def _features(self, nu: Tensor, a: Tensor, a_prev: Tensor, trig: Tensor) -> Tensor:
         c = self.config
-        if c.variant == "6dof":
-            nu, att = x[:, 6:12], x[:, 3:6]
-        else:
-            nu, att = x[:, 3:6], x[:, 0:3]
         parts = [nu, a]
         if c.attitude_inputs:
-            phi, theta = att[:, 0:1], att[:, 1:2]
-            parts += [torch.sin(phi), torch.cos(phi), torch.sin(theta), torch.cos(theta)]
+            parts.append(trig)
         if c.fin_inputs == "held+previous":
             parts.append(a_prev)
         return torch.cat(parts, -1)
@@ -290,33 +295,55 @@ class Pinn(nn.Module):
             return None
         cmd = torch.cat([a, a_prev], -1) if self.config.fin_inputs == "held+previous" else a
         idx, n_nu = self._action_index, len(self.config.nu_names)
-        return self.field.command_terms((cmd - self.in_mean[idx]) / self.in_std[idx], self.in_std[:n_nu],
-                                        self.out_std[n_nu:])  # fmt: skip
+        return self.field.command_terms((cmd - self.in_mean[idx]) / self.in_std[idx], cmd / self.action_scale(),
+                                        self.in_std[:n_nu], self.out_std[n_nu:])  # fmt: skip
+
+    def output(self, nu: Tensor, trig: Tensor, a: Tensor, a_prev: Tensor, held: Held = None,
+               force: bool = True) -> Tensor:  # fmt: skip
+        """The network output at velocities ν (B, n_nu) and attitude `_trig` (B, 4): (B, n_out), or its ν̇ block
+        (B, n_nu) only when not force. The fossen model's ν̇ alone, given its step's terms (held), skips the
+        features and the rigid-body force (what training's RK4 stages need)."""
+        n_nu = len(self.config.nu_names)
+        if self.field is not None and held is not None and not force:
+            z_u = (nu[:, 0:1] - self.in_mean[0:1]) / self.in_std[0:1]
+            return self.field.acceleration(nu, trig, z_u, self.in_std[:n_nu], held)  # type: ignore[arg-type]
+        features = self._features(nu, a, a_prev, trig)
+        out = self.forward(features) if held is None else self.forward(features, held)
+        return out if force else out[:, :n_nu]
 
     def rate(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None,
-             held: Held = None) -> Tensor:  # fmt: skip
+             held: Held = None, positions: bool = True) -> Tensor:  # fmt: skip
         """ẋ of the rollout state, (B, n_state): kinematics eq (1)/(3) and the network's ν̇ (plus the disturbance
-        estimate of offset-free control, (n_nu,), when given). Pure and batched. held: `held(a, a_prev)`."""
-        return self.rate_and_output(x, a, a_prev, disturbance, held)[0]
+        estimate of offset-free control, (n_nu,), when given). Pure and batched. held: `held(a, a_prev)`;
+        positions=False: a 6dof x without its positions (B, 9) and ẋ likewise (`rate_and_output`)."""
+        return self.rate_and_output(x, a, a_prev, disturbance, held, positions, force=False)[0]
 
     def rate_and_output(self, x: Tensor, a: Tensor, a_prev: Tensor, disturbance: Tensor | None = None,
-                        held: Held = None) -> tuple[Tensor, Tensor]:  # fmt: skip
-        """(ẋ, network output (B, n_out)) at x; training uses both from one network evaluation."""
-        features = self.features(x, a, a_prev)
-        out = self.forward(features) if held is None else self.forward(features, held)
+                        held: Held = None, positions: bool = True, force: bool = True) -> tuple[Tensor, Tensor]:
+        """(ẋ, network output (B, n_out)) at x; training uses both from one network evaluation.
+
+        positions=False: x is a 6dof state without its positions, [φ, θ, ψ, ν] (B, 9), and ẋ is its rate: nothing
+        the model computes reads the positions, so training integrates what its loss compares without them.
+        force=False: the output is the ν̇ block only (`output`)."""
         n_nu = len(self.config.nu_names)
+        nu, att = x[:, -n_nu:], x[:, -n_nu - 3:-n_nu]
+        trig = self._trig(att)
+        out = self.output(nu, trig, a, a_prev, held, force)
         nu_dot = out[:, 0:n_nu] if disturbance is None else out[:, 0:n_nu] + disturbance
-        if self.config.variant == "6dof":
-            return torch.cat([eta_rate(x[:, 0:6], x[:, 6:12]), nu_dot], -1), out
-        return torch.cat([attitude_rate(x[:, 0:3], x[:, 3:6]), nu_dot], -1), out
+        sf, cf, st, ct = trig[:, 0], trig[:, 1], trig[:, 2], trig[:, 3]
+        parts = [attitude_rate_trig(sf, cf, st / ct, ct, nu[:, -3:]), nu_dot]
+        if self.config.variant == "6dof" and positions:
+            parts.insert(0, position_rate(att, nu[:, 0:3]))
+        return torch.cat(parts, -1), out
 
     def step(self, x: Tensor, a: Tensor, a_prev: Tensor, rate0: Tensor | None = None,
-             disturbance: Tensor | None = None, held: Held = None) -> Tensor:  # fmt: skip
+             disturbance: Tensor | None = None, held: Held = None, positions: bool = True) -> Tensor:  # fmt: skip
         """Eq (23): x after dt_s, RK4 with config.substeps sub-steps, the actions held over the step.
 
         rate0, optional: ẋ at x when the caller has it already (saves one network evaluation); disturbance,
         optional: (n_nu,) added to ν̇ at every stage (offset-free control, `runtime.disturbance`); held,
-        optional: `held(a, a_prev)` when the caller has it (else computed here, once for the step's evaluations).
+        optional: `held(a, a_prev)` when the caller has it (else computed here, once for the step's evaluations);
+        positions=False: a 6dof x without its positions (`rate_and_output`).
         """
         h = self.config.dt_s / self.config.substeps
         both = torch.cat([a, a_prev], -1)
@@ -327,7 +354,7 @@ class Pinn(nn.Module):
         def f(xx: Tensor, aa: Tensor) -> Tensor:
             if cached:
                 return cached.pop()
-            return self.rate(xx, aa[:, 0:3], aa[:, 3:6], disturbance, held)
+            return self.rate(xx, aa[:, 0:3], aa[:, 3:6], disturbance, held, positions)
 
         for _ in range(self.config.substeps):
             x = rk4_step(f, x, both, h)
@@ -366,6 +393,13 @@ class PinnEnsemble(nn.Module):
             return None
         return tuple(m.held(a, a_prev) for m in self.members)
 
+    def output(self, nu: Tensor, trig: Tensor, a: Tensor, a_prev: Tensor, held: Held = None,
+               force: bool = True) -> Tensor:  # fmt: skip
+        """The members' mean `Pinn.output`."""
+        each = (None,) * len(self.members) if held is None else held
+        return torch.stack([m.output(nu, trig, a, a_prev, h, force)  # type: ignore[arg-type]
+                            for m, h in zip(self.members, each, strict=True)]).mean(0)  # fmt: skip
+
     @property
     def in_mean(self) -> Tensor:
         return self.members[0].in_mean
@@ -384,6 +418,8 @@ class PinnEnsemble(nn.Module):
 
     # the vector field and the step are Pinn's own code, run on the mean network output
     features = Pinn.features
+    _features = Pinn._features
+    _trig = staticmethod(Pinn._trig)
     rate = Pinn.rate
     rate_and_output = Pinn.rate_and_output
     step = Pinn.step

@@ -52,6 +52,7 @@ from torch import Tensor
 
 from export.checkpoint import Checkpoint, CheckpointError, save_checkpoint
 from export.evaluation import STATE_NAMES, evaluate, noise_levels
+from export.fossen import FossenField
 from export.model import Pinn, PinnConfig
 from export.physics import implied_tau, physics_loss
 from export.trajectories import TrainingDataError, Trajectories, trajectories
@@ -402,22 +403,33 @@ class Trainer:
         steps = tc.steps if steps is None else steps
         n_nu = len(self.mc.nu_names)
         out_std_nu = m.out_std[:n_nu]
-        nu_slice = slice(6, 12) if self.mc.variant == "6dof" else slice(3, 6)
-        x = self.x[traj, k0]
+        # the window's records in one gather each; a 6dof state without its positions, which nothing the model
+        # computes reads and the state loss leaves out (`state_scale`): the rollout integrates [φ, θ, ψ, ν]
+        p0 = 3 if self.mc.variant == "6dof" else 0
+        t = k0[:, None] + torch.arange(steps + 1)
+        rows = traj[:, None]
+        xs, a_w, ap_w, nd_w = self.x[rows, t][..., p0:], self.a[rows, t], self.a_prev[rows, t], self.nu_dot[rows, t]
+        w_state = self.mask[p0:] / self.scale[p0:] ** 2
+        angles = self.angle_mask[p0:]
+        w_data = 1.0 / out_std_nu**2
+        force = tc.w_phys > 0 and m.config.model == "mlp"  # the physics loss: zero by construction in the fossen model
+        x = xs[:, 0]
+        # what each step's evaluations share (the fossen model's command terms), for all the steps in one call
+        held_all = m.held(a_w[:, :steps].reshape(-1, 3), ap_w[:, :steps].reshape(-1, 3))
+        each = [None] * steps if held_all is None else FossenField.split_terms(held_all, steps)  # type: ignore[arg-type]
         terms = {"data": torch.zeros(()), "phys": torch.zeros(()), "state": torch.zeros(())}
         for j in range(steps):
-            a, ap = self.a[traj, k0 + j], self.a_prev[traj, k0 + j]
-            held = m.held(a, ap)  # what the step's evaluations share (the fossen model's command terms)
-            rate0, out = m.rate_and_output(x, a, ap, held=held)
-            nu_dot, tau = out[:, :n_nu], out[:, n_nu:]
-            terms["data"] = terms["data"] + (((nu_dot - self.nu_dot[traj, k0 + j]) / out_std_nu) ** 2).sum(-1).mean()
-            if tc.w_phys > 0 and m.config.model == "mlp":  # zero by construction in the fossen model
-                terms["phys"] = terms["phys"] + physics_loss(x[:, nu_slice], nu_dot, tau, m.body)
-            x = m.step(x, a, ap, rate0, held=held)
+            a, ap, held = a_w[:, j], ap_w[:, j], each[j]
+            rate0, out = m.rate_and_output(x, a, ap, held=held, positions=False, force=force)
+            nu_dot = out[:, :n_nu]
+            terms["data"] = terms["data"] + ((nu_dot - nd_w[:, j]) ** 2 * w_data).sum(-1).mean()
+            if force:
+                terms["phys"] = terms["phys"] + physics_loss(x[:, -n_nu:], nu_dot, out[:, n_nu:], m.body)
+            x = m.step(x, a, ap, rate0, held=held, positions=False)
             if tc.w_state > 0:
-                err = x - self.x[traj, k0 + j + 1]
-                err = torch.where(self.angle_mask, wrap(err), err)
-                terms["state"] = terms["state"] + (((err / self.scale) ** 2) * self.mask).sum(-1).mean()
+                err = x - xs[:, j + 1]
+                err = torch.where(angles, wrap(err), err)
+                terms["state"] = terms["state"] + (err**2 * w_state).sum(-1).mean()
         terms = {k: v / steps for k, v in terms.items()}
         loss = tc.w_data * terms["data"] + tc.w_phys * terms["phys"] + tc.w_state * terms["state"]
         return loss, {k: float(v.detach()) for k, v in terms.items()}

@@ -75,7 +75,12 @@ def attitude_rate(att: Any, nu2: Any) -> Any:
     """Eq (3): (..., 3) attitude, (..., 3) body rates (p, q, r) -> (..., 3) Euler-angle rates."""
     xp = array_namespace(att)
     phi, theta = att[..., 0], att[..., 1]
-    cf, sf, ct, tt = xp.cos(phi), xp.sin(phi), xp.cos(theta), xp.tan(theta)
+    return attitude_rate_trig(xp.sin(phi), xp.cos(phi), xp.tan(theta), xp.cos(theta), nu2)
+
+
+def attitude_rate_trig(sf: Any, cf: Any, tt: Any, ct: Any, nu2: Any) -> Any:
+    """Eq (3) from sin φ, cos φ, tan θ, cos θ (each (...)) and (..., 3) body rates: for a caller that has them."""
+    xp = array_namespace(nu2)
     p, q, r = nu2[..., 0], nu2[..., 1], nu2[..., 2]
     return xp.stack([p + (sf * q + cf * r) * tt, cf * q - sf * r, (sf * q + cf * r) / ct], -1)
 
