@@ -100,21 +100,17 @@ _P1, _P2 = [1, 2, 0], [2, 0, 1]
 _PAIRS_I, _PAIRS_J = [1, 2, 0, 2, 0, 1, 4, 3, 3], [5, 4, 5, 3, 4, 3, 5, 5, 4]
 
 
-def _cross_indices(n: int) -> tuple[list[int], list[int], list[int], list[int]]:
-    """Gather indices of C(ν) ν's cross products for the diagonal M, as u₁ ⊙ v₁ − u₂ ⊙ v₂ of columns of ν (u) and
-    M ν (v): (p × q)_i = p_{i+1} q_{i+2} − p_{i+2} q_{i+1}. Attitude: ν × Mν. 6dof: the blocks ν₂ × M₁₁ν₁,
-    ν₁ × M₁₁ν₁, ν₂ × M₂₂ν₂ (9 columns; `_CORIOLIS_SUM` adds the last two)."""
-    blocks = [(0, 0)] if n == 3 else [(3, 0), (0, 0), (3, 3)]
-    u1 = [op + (i + 1) % 3 for op, _ in blocks for i in range(3)]
-    v1 = [oq + (i + 2) % 3 for _, oq in blocks for i in range(3)]
-    u2 = [op + (i + 2) % 3 for op, _ in blocks for i in range(3)]
-    v2 = [oq + (i + 1) % 3 for _, oq in blocks for i in range(3)]
-    return u1, v1, u2, v2
-
-
-# (9, 6): [ν₂ × a, ν₁ × a + ν₂ × b] from the three 6dof cross-product blocks
-_CORIOLIS_SUM = [[1.0 if (r < 3 and c == r) or (r >= 3 and c == 3 + r % 3) else 0.0 for c in range(6)]
-                 for r in range(9)]  # fmt: skip
+def _coriolis_tensor(n: int) -> Tensor:
+    """(n, n·n) T with C(ν) ν = Σ_ij T_kij ν_i (Mν)_j for the diagonal M, as a matrix: (ν T).view(n, n) (Mν)
+    (a product of two small matrices and a sum: fewer operations than the cross products' column gathers).
+    Attitude ν × Mν; 6dof [ν₂ × M₁₁ν₁, ν₁ × M₁₁ν₁ + ν₂ × M₂₂ν₂] ((p × q)_k = Σ ε_kij p_i q_j)."""
+    t = torch.zeros(n, n, n)  # (i, k, j)
+    blocks = [(0, 0, 0)] if n == 3 else [(0, 3, 0), (3, 0, 0), (3, 3, 3)]  # (k offset, i offset, j offset)
+    for ok, oi, oj in blocks:
+        for k in range(3):
+            t[oi + (k + 1) % 3, ok + k, oj + (k + 2) % 3] += 1.0
+            t[oi + (k + 2) % 3, ok + k, oj + (k + 1) % 3] -= 1.0
+    return t.reshape(n, n * n)
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
@@ -174,10 +170,7 @@ class FossenField(nn.Module):
         self.register_buffer("mass_floor", torch.clamp(need - m_rb, min=0.0))
         # g(η) = (sin θ, cos θ sin φ, cos θ cos φ) @ restoring_map: Fossen's rows (`restoring_rows`) at the basis
         self.register_buffer("restoring_map", _restoring_map(body)[:, 6 - n_nu:], persistent=False)
-        for name, idx in zip(("_cu1", "_cv1", "_cu2", "_cv2"), _cross_indices(n_nu), strict=True):
-            self.register_buffer(name, torch.tensor(idx), persistent=False)
-        self.register_buffer("_coriolis_sum", torch.tensor(_CORIOLIS_SUM) if n_nu == 6 else torch.zeros(0),
-                             persistent=False)  # fmt: skip
+        self.register_buffer("coriolis_tensor", _coriolis_tensor(n_nu), persistent=False)
         ma0 = 0.1 * m_rb
         self._prior_damping: tuple[Tensor, Tensor] | None = None
         if prior:
@@ -246,11 +239,10 @@ class FossenField(nn.Module):
 
     def coriolis(self, nu: Tensor, m: Tensor) -> Tensor:
         """C(ν) ν, (B, n), for the diagonal M (m (n,)): skew-symmetric, does no work. Attitude ν × Mν; 6dof
-        [ν₂ × M₁₁ν₁, ν₁ × M₁₁ν₁ + ν₂ × M₂₂ν₂] (the cross products as gathers of ν and Mν: a few large operations,
-        not a dozen column ones)."""
-        mnu = m * nu
-        c = nu[:, self._cu1] * mnu[:, self._cv1] - nu[:, self._cu2] * mnu[:, self._cv2]
-        return c if self.n == 3 else c @ self._coriolis_sum
+        [ν₂ × M₁₁ν₁, ν₁ × M₁₁ν₁ + ν₂ × M₂₂ν₂] (as a bilinear form of ν and Mν: a few large operations,
+        not a dozen column ones: `_coriolis_tensor`)."""
+        n = self.n
+        return ((nu @ self.coriolis_tensor).view(-1, n, n) * (m * nu)[:, None, :]).sum(-1)
 
     def coriolis_matrix(self, nu: Tensor, m: Tensor) -> Tensor:
         """C(ν), (B, n, n), for the diagonal M (m (n,)): C(ν) ν = `coriolis`; skew-symmetric."""

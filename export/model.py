@@ -271,7 +271,7 @@ class Pinn(nn.Module):
     def _trig(att: Tensor) -> Tensor:
         """(B, 4) sin φ, cos φ, sin θ, cos θ of (B, >= 2) attitudes (φ, θ, …), in one operation."""
         both = att[:, 0:2]
-        return torch.cat([torch.sin(both), torch.cos(both)], -1)[:, [0, 2, 1, 3]]
+        return torch.stack([torch.sin(both), torch.cos(both)], -1).reshape(-1, 4)
 
     def features(self, x: Tensor, a: Tensor, a_prev: Tensor) -> Tensor:
         """(B, n_state) rollout state, (B, 3) held action, (B, 3) previous action -> (B, n_in) physical features."""

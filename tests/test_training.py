@@ -357,3 +357,43 @@ def test_an_epochs_loss_is_the_mean_over_its_windows_whatever_the_shuffle(sim_ds
         each = [float(trainer.window_loss(w[i : i + 1, 0], w[i : i + 1, 1])[0]) for i in range(n)]
     assert a["loss"] == pytest.approx(b["loss"], rel=1e-5) == pytest.approx(float(np.mean(each)), rel=1e-4)
     assert 0 < a["epoch_s"] < 600 and 0 < b["epoch_s"] < 600  # the epoch's own time, not a clock reading
+
+
+@pytest.mark.parametrize(("model", "variant"), [("fossen", "6dof"), ("fossen", "attitude"), ("mlp", "6dof")])
+def test_the_training_loss_is_eq_20_over_the_full_rollout(model, variant, sim_ds, field_ds):
+    """`Trainer.window_loss` integrates the 6dof state without its positions and computes the fossen model's
+    command terms for all of a batch's steps in one call: its loss and gradients are those of the plain form, the
+    full state stepped by `Pinn.step` (the rollout that evaluation and export use) step by step."""
+    from export.physics import physics_loss
+    from export.training import wrap
+
+    ds = sim_ds if variant == "6dof" else field_ds
+    cfg = PinnConfig(variant=variant, model=model, hidden_layers=2, width=16, substeps=2, dt_s=ds.dt_s)
+    torch.manual_seed(0)
+    tr = Trainer(cfg, TrainConfig(steps=4, epochs=1), ds)
+    m = tr.model
+    with torch.no_grad():  # away from the initial weights, so that every part carries weight
+        g = torch.Generator().manual_seed(1)
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    idx = torch.as_tensor(tr.windows[::7][:48])
+    loss, _ = tr.window_loss(idx[:, 0], idx[:, 1], 4)
+    grads = torch.autograd.grad(loss, list(m.parameters()))
+    n_nu = len(cfg.nu_names)
+    traj, k0 = idx[:, 0], idx[:, 1]
+    x = tr.x[traj, k0]
+    data = phys = state = torch.zeros(())
+    for j in range(4):
+        a, ap = tr.a[traj, k0 + j], tr.a_prev[traj, k0 + j]
+        out = m(m.features(x, a, ap))
+        data = data + (((out[:, :n_nu] - tr.nu_dot[traj, k0 + j]) / m.out_std[:n_nu]) ** 2).sum(-1).mean()
+        if model == "mlp":
+            phys = phys + physics_loss(x[:, -n_nu:], out[:, :n_nu], out[:, n_nu:], m.body)
+        x = m.step(x, a, ap)
+        err = x - tr.x[traj, k0 + j + 1]
+        err = torch.where(tr.angle_mask, wrap(err), err)
+        state = state + (((err / tr.scale) ** 2) * tr.mask).sum(-1).mean()
+    plain = (data + phys + state) / 4
+    assert float(plain.detach()) > 0 and float(loss.detach()) == pytest.approx(float(plain.detach()), rel=1e-5)
+    for got, want in zip(grads, torch.autograd.grad(plain, list(m.parameters())), strict=True):
+        assert torch.allclose(got, want, rtol=1e-3, atol=1e-5 * float(want.abs().max()) + 1e-12)
