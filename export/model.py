@@ -32,6 +32,7 @@ References:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -337,27 +338,30 @@ class Pinn(nn.Module):
         return torch.cat(parts, -1), out
 
     def step(self, x: Tensor, a: Tensor, a_prev: Tensor, rate0: Tensor | None = None,
-             disturbance: Tensor | None = None, held: Held = None, positions: bool = True) -> Tensor:  # fmt: skip
+             disturbance: Tensor | None = None, held: Held = None, positions: bool = True,
+             rate_fn: Callable[[Tensor, Tensor, Tensor], Tensor] | None = None) -> Tensor:  # fmt: skip
         """Eq (23): x after dt_s, RK4 with config.substeps sub-steps, the actions held over the step.
 
         rate0, optional: ẋ at x when the caller has it already (saves one network evaluation); disturbance,
         optional: (n_nu,) added to ν̇ at every stage (offset-free control, `runtime.disturbance`); held,
         optional: `held(a, a_prev)` when the caller has it (else computed here, once for the step's evaluations);
-        positions=False: a 6dof x without its positions (`rate_and_output`).
+        positions=False: a 6dof x without its positions (`rate_and_output`); rate_fn, optional: the vector field
+        (x, a, a_prev) -> ẋ to integrate instead of `rate` (training's compiled one, `export.training.StageField`).
         """
         h = self.config.dt_s / self.config.substeps
-        both = torch.cat([a, a_prev], -1)
         cached = [] if rate0 is None else [rate0]
-        if held is None:
+        if held is None and rate_fn is None:
             held = self.held(a, a_prev)
 
-        def f(xx: Tensor, aa: Tensor) -> Tensor:
+        def f(xx: Tensor, _: Tensor) -> Tensor:  # the actions are held over the step: a and a_prev throughout
             if cached:
                 return cached.pop()
-            return self.rate(xx, aa[:, 0:3], aa[:, 3:6], disturbance, held, positions)
+            if rate_fn is not None:
+                return rate_fn(xx, a, a_prev)
+            return self.rate(xx, a, a_prev, disturbance, held, positions)
 
         for _ in range(self.config.substeps):
-            x = rk4_step(f, x, both, h)
+            x = rk4_step(f, x, a, h)
         return x
 
 

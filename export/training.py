@@ -63,6 +63,10 @@ from runtime.core.vehicle import Vehicle
 log = logging.getLogger(__name__)
 
 SCHEDULES = ("constant", "cosine")
+COMPILE_MODES = ("auto", "on", "off")
+# "auto" compiles a run of at least this many Adam steps: ≈ 30 s of compiling (cold cache) against ≈ 0.13 s saved a
+# step of 128 windows (micro-AUV 6dof, fossen, 2 sub-steps: `auv-bench-train`)
+COMPILE_MIN_STEPS = 300
 
 
 # Each model's default epochs (`TrainConfig.for_model`): the structured model's 6dof forecasts at 100 are past the
@@ -99,7 +103,11 @@ class TrainConfig:
     (nor below its sensor noise σ; 0 turns both floors off);
     warmup_epochs, the epochs over which the horizon rises from 1 to N;
     patience, the monitored epochs in a row without a better validation score after which training stops (0: runs
-    to `epochs`).
+    to `epochs`);
+    compile: "on" evaluates the training's vector field through torch.compile (fused kernels: the same loss to
+    float rounding, ≈ 2× faster an Adam step, after ≈ 30 s of compiling on first use, seconds from inductor's
+    cache after), "off" eagerly, "auto" compiles runs of at least COMPILE_MIN_STEPS Adam steps. Where compiling
+    fails (no C compiler), training says so and goes on eagerly.
     """
 
     steps: int = 7
@@ -123,6 +131,7 @@ class TrainConfig:
     state_floor: float = 0.05
     warmup_epochs: int = 0
     patience: int = 0
+    compile: str = "auto"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.steps, int) and 1 <= self.steps <= 100):
@@ -152,6 +161,8 @@ class TrainConfig:
                 raise TrainConfigError(f"{name}={v!r}: expected a finite value in [{lo:g}, {hi:g}]")
         if 0 < self.spike_factor <= 1:
             raise TrainConfigError(f"spike_factor={self.spike_factor!r}: expected 0 (off) or a value > 1")
+        if self.compile not in COMPILE_MODES:
+            raise TrainConfigError(f"compile={self.compile!r}: expected one of {COMPILE_MODES}")
         for name in ("max_rollbacks", "split_seed", "warmup_epochs", "patience"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
@@ -187,6 +198,27 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in known})
+
+
+class StageField:
+    """The training's vector-field evaluation, (x, a, a_prev, held) -> (ẋ, network output), through torch.compile
+    for batches of `batch` rows when compiled (one static graph; the remainder batch of an epoch runs eagerly), and
+    eagerly otherwise or once compiling failed (said once, in a warning)."""
+
+    def __init__(self, fn: Callable[..., tuple[Tensor, Tensor]], batch: int, compiled: bool) -> None:
+        self.eager, self.batch = fn, batch
+        self.compiled: Callable[..., tuple[Tensor, Tensor]] | None = None
+        if compiled:
+            self.compiled = torch.compile(fn, dynamic=False)
+
+    def __call__(self, x: Tensor, a: Tensor, a_prev: Tensor, held: Any) -> tuple[Tensor, Tensor]:
+        if self.compiled is not None and x.shape[0] == self.batch:
+            try:
+                return self.compiled(x, a, a_prev, held)
+            except Exception as exc:  # the compiler's failure (no C compiler, an unsupported operation): go on eagerly
+                log.warning("torch.compile failed (%s): training eagerly", str(exc).strip().splitlines()[0][:200])
+                self.compiled = None
+        return self.eager(x, a, a_prev, held)
 
 
 def wrap(d: Tensor) -> Tensor:
@@ -381,6 +413,17 @@ class Trainer:
         n_traj, n_t = self.tr.x.shape[:2]
         starts = np.arange(n_t - train_config.steps)
         self.windows = np.stack(np.meshgrid(np.arange(n_traj), starts, indexing="ij"), -1).reshape(-1, 2)
+        adam_steps = train_config.epochs * -(-len(self.windows) // train_config.batch_size)
+        self.compiled = train_config.compile == "on" or (train_config.compile == "auto"
+                                                          and adam_steps >= COMPILE_MIN_STEPS)  # fmt: skip
+        force = train_config.w_phys > 0 and model_config.model == "mlp"  # the physics loss reads τ
+
+        def stage(x: Tensor, a: Tensor, a_prev: Tensor, held: Any) -> tuple[Tensor, Tensor]:
+            return self.model.rate_and_output(x, a, a_prev, held=held, positions=False, force=force)
+
+        self.stage = StageField(stage, train_config.batch_size, self.compiled)
+        log.info("vector field %s (compile %s, %d Adam steps)", "through torch.compile" if self.compiled else "eager",
+                 train_config.compile, adam_steps)  # fmt: skip
 
     def dataset_record(self) -> dict[str, Any]:
         return {**dataset_record(self.dataset), "val_carved_from_train": list(self.val_carved)}
@@ -413,6 +456,7 @@ class Trainer:
         angles = self.angle_mask[p0:]
         w_data = 1.0 / out_std_nu**2
         force = tc.w_phys > 0 and m.config.model == "mlp"  # the physics loss: zero by construction in the fossen model
+        stage = self.stage
         x = xs[:, 0]
         # what each step's evaluations share (the fossen model's command terms), for all the steps in one call
         held_all = m.held(a_w[:, :steps].reshape(-1, 3), ap_w[:, :steps].reshape(-1, 3))
@@ -420,12 +464,13 @@ class Trainer:
         terms = {"data": torch.zeros(()), "phys": torch.zeros(()), "state": torch.zeros(())}
         for j in range(steps):
             a, ap, held = a_w[:, j], ap_w[:, j], each[j]
-            rate0, out = m.rate_and_output(x, a, ap, held=held, positions=False, force=force)
+            rate0, out = stage(x, a, ap, held)
             nu_dot = out[:, :n_nu]
             terms["data"] = terms["data"] + ((nu_dot - nd_w[:, j]) ** 2 * w_data).sum(-1).mean()
             if force:
                 terms["phys"] = terms["phys"] + physics_loss(x[:, -n_nu:], nu_dot, out[:, n_nu:], m.body)
-            x = m.step(x, a, ap, rate0, held=held, positions=False)
+            x = m.step(x, a, ap, rate0, held=held, positions=False,
+                       rate_fn=lambda xx, aa, aap, h=held: stage(xx, aa, aap, h)[0])  # fmt: skip
             if tc.w_state > 0:
                 err = x - xs[:, j + 1]
                 err = torch.where(angles, wrap(err), err)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -397,3 +398,52 @@ def test_the_training_loss_is_eq_20_over_the_full_rollout(model, variant, sim_ds
     assert float(plain.detach()) > 0 and float(loss.detach()) == pytest.approx(float(plain.detach()), rel=1e-5)
     for got, want in zip(grads, torch.autograd.grad(plain, list(m.parameters())), strict=True):
         assert torch.allclose(got, want, rtol=1e-3, atol=1e-5 * float(want.abs().max()) + 1e-12)
+
+
+def test_a_compiled_training_gives_the_eager_loss(sim_ds):
+    """compile="on": the training's vector field through torch.compile gives the eager loss and gradients to float
+    rounding, for the batches of the batch size (the epoch's remainder batch runs eagerly)."""
+    cfg = PinnConfig(variant="6dof", model="fossen", hidden_layers=2, width=16, substeps=1, dt_s=sim_ds.dt_s)
+    results = []
+    for mode in ("off", "on"):
+        torch.manual_seed(0)
+        tr = Trainer(cfg, TrainConfig(steps=3, epochs=1, batch_size=16, compile=mode), sim_ds)
+        assert tr.compiled == (mode == "on")
+        idx = torch.as_tensor(tr.windows[:16])
+        loss, _ = tr.window_loss(idx[:, 0], idx[:, 1], 3)
+        grads = torch.autograd.grad(loss, list(tr.model.parameters()))
+        results.append((float(loss.detach()), grads))
+        assert (tr.stage.compiled is not None) == (mode == "on")  # it did not fall back
+    (l_eager, g_eager), (l_comp, g_comp) = results
+    assert l_comp == pytest.approx(l_eager, rel=1e-5)
+    for a, b in zip(g_comp, g_eager, strict=True):
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-5 * float(b.abs().max()) + 1e-12)
+
+
+def test_compile_auto_compiles_long_runs_only_and_a_failed_compile_trains_eagerly(sim_ds, monkeypatch, caplog):
+    from export import training
+
+    assert not Trainer(SMALL, TrainConfig(steps=2, epochs=2), sim_ds).compiled  # a few Adam steps: not worth it
+    long = Trainer(SMALL, TrainConfig(steps=2, epochs=training.COMPILE_MIN_STEPS, batch_size=1_000), sim_ds)
+    assert long.compiled
+
+    def broken(fn, **kwargs):  # what torch.compile gives where the machine has no C compiler: a call that fails
+        def call(*args):
+            raise RuntimeError("InductorError: CppCompileError: C++ compile error\nthe compiler's output")
+
+        return call
+
+    monkeypatch.setattr(training.torch, "compile", broken)
+    torch.manual_seed(0)
+    tr = Trainer(SMALL, TrainConfig(steps=2, epochs=1, batch_size=16, compile="on"), sim_ds)
+    idx = torch.as_tensor(tr.windows[:16])
+    with caplog.at_level("WARNING"):
+        loss, _ = tr.window_loss(idx[:, 0], idx[:, 1], 2)
+    assert math.isfinite(float(loss.detach())) and tr.stage.compiled is None
+    assert [r.getMessage() for r in caplog.records if "torch.compile failed" in r.getMessage()] == [
+        "torch.compile failed (InductorError: CppCompileError: C++ compile error): training eagerly"]
+    torch.manual_seed(0)
+    eager = Trainer(SMALL, TrainConfig(steps=2, epochs=1, batch_size=16, compile="off"), sim_ds)
+    assert float(eager.window_loss(idx[:, 0], idx[:, 1], 2)[0].detach()) == float(loss.detach())
+    with pytest.raises(TrainConfigError, match="compile='fast'"):
+        TrainConfig(compile="fast")

@@ -41,6 +41,8 @@ from export.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from export.evaluation import evaluate, noise_levels
 from export.model import ACTIVATIONS, MODELS, Pinn, PinnConfig, PinnEnsemble
 from export.training import (
+    COMPILE_MIN_STEPS,
+    COMPILE_MODES,
     EPOCHS,
     TrainConfig,
     TrainConfigError,
@@ -142,6 +144,10 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="seed of the initial weights and the batch order (ensemble members: seed, seed+1, …)")
     g.add_argument("--torch-threads", type=int_arg(1, 1024), default=1,
                    help="torch intra-op threads (1 is the fastest for batch 128 here)")
+    g.add_argument("--compile", choices=COMPILE_MODES, default=d.compile,
+                   help=f"the training's vector field through torch.compile: on, off, or auto: runs of at least "
+                        f"{COMPILE_MIN_STEPS} Adam steps (≈ 30 s of compiling, then ≈ 2x faster steps; default "
+                        f"{d.compile})")  # fmt: skip
 
 
 def model_config(args: argparse.Namespace, dt_s: float, substeps: int | None = None) -> PinnConfig:
@@ -160,7 +166,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     if args.short:
         base = dataclasses.replace(base, epochs=SHORT_EPOCHS[model][args.variant])
     over: dict[str, Any] = {}
-    for name in ("epochs", "steps", "batch_size", "lr", "schedule", "w_data", "w_phys", "w_state", "patience"):
+    for name in ("epochs", "steps", "batch_size", "lr", "schedule", "w_data", "w_phys", "w_state", "patience",
+                 "compile"):
         v = getattr(args, name)
         if v is not None:
             over[name] = v

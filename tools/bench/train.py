@@ -47,7 +47,8 @@ def floor_seconds(trainer: Trainer, n_eval: int, repeats: int = 3) -> float:
     n_state = trainer.mc.n_state
     x = trainer.x.reshape(-1, n_state)
     pick = torch.as_tensor(g.integers(0, x.shape[0], n_eval))
-    xs = x[pick].clone().requires_grad_(True)
+    p0 = 3 if trainer.mc.variant == "6dof" else 0  # training integrates the state without its positions
+    xs = x[pick, p0:].clone().requires_grad_(True)
     # one command for each step's 4 x substeps evaluations (n_eval counts whole steps): the fossen model's command
     # terms (`Pinn.held`) are computed once a step in training, and so here
     per_step = 4 * trainer.mc.substeps
@@ -60,7 +61,8 @@ def floor_seconds(trainer: Trainer, n_eval: int, repeats: int = 3) -> float:
         t0 = time.perf_counter()
         terms = model.held(a[::per_step], ap[::per_step])
         held = None if terms is None else FossenField.repeat_terms(terms, per_step)  # type: ignore[arg-type]
-        rate, out = model.rate_and_output(xs, a, ap, held=held)  # type: ignore[arg-type]
+        force = trainer.tc.w_phys > 0 and trainer.mc.model == "mlp"  # as `Trainer.window_loss` asks
+        rate, out = model.rate_and_output(xs, a, ap, held=held, positions=False, force=force)  # type: ignore[arg-type]
         (rate.square().sum() + out.square().sum()).backward()
         times.append(time.perf_counter() - t0)
         model.zero_grad(set_to_none=True)
