@@ -30,7 +30,7 @@ demo: $(STAMP)
 	$(VENV)/bin/auv-plot-dataset $(OUT)/data/simulation.npz --out-dir $(OUT)/plots/simulation
 	$(VENV)/bin/auv-plot-dataset $(OUT)/data/field.npz --out-dir $(OUT)/plots/field
 	@echo "demo: datasets in $(OUT)/data, plots in $(OUT)/plots"
-	@echo "demo: training both PINN variants on a SHORT budget (two to six minutes each; see README for the full budget)"
+	@echo "demo: training both PINN variants on a SHORT budget (one to three minutes each; see README for the full budget)"
 	$(VENV)/bin/auv-train $(OUT)/data/simulation.npz --variant 6dof --short --out $(OUT)/models/pinn_6dof_short.pt
 	$(VENV)/bin/auv-eval $(OUT)/models/pinn_6dof_short.pt $(OUT)/data/simulation.npz --out-dir $(OUT)/plots/pinn_6dof_short
 	$(VENV)/bin/auv-train $(OUT)/data/field.npz --variant attitude --short --out $(OUT)/models/pinn_attitude_short.pt

@@ -63,8 +63,9 @@ from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
-# the demo's budget (--short), per model and variant
-SHORT_EPOCHS = {"fossen": {"6dof": 40, "attitude": 60}, "mlp": {"6dof": 60, "attitude": 150}}
+# the demo's budget (--short), per model and variant: the fossen attitude model's is its full 100 (65 s compiled; at 60
+# its zigzag's pitch hold was twice the MLP's)
+SHORT_EPOCHS = {"fossen": {"6dof": 40, "attitude": 100}, "mlp": {"6dof": 60, "attitude": 150}}
 # the options only the paper's network has: given without --structure, they select it
 MLP_OPTIONS = ("paper", "paper_inputs", "no_attitude_inputs", "nu_dot_from_tau")
 
@@ -347,7 +348,7 @@ def train(args: argparse.Namespace) -> int:
                                f"{tc.epochs}: nothing to train")  # fmt: skip
     kind = "the paper's network" if mc.model == "mlp" else "Fossen's structure, passive"
     print(f"auv-train: model {mc.model} ({kind}), variant {mc.variant}, {tc.epochs} epochs")
-    if args.short:
+    if args.short and tc.epochs < EPOCHS[mc.model]:
         print(f"auv-train: SHORT budget ({tc.epochs} epochs) for the demo; the model is not converged")
     t0 = time.perf_counter()
     if args.ensemble > 1:

@@ -8,7 +8,7 @@ epoch, the floor and their ratio: how much of an epoch is arithmetic, and how mu
 small sequential pieces (Python, dispatch, autograd bookkeeping). The machine is shared: the two figures are
 taken side by side, and the ratio is what to compare between runs.
 
-    auv-bench-train [--vehicle micro_auv] [--variant 6dof] [--epochs 3] [--batch-size 128]
+    auv-bench-train [--vehicle micro_auv] [--variant 6dof] [--epochs 3] [--batch-size 128] [--compile on]
 """
 
 from __future__ import annotations
@@ -69,15 +69,20 @@ def floor_seconds(trainer: Trainer, n_eval: int, repeats: int = 3) -> float:
     return statistics.median(times)
 
 
-def bench(model: str, variant: str, vehicle: str, epochs: int, batch_size: int | None) -> dict[str, float]:
-    """One row: median epoch seconds, floor seconds, their ratio, evaluations per epoch."""
+def bench(model: str, variant: str, vehicle: str, epochs: int, batch_size: int | None,
+          compile_mode: str = "on") -> dict[str, float]:  # fmt: skip
+    """One row: median epoch seconds, floor seconds, their ratio, evaluations per epoch, and the warm-up epoch's
+    seconds (with compile "on", torch.compile's first compilation is in it)."""
     profile = "simulation" if variant == "6dof" else "field"
     ds = generate(GeneratorConfig(profile=profile), load_vehicle(vehicle))
     substeps, _ = auto_substeps(ds)
     mc = PinnConfig(variant=variant, model=model, substeps=substeps, dt_s=ds.dt_s)
-    tc = TrainConfig() if batch_size is None else TrainConfig(batch_size=batch_size)
+    tc = TrainConfig(compile=compile_mode) if batch_size is None else TrainConfig(batch_size=batch_size,
+                                                                                    compile=compile_mode)
     trainer = Trainer(mc, dataclasses.replace(tc, epochs=epochs + 1), ds)
-    trainer._epoch(time.perf_counter())  # warm-up: allocator, first-call paths
+    t0 = time.perf_counter()
+    trainer._epoch(t0)  # warm-up: allocator, first-call paths, the compilation
+    first = time.perf_counter() - t0
     times = []
     for _ in range(epochs):
         t0 = time.perf_counter()
@@ -86,7 +91,7 @@ def bench(model: str, variant: str, vehicle: str, epochs: int, batch_size: int |
     n_eval = evaluations_per_epoch(trainer)
     floor = floor_seconds(trainer, n_eval)
     epoch = statistics.median(times)
-    return {"epoch_s": epoch, "floor_s": floor, "ratio": epoch / floor, "evaluations": float(n_eval),
+    return {"epoch_s": epoch, "floor_s": floor, "ratio": epoch / floor, "evaluations": float(n_eval), "first_s": first,
             "substeps": float(substeps), "batches": float(-(-len(trainer.windows) // tc.batch_size))}  # fmt: skip
 
 
@@ -100,20 +105,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--epochs", type=int_arg(1, 100), default=3, help="epochs timed per model (default: 3)")
     parser.add_argument("--batch-size", type=int_arg(1, 65536),
                         help=f"windows per Adam step (default: auv-train's, {TrainConfig().batch_size})")
+    parser.add_argument("--compile", choices=("on", "off"), default="on",
+                        help="the vector field through torch.compile, as auv-train's 100-epoch default has it "
+                             "(default: on)")
     parser.add_argument("--torch-threads", type=int_arg(1, 1024), default=1, help="torch intra-op threads (default: 1)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
 
     def body() -> int:
         torch.set_num_threads(args.torch_threads)
-        print(f"auv-bench-train: {args.vehicle} {args.variant}, auv-train defaults, median of {args.epochs} epochs, "
-              f"{torch.get_num_threads()} thread(s)")  # fmt: skip
-        print("| model | batches | sub-steps | evaluations / epoch | epoch (s) | floor (s) | epoch / floor |")
-        print("|---|---|---|---|---|---|---|")
+        print(f"auv-bench-train: {args.vehicle} {args.variant}, auv-train defaults, compile {args.compile}, median of "
+              f"{args.epochs} epochs, {torch.get_num_threads()} thread(s)")  # fmt: skip
+        print("| model | batches | sub-steps | evaluations / epoch | first epoch (s) | epoch (s) | floor (s) | "
+              "epoch / floor |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|")
         for model in args.structures:
-            r = bench(model, args.variant, args.vehicle, args.epochs, args.batch_size)
+            r = bench(model, args.variant, args.vehicle, args.epochs, args.batch_size, args.compile)
             print(f"| {model} | {r['batches']:.0f} | {r['substeps']:.0f} | {r['evaluations']:,.0f} | "
-                  f"{r['epoch_s']:.2f} | {r['floor_s']:.2f} | {r['ratio']:.1f}x |", flush=True)  # fmt: skip
+                  f"{r['first_s']:.1f} | {r['epoch_s']:.2f} | {r['floor_s']:.2f} | {r['ratio']:.1f}x |",
+                  flush=True)  # fmt: skip
         return 0
 
     return run_main(parser.prog, body)
