@@ -63,9 +63,10 @@ from tools.tasks import add_scale_args, run_tasks
 
 log = logging.getLogger(__name__)
 
-# the demo's budget (--short), per model and variant: the fossen attitude model's is its full 100 (65 s compiled; at 60
-# its zigzag's pitch hold was twice the MLP's)
-SHORT_EPOCHS = {"fossen": {"6dof": 40, "attitude": 100}, "mlp": {"6dof": 60, "attitude": 150}}
+# the demo's budget (--short), per model and variant. The fossen 6dof model at 40 epochs met the targets or missed the
+# per-trajectory median (0.896) as its spike guard happened to roll back once or twice; at 60 it meets them (130 s
+# compiled). Its attitude model's is its full 100 (60 s compiled; at 60 its zigzag's pitch hold was twice the MLP's).
+SHORT_EPOCHS = {"fossen": {"6dof": 60, "attitude": 100}, "mlp": {"6dof": 60, "attitude": 150}}
 # the options only the paper's network has: given without --structure, they select it
 MLP_OPTIONS = ("paper", "paper_inputs", "no_attitude_inputs", "nu_dot_from_tau")
 
