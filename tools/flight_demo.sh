@@ -7,7 +7,7 @@
 #
 # Settings (environment): VENV (.venv), OUT (out; everything goes to $OUT/flight), PROFILE (field), VEHICLE (remus100), FLIGHTS
 # (sysid flights, one tlog each, mission seeds 0..FLIGHTS-1; 4), FLIGHT_S (board s per flight; 300), SPEED (board
-# time per wall time; 10), TEST (flights in the test split; 1), SEGMENT_S (trajectory length, s; 120), TRAIN_ARGS
+# time per wall time; 5: at 10 a loaded machine's PID runtime skipped ticks and the board's failsafe fired), TEST (flights in the test split; 1), SEGMENT_S (trajectory length, s; 120), TRAIN_ARGS
 # (--short), CLOSED_LOOP_S (board s of the closed loop; 120), BOARD_DEPTH_M (depth the plant starts at; 20).
 set -euo pipefail
 
@@ -16,7 +16,7 @@ DIR=${OUT:-out}/flight
 VEHICLE=${VEHICLE:-remus100}
 FLIGHTS=${FLIGHTS:-4}
 FLIGHT_S=${FLIGHT_S:-300}
-SPEED=${SPEED:-10}
+SPEED=${SPEED:-5}
 TEST=${TEST:-1}
 SEGMENT_S=${SEGMENT_S:-120}
 TRAIN_ARGS=${TRAIN_ARGS:---short}
