@@ -113,12 +113,6 @@ def _coriolis_tensor(n: int) -> Tensor:
     return t.reshape(n, n * n)
 
 
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    """(B, 3) a × b, from the cyclic shifts (a_{i+1} b_{i+2} − a_{i+2} b_{i+1}; fewer graph nodes than six products
-    of components, and no index tensors built at each call)."""
-    return torch.roll(a, -1, 1) * torch.roll(b, 1, 1) - torch.roll(a, 1, 1) * torch.roll(b, -1, 1)
-
-
 def _skew(a: Tensor) -> Tensor:
     """S(a), (B, 3, 3): S(a) b = a × b."""
     zero = torch.zeros_like(a[:, 0])
