@@ -19,9 +19,10 @@ The metadata (ONNX metadata_props, strings; JSON where structured) describes the
 Verification (on by default) runs each file on onnxruntime against the torch model on random inputs and, when a
 dataset is given (--dataset; a checkpoint records no path), on recorded states and actions too, and fails beyond
 a relative error of 1e-5 (the largest absolute difference of each output component over the largest magnitude of
-that component). A rollout beyond it still passes if onnxruntime is, element by element, as close to the float64
-rollout of the same model as torch's own fp32 rollout is (`within_fp32_rounding`): over H steps the network
-amplifies fp32 rounding, and two fp32 evaluation orders then part by more.
+that component). A file beyond it still passes if onnxruntime is, element by element, as close to the float64
+result of the same model as torch's own fp32 one is (`within_fp32_rounding`): over a rollout's H steps the network
+amplifies fp32 rounding, and the structured field's ν̇ = (τ − D ν − C ν − g) / M subtracts terms larger than
+itself, so two fp32 evaluation orders then part by more.
 
 Both files are written beside their targets and moved into place together only when both are complete and
 verified: a failed export leaves the files already there as they were.
@@ -465,19 +466,22 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
         cases = rollout_cases(pinn, cfg.horizon, cfg.verify_samples, cfg.seed, recorded)
         reference = RolloutGraph(pinn, cfg.horizon, with_states=True)
         names = ["costs", "states"] if cfg.with_states else ["costs"]
-    exact = RolloutGraph(copy.deepcopy(pinn).double(), cfg.horizon, with_states=True).double() if kind == "rollout" \
-        else None  # fmt: skip
+    # the float64 arbiter: the same model in float64 (a rollout's fp32 rounding grows over its H steps; a single
+    # evaluation of the structured field subtracts terms larger than its ν̇, τ − D ν − C ν − g, so two fp32 orders
+    # of it part by more than rtol of ν̇'s scale too)
+    exact: torch.nn.Module = (RolloutGraph(copy.deepcopy(pinn).double(), cfg.horizon, with_states=True)
+                              if kind == "rollout" else DynamicsGraph(copy.deepcopy(pinn).double())).double()
     results, exact_results = [], []
     for case in cases:
         got = sess.run(["costs", "states"] if kind == "rollout" else names, case.feeds)
         feeds = [torch.as_tensor(case.feeds[i.name]) for i in sess.get_inputs()]
         with torch.no_grad():
-            want = reference(*feeds)
-            want64 = [w.numpy() for w in exact(*(f.double() for f in feeds))] if exact else None
+            want, want64 = reference(*feeds), exact(*(f.double() for f in feeds))
         want = [w.numpy() for w in ((want,) if isinstance(want, torch.Tensor) else want)]
-        if want64 is not None:
+        want64 = [w.numpy() for w in ((want64,) if isinstance(want64, torch.Tensor) else want64)]
+        if kind == "rollout":
             got, want, want64 = _regular_samples(case.label, path, pinn, got, want, want64)
-            exact_results.append(want64[: len(names)])
+        exact_results.append(want64[: len(names)])
         results.append((case.label, got[: len(names)], want[: len(names)]))
     # each component's scale over all cases, so that a batch of one is not judged against its own tiny values
     scales = [np.max([component_scale(r[2][j]) for r in results], 0) for j in range(len(names))]
@@ -488,10 +492,11 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
     if errors[worst] <= cfg.rtol:
         return errors
     if exact_results:
-        # A rollout of H steps through the network amplifies fp32 rounding: torch's own fp32 rollout can be
-        # further than rtol from the exact (float64) one, and then two fp32 evaluation orders differ by more than
-        # rtol too. The graph passes if, element by element, it is as close to the float64 rollout as torch's
-        # fp32 rollout is (within_fp32_rounding): as exact as fp32 allows here.
+        # A rollout of H steps through the network amplifies fp32 rounding (and a structured field's evaluation
+        # cancels large terms): torch's own fp32 result can be further than rtol from the exact (float64) one, and
+        # then two fp32 evaluation orders differ by more than rtol too. The graph passes if, element by element, it
+        # is as close to the float64 result as torch's fp32 one is (within_fp32_rounding): as exact as fp32
+        # allows here.
         ort64, torch64, ok = {}, {}, True
         for (label, got, want), w64 in zip(results, exact_results, strict=True):
             for j, name in enumerate(names):

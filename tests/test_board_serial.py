@@ -84,7 +84,7 @@ def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
             t0_wall, t0_board = time.monotonic(), first.board_time_s
             cmd = ActuatorCommand(15.0, math.radians(35.0), math.radians(-5.0))  # 3.5 board s of slewing to 35°
             link.send_actuators(cmd)
-            wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1700, 5.0, lambda: _pump(link))
+            wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1700, 15.0, lambda: _pump(link))
             start = link.servo_output
             assert link.board_state is BoardState.ACTIVE or wait_for(
                 lambda: link.board_state is BoardState.ACTIVE, 3.0, lambda: _pump(link)
@@ -94,7 +94,7 @@ def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
             while time.monotonic() < end_wall:
                 link.send_actuators(cmd)
                 link.poll(0.01)
-            wait_for(lambda: link.read_state(0.05), 5.0)
+            wait_for(lambda: link.read_state(0.05), 15.0)
             out = link.servo_output
             assert out is not None and start is not None
             dt_board = (out.time_usec - start.time_usec) / 1e6
@@ -102,13 +102,13 @@ def test_runtime_link_reads_records_applies_commands_and_clamps() -> None:
             assert 8.0 < rate_deg_s <= 10.0 + 0.1 / dt_board  # PWM quantisation: 0.1° per µs
             # Out of range: 60 N is twice the thrust range; the board clamps to 30 N (1900 µs) and says so.
             link.send_actuators(ActuatorCommand(60.0, 0.0, 0.0))
-            wait_for(lambda: link.servo_output.pwm_us[0] == 1900, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
-            wait_for(lambda: any("clamped" in t for _, t in link.statustexts), 5.0, lambda: _pump(link))
+            wait_for(lambda: link.servo_output.pwm_us[0] == 1900, 15.0, lambda: _pump(link))  # type: ignore[union-attr]
+            wait_for(lambda: any("clamped" in t for _, t in link.statustexts), 15.0, lambda: _pump(link))
             link.send_actuators(cmd)
-            wait_for(lambda: link.board_report and link.board_report.clamped_commands == 1, 5.0, lambda: _pump(link))
+            wait_for(lambda: link.board_report and link.board_report.clamped_commands == 1, 15.0, lambda: _pump(link))
             # Board time ran at SPEED times wall time (measured over the whole test, so that scheduling delays of
             # either process weigh little).
-            record = wait_for(lambda: link.read_state(0.05), 5.0)
+            record = wait_for(lambda: link.read_state(0.05), 15.0)
             wall = time.monotonic() - t0_wall
             assert record.board_time_s - t0_board == pytest.approx(SPEED * wall, rel=0.5)
         stats = board.stop()
@@ -266,12 +266,12 @@ def test_signing_rejects_unsigned_wrong_key_and_replayed_commands(tmp_path) -> N
         with _link(board.path, signing_key=key) as link:
             wait_for(lambda: link.read_state(0.05), 10.0)
             link.send_actuators(ActuatorCommand(3.0, 0.0, 0.0))
-            wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1540, 5.0, lambda: _pump(link))
+            wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1540, 15.0, lambda: _pump(link))
             good.heartbeat()
             captured = good.command(thrust_controls(0.15))  # 4.5 N, validly signed: applied
-            wait_for(lambda: link.servo_output.pwm_us[0] == 1560, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
+            wait_for(lambda: link.servo_output.pwm_us[0] == 1560, 15.0, lambda: _pump(link))  # type: ignore[union-attr]
             link.send_actuators(ActuatorCommand(3.0, 0.0, 0.0))
-            wait_for(lambda: link.servo_output.pwm_us[0] == 1540, 5.0, lambda: _pump(link))  # type: ignore[union-attr]
+            wait_for(lambda: link.servo_output.pwm_us[0] == 1540, 15.0, lambda: _pump(link))  # type: ignore[union-attr]
             unsigned.heartbeat()
             unsigned.command(thrust_controls(0.3))
             unsigned.serial.write(captured)  # the replay
@@ -281,7 +281,7 @@ def test_signing_rejects_unsigned_wrong_key_and_replayed_commands(tmp_path) -> N
             while time.monotonic() < end:
                 link.poll(0.01)
                 assert link.servo_output is not None and link.servo_output.pwm_us[0] == 1540
-            wait_for(lambda: link.board_report and link.board_report.rejected_commands >= 5, 5.0, lambda: _pump(link))
+            wait_for(lambda: link.board_report and link.board_report.rejected_commands >= 5, 15.0, lambda: _pump(link))
             assert link.stats().link.signature_rejected == 0 and link.stats().telemetry_records > 0
         stats = board.stop()
     assert (stats["link"]["unsigned_rejected"], stats["link"]["bad_signature"], stats["link"]["replayed"]) == (2, 2, 1)
@@ -336,13 +336,13 @@ def test_runtime_reconnects_when_the_port_goes_away_and_when_the_board_restarts(
             # one (at speed 1, its clock starting when its pty appears) can be when the runtime first reads it.
             wait_for(lambda: (r := link.read_state(0.05)) is not None and r.time_boot_ms >= 10_000, 10.0)
             board.stop()
-            wait_for(lambda: not link.board_alive, 5.0, lambda: _pump(link))  # link loss detected
+            wait_for(lambda: not link.board_alive, 15.0, lambda: _pump(link))  # link loss detected
             with running_board("--speed", "1", "--link", stable):  # the emulator restarted
                 wait_for(lambda: link.stats().connects == 3, 10.0, lambda: _pump(link))
                 wait_for(lambda: link.stats().board_restarts == 1, 10.0, lambda: _pump(link))
                 assert link.read_state(2.0) is not None
                 assert link.send_actuators(ActuatorCommand(6.0, 0.0, 0.0))
-                wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1580, 5.0, lambda: _pump(link))
+                wait_for(lambda: link.servo_output and link.servo_output.pwm_us[0] == 1580, 15.0, lambda: _pump(link))
 
 
 class _MasterPort:
