@@ -174,7 +174,7 @@ def test_runtime_signs_its_commands_when_the_board_requires_it(tmp_path: Path) -
     daemon = [sys.executable, "-m", "runtime.daemon", str(model), "--variant", "attitude", "--duration", "5",
               "--samples", "50"]  # fmt: skip
     for signed in (True, False):
-        with running_board("--profile", "field", "--speed", "10", "--signing-key", str(key)) as board:
+        with running_board("--profile", "field", "--speed", "5", "--signing-key", str(key)) as board:
             run = subprocess.run([*daemon, "--port", board.path, *(["--signing-key", str(key)] if signed else [])],
                                  capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip
             stats = board.stop()
