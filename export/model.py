@@ -270,7 +270,7 @@ class Pinn(nn.Module):
     # -- features, vector field, step ----------------------------------------------------------------------------
     @staticmethod
     def _trig(att: Tensor) -> Tensor:
-        """(B, 4) sin φ, cos φ, sin θ, cos θ of (B, >= 2) attitudes (φ, θ, …), in one operation."""
+        """(B, 4) sin φ, cos φ, sin θ, cos θ of (B, >= 2) attitudes (φ, θ, …): one sine and one cosine of both."""
         both = att[:, 0:2]
         return torch.stack([torch.sin(both), torch.cos(both)], -1).reshape(-1, 4)
 
