@@ -588,14 +588,20 @@ def test_a_recorded_board_flight_imports(tmp_path: Path) -> None:
     with running_board("--profile", "field", "--speed", str(speed)) as board, RawClient(board.path) as client, \
             TlogWriter(path) as tlog:  # fmt: skip
 
-        def pump(wall_s: float) -> None:
-            """Read for wall_s, logging each frame as it arrives (the log's clock: wall time, as MAVProxy's)."""
-            end = time.monotonic() + wall_s
-            while (left := end - time.monotonic()) > 0:
+        board_ms = [0]
+
+        def pump(board_s: float) -> None:
+            """Read until board_s of board time passed (the board's ATTITUDE stamps; a loaded machine slows the
+            board, not this schedule), logging each frame as it arrives (the log's clock: wall time, as MAVProxy's)."""
+            until_ms = board_ms[0] + 1000 * board_s
+            cap = time.monotonic() + 30.0
+            while board_ms[0] < until_ms and (left := cap - time.monotonic()) > 0:
                 if select.select([client.serial.fileno()], [], [], left)[0]:
                     for msg in client.mav.parse_buffer(client.serial.read(max(1, client.serial.in_waiting))) or []:
                         if msg.get_type() != "BAD_DATA":
                             tlog.write(bytes(msg.get_msgbuf()))
+                        if msg.get_type() == "ATTITUDE":
+                            board_ms[0] = max(board_ms[0], msg.time_boot_ms)
 
         def fly(n_commands: int, j0: int) -> None:
             for j in range(j0, j0 + n_commands):
@@ -604,14 +610,14 @@ def test_a_recorded_board_flight_imports(tmp_path: Path) -> None:
                 controls = [0.0, -0.3, 0.2 * math.sin(0.5 * j), 0.6, 0.0, 0.0, 0.0, 0.0]
                 tlog.write(client.command(controls))
                 sent.append(controls)
-                pump(1.0 / speed)
+                pump(1.0)
 
         tlog.write(client.heartbeat())
-        pump(0.2)
+        pump(2.0)
         fly(14, 0)
         for _ in range(6):  # 6 board s without a command: the board fails safe after 3
             tlog.write(client.heartbeat())
-            pump(1.0 / speed)
+            pump(1.0)
         fly(14, 100)
         stats = board.stop()
     assert stats["failsafe_entries"] >= 1

@@ -3,6 +3,8 @@ the benchmark prints one table."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -75,6 +77,31 @@ def test_bench_prints_one_table(monkeypatch, capsys, tmp_path):
     for split, structure in (("as generated", "mlp"), ("out of envelope", "fossen")):
         assert f"| micro_auv | {split} | 6dof | {structure} | no-floor | 0 |" in out
     assert "4 trainings of 1 epochs" in out
+
+
+def test_a_grid_with_rows_resumes_where_it_stopped(monkeypatch, capsys, tmp_path):
+    def tiny(vehicle, seed):
+        cfg = GeneratorConfig(n_trajectories=5, duration_s=15.0, n_train=3, n_val=0, seed=seed)
+        return {"6dof": generate(cfg, vehicle)}
+
+    monkeypatch.setattr(bench, "datasets", tiny)
+    rows = tmp_path / "grid.jsonl"
+    argv = ["--vehicles", "micro_auv", "--plant-variants", "0", "--model-variants", "6dof", "--epochs", "1",
+            "--structures", "mlp", "--rows", str(rows)]  # fmt: skip
+    assert bench.main(argv) == 0
+    first = capsys.readouterr().out
+    assert len(rows.read_text().splitlines()) == 1 and "1 trained in" in first
+    trained = []
+    cell = json.loads(rows.read_text())
+    monkeypatch.setattr(bench, "train_cell", lambda **kw: trained.append(kw) or dict(cell))
+    assert bench.main([*argv, "--seeds", "2"]) == 0  # seed 0 is on file: only seed 1 trains
+    out = capsys.readouterr().out
+    assert [kw["seed"] for kw in trained] == [1] and "1 of 2 cells already in" in out
+    assert first.splitlines()[-1] in out  # the finished cell's row, from the file
+    rows.write_text(rows.read_text() + "{not json\n")
+    assert bench.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--rows {rows}: line 3 is not JSON" in err, err
 
 
 def test_the_envelope_split_tests_on_the_faster_runs():

@@ -118,9 +118,8 @@ def test_a_restart_mid_mission_resumes_from_the_reported_fins(tmp_path: Path) ->
 def test_the_pid_flies_the_sysid_mission_without_a_model(tmp_path: Path) -> None:
     log = tmp_path / "sysid.csv"
     remus = builtin("remus100").actuators
-    # the board's command timeout well above a busy CPU's stall (3 board s is 0.3 wall s at --speed 10)
-    with running_board("--profile", "field", "--speed", "10", "--vehicle", "remus100", "--failsafe-timeout",
-                       "20") as board:  # fmt: skip
+    # in lockstep: each control tick waits for the daemon's command, so a busy CPU costs it no tick
+    with running_board("--profile", "field", "--lockstep", "--speed", "10", "--vehicle", "remus100") as board:
         run = subprocess.run([*DAEMON, "--controller", "pid", "--vehicle", "remus100", "--mission", "sysid",
                               "--port", board.path, "--duration", "60", "--log", str(log)],
                              capture_output=True, text=True, timeout=120, cwd=ROOT)  # fmt: skip

@@ -25,9 +25,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import json
 import logging
+import os
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -159,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--time-per-cell", type=float_arg(0), default=0.0,
                         help="stop each training after this many seconds (0: no limit)")
     parser.add_argument("--out", help="also write the table to this Markdown file (default: none)")
+    parser.add_argument("--rows", help="a JSON-lines file of finished cells: each cell is appended as it ends, and "
+                                       "cells already there (same labels, epochs and data seed) are not trained "
+                                       "again, so a grid stopped part way resumes (default: none)")
     add_scale_args(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
@@ -166,14 +172,48 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(parser.prog, lambda: run(args))
 
 
+_KEY = ("vehicle", "split", "variant", "structure", "guards", "seed", "epochs", "data_seed")
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The finished cells of a --rows file (none when it does not exist). Raises ValueError naming the line of a
+    malformed one."""
+    if not path.exists():
+        return []
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--rows {path}: line {n} is not JSON ({exc.msg})") from None
+        if not isinstance(row, dict) or any(k not in row for k in (*_KEY, "pooled")):
+            raise ValueError(f"--rows {path}: line {n} is not a cell of this benchmark (needs {', '.join(_KEY)})")
+        rows.append(row)
+    return rows
+
+
+def append_row(path: Path, row: dict[str, Any]) -> None:
+    """One finished cell on disk at once (a killed run loses only the cells still training)."""
+    with open(path, "a") as fh:
+        fh.write(json.dumps(row) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
 def run(args: argparse.Namespace) -> int:
     out = check_output_file(args.out) if args.out else None
+    rows_path = check_output_file(args.rows, "--rows") if args.rows else None
+    done = {tuple(r[k] for k in _KEY): r for r in read_rows(rows_path)} if rows_path else {}
     seeds, epochs, n_plants = (3, 300, 3) if args.full else (args.seeds, args.epochs, args.plant_variants)
     ablation = args.ablation is not None
     guards = {k: ABLATION[k] for k in (args.ablation or ABLATION)} if ablation else {"default": {}}
     variants = ["6dof"] if ablation else args.model_variants
     t0 = time.perf_counter()
-    calls, labels = [], []
+    calls: list[dict[str, Any]] = []
+    labels: list[dict[str, Any]] = []
+    cells: list[int | dict[str, Any]] = []  # per cell in the table's order: a finished row, or its index in calls
     for vehicle in vehicles(args.vehicles, n_plants):
         print(f"auv-bench-robustness: generating {vehicle.name}'s datasets (seed {args.data_seed})", flush=True)
         data = datasets(vehicle, args.data_seed)
@@ -184,15 +224,33 @@ def run(args: argparse.Namespace) -> int:
                 if args.time_per_cell > 0:
                     over = {**over, "time_budget_s": args.time_per_cell}
                 for seed in range(seeds):
+                    lab = {"vehicle": vehicle.name, "split": split, "variant": variant, "structure": structure,
+                           "guards": label, "seed": seed, "epochs": epochs, "data_seed": args.data_seed}
+                    key = tuple(lab[k] for k in _KEY)
+                    if key in done:
+                        cells.append(done[key])
+                        continue
+                    cells.append(len(calls))
                     calls.append({"ds": ds, "variant": variant, "seed": seed, "epochs": epochs, "overrides": over,
                                   "structure": structure})  # fmt: skip
-                    labels.append({"vehicle": vehicle.name, "split": split, "variant": variant,
-                                   "structure": structure, "guards": label, "seed": seed})  # fmt: skip
+                    labels.append(lab)
+    if done:
+        print(f"auv-bench-robustness: {len(cells) - len(calls)} of {len(cells)} cells already in {rows_path}; "
+              f"training {len(calls)}", flush=True)
+
+    def finished(i: int, r: dict[str, Any]) -> None:
+        row = {**r, **labels[i]}
+        if rows_path is not None:
+            append_row(rows_path, row)
+        print(table([row]).splitlines()[-1], flush=True)
+
     results = run_tasks(train_cell, calls, workers=args.workers, ray_address=args.ray_address, what="cells",
-                        on_result=lambda i, r: print(table([{**r, **labels[i]}]).splitlines()[-1], flush=True))
-    rows: list[dict[str, Any]] = [{**r, **lab} for r, lab in zip(results, labels, strict=True)]
+                        on_result=finished)
+    new_rows = [{**r, **lab} for r, lab in zip(results, labels, strict=True)]
+    rows: list[dict[str, Any]] = [c if isinstance(c, dict) else new_rows[c] for c in cells]
     text = table(rows)
-    print(f"\n{len(rows)} trainings of {epochs} epochs in {time.perf_counter() - t0:.0f} s:\n{text}")
+    print(f"\n{len(rows)} trainings of {epochs} epochs ({len(calls)} trained in {time.perf_counter() - t0:.0f} s):"
+          f"\n{text}")
     if out is not None:
         with atomic_output(out) as tmp:
             tmp.write_text(text + "\n")
