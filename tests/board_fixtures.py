@@ -127,6 +127,16 @@ class RawClient:
         return out
 
 
+    def receive_until(self, done: Callable[[list[Any]], bool], timeout_s: float,
+                      types: set[str] | None = None) -> list[Any]:  # fmt: skip
+        """Good messages read until done(all read so far) or timeout_s (wall): what a loaded machine delays."""
+        out: list[Any] = []
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not done(out):
+            out += self.receive(min(0.1, max(0.0, end - time.monotonic())), types)
+        return out
+
+
 def thrust_controls(normalised: float) -> list[float]:
     """The 8 controls of a thrust-only command (controls[3] is thrust)."""
     return [0.0, 0.0, 0.0, normalised, 0.0, 0.0, 0.0, 0.0]

@@ -208,7 +208,9 @@ def test_failsafe_when_the_controller_falls_silent() -> None:
             assert critical_wall is not None, "no failsafe after the controller fell silent"
             assert 0.9 * timeout_s <= critical_wall - silent_wall <= timeout_s + 1.0
             client.command(thrust_controls(0.5))  # refused: after the silence only a HEARTBEAT makes it live again
-            texts += [m.text for m in client.receive(0.3, {"STATUSTEXT"})]
+            refused = "cmd from 1/191 rejected: no heartbeat"
+            texts += [m.text for m in client.receive_until(lambda seen: any(m.text == refused for m in seen), 15.0,
+                                                           {"STATUSTEXT"})]  # fmt: skip
         stats = board.stop()
     assert stats["failsafe_entries"] == 1 and stats["commands_applied"] >= 10 and stats["state"] == "FAILSAFE"
     assert stats["rejected"]["NO_HEARTBEAT"] == 1
@@ -230,7 +232,14 @@ def test_bad_input_is_rejected_counted_and_never_applied(tmp_path) -> None:  # t
             client.command(thrust_controls(0.2))  # valid: 6 N, PWM 1580
             client.command(thrust_controls(math.nan))
             client.command([0.0, math.inf, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0])
-            seen = client.receive(1.0, {"SERVO_OUTPUT_RAW", "STATUSTEXT"})
+            kinds = {"SERVO_OUTPUT_RAW", "STATUSTEXT"}
+
+            def reported(seen: list) -> bool:  # type: ignore[type-arg]
+                texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]
+                return any("non-finite" in t for t in texts) and any("rejected" in t for t in texts)
+
+            seen = client.receive_until(reported, 15.0, kinds)
+            seen += client.receive(0.3, kinds)  # and what came after the last rejection
         stats = board.stop()
     thrust_pwm = {m.servo4_raw for m in seen if m.get_type() == "SERVO_OUTPUT_RAW"}
     texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]

@@ -69,7 +69,7 @@ def test_bench_prints_one_table(monkeypatch, capsys, tmp_path):
             "--structures", "mlp", "--out", str(tmp_path / "t.md")]  # fmt: skip
     assert bench.main(argv) == 0
     out = capsys.readouterr().out
-    assert "| micro_auv | as generated | 6dof | mlp | default | 0 | 2 |" in out and "| micro_auv-p0 | as gen" in out
+    assert "| micro_auv | as generated | 6dof | mlp | default | 0 | 1 | 2 |" in out and "| micro_auv-p0 | as gen" in out
     assert "2 trainings of 1 epochs" in out and (tmp_path / "t.md").read_text().count("\n") == 4
     assert bench.main(["--ablation", "no-floor", "--vehicles", "micro_auv", "--plant-variants", "0",
                        "--epochs", "1", "--envelope"]) == 0  # fmt: skip

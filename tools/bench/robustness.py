@@ -17,7 +17,8 @@ the speeds the model was trained on.
 
 `--ablation` trains instead each guard turned off in turn (6dof only), on the same vehicles and seeds.
 The defaults are a quick look (1 seed, 30 epochs, 1 plant variant); `--full` is the targets' budget (3 seeds,
-300 epochs, 3 plant variants): 30 trainings of the default 300 epochs, hours on a CPU.
+each model's default epochs — `auv-train`'s: 100 fossen, 300 mlp — 3 plant variants): hours on a CPU. With
+`--rows FILE` each finished cell is appended to FILE as it ends and a rerun trains only the cells not there.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ import torch
 
 from export.evaluation import compare_envelope, evaluate, noise_levels, score
 from export.model import MODELS
-from export.training import TrainConfig, trajectories
+from export.training import EPOCHS, TrainConfig, trajectories
 from runtime.core.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
 from runtime.core.dataset import Dataset
 from runtime.core.vehicle import Vehicle, builtin, builtin_vehicles
@@ -123,14 +124,14 @@ def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dic
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| vehicle | split | variant | model | guards | seed | RK4 sub-steps | pooled R² | per-traj median | "
+    lines = ["| vehicle | split | variant | model | guards | seed | epochs | RK4 sub-steps | pooled R² | per-traj median | "
              "per-traj mean | pooled vs true rates | ran away | out of envelope | rollbacks | early grad norm | "
              "train time |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         true = f"{r['pooled_true']:.3f}" if "pooled_true" in r else "—"
         lines.append(f"| {r['vehicle']} | {r['split']} | {r['variant']} | {r['structure']} | {r['guards']} | "
-                     f"{r['seed']} | {r['substeps']} | "
+                     f"{r['seed']} | {r['epochs']} | {r['substeps']} | "
                      f"{r['pooled']:.3f} | {r['median']:.3f} | {r['mean']:.3f} | {true} | {r['ran_away']} of "
                      f"{r['n_test']} | {r['out_of_envelope']} | {r['rollbacks']} | {r['grad_norm']:.0f} | "
                      f"{r['train_s']:.0f} s |")  # fmt: skip
@@ -152,9 +153,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="add the out-of-envelope split per vehicle and variant (slower half of the runs by "
                              "thrust trains, faster half tests)")
     parser.add_argument("--seeds", type=int_arg(1, 100), default=1, help="training seeds per cell (0, 1, …)")
-    parser.add_argument("--epochs", type=int_arg(1, 1_000_000), default=30, help="epochs per training")
+    parser.add_argument("--epochs", type=int_arg(1, 1_000_000),
+                        help="epochs per training (default 30; with --full each model's auv-train default)")
     parser.add_argument("--full", action="store_true",
-                        help="the targets' budget: 3 seeds, 300 epochs, 3 plant variants (overrides the three)")
+                        help="the targets' budget: 3 seeds, each model's default epochs (fossen 100, mlp 300), "
+                             "3 plant variants (overrides --seeds and --plant-variants)")
     parser.add_argument("--ablation", nargs="*", choices=sorted(ABLATION),
                         help="train these rows instead (6dof only; none named: all): each guard off in turn, "
                              "no-guards all four off, warmup a horizon warm-up over a third of the epochs")
@@ -206,7 +209,13 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_file(args.out) if args.out else None
     rows_path = check_output_file(args.rows, "--rows") if args.rows else None
     done = {tuple(r[k] for k in _KEY): r for r in read_rows(rows_path)} if rows_path else {}
-    seeds, epochs, n_plants = (3, 300, 3) if args.full else (args.seeds, args.epochs, args.plant_variants)
+    seeds, n_plants = (3, 3) if args.full else (args.seeds, args.plant_variants)
+
+    def epochs_of(structure: str) -> int:
+        if args.epochs is not None:
+            return int(args.epochs)
+        return EPOCHS[structure] if args.full else 30
+
     ablation = args.ablation is not None
     guards = {k: ABLATION[k] for k in (args.ablation or ABLATION)} if ablation else {"default": {}}
     variants = ["6dof"] if ablation else args.model_variants
@@ -220,6 +229,7 @@ def run(args: argparse.Namespace) -> int:
         splits = ("as generated", "out of envelope") if args.envelope else ("as generated",)
         for split, variant, structure in itertools.product(splits, variants, args.structures):
             ds = data[variant] if split == "as generated" else envelope_split(data[variant])
+            epochs = epochs_of(structure)
             for label, over in guards.items():
                 if args.time_per_cell > 0:
                     over = {**over, "time_budget_s": args.time_per_cell}
@@ -249,7 +259,8 @@ def run(args: argparse.Namespace) -> int:
     new_rows = [{**r, **lab} for r, lab in zip(results, labels, strict=True)]
     rows: list[dict[str, Any]] = [c if isinstance(c, dict) else new_rows[c] for c in cells]
     text = table(rows)
-    print(f"\n{len(rows)} trainings of {epochs} epochs ({len(calls)} trained in {time.perf_counter() - t0:.0f} s):"
+    budget = "/".join(sorted({f"{r['epochs']}" for r in rows}))
+    print(f"\n{len(rows)} trainings of {budget} epochs ({len(calls)} trained in {time.perf_counter() - t0:.0f} s):"
           f"\n{text}")
     if out is not None:
         with atomic_output(out) as tmp:
