@@ -329,6 +329,22 @@ def test_the_link_budget_fits_a_115200_line() -> None:
     assert "| **board -> runtime, total** | at 115200 baud (11520 B/s)" in budget_table()
 
 
+def test_the_line_carries_a_board_steps_bytes_when_the_board_clock_jumps() -> None:
+    """Line time follows board time: a lockstep board steps many plant ticks in a moment of wall time, and each
+    step's telemetry must cross at once (the wall-time burst alone, 5 ms of bytes, held it back and dropped frames)."""
+    rate = line_bytes_per_s(115200)
+    pacer = board_emulator.LinePacer(rate)
+    board = [0.0]
+    pacer.board_clock = lambda: board[0]
+    pacer.spend(pacer.allowance())
+    board[0] += 0.05  # one plant step of board time, no wall time to speak of
+    assert pacer.allowance() >= 0.05 * rate - 1
+    pacer.spend(pacer.allowance())
+    assert pacer.allowance() < 0.05 * rate / 2  # what is spent is gone: the wall clock alone refills slowly
+    board[0] = 0.0  # a board clock that went back (a restart) gives nothing extra
+    assert pacer.allowance() <= pacer.burst
+
+
 def _paced_run(baud: int, flood: bool) -> tuple[dict, list[Any], float]:
     """A client that heartbeats and commands (as fast as it can write, with flood) for 2 wall s at --speed 2;
     (the board's statistics, what the client received, the board seconds it covered)."""

@@ -49,7 +49,7 @@ def daemon(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[
 def test_sysid_flights_import_train_export_and_fly_mppi_on_the_remus(tmp_path: Path) -> None:
     tlogs = [tmp_path / f"sysid_{k}.tlog" for k in range(2)]
     sent = 0
-    with board_at_depth("--profile", "field", "--vehicle", "remus100", "--speed", str(SPEED)) as board:
+    with board_at_depth("--profile", "field", "--vehicle", "remus100", "--lockstep") as board:
         for seed, tlog in enumerate(tlogs):  # two flights, two segments: one to train on, one to test
             config = tmp_path / f"sysid_{seed}.toml"
             config.write_text(f"[mission]\nseed = {seed}\n")
@@ -61,6 +61,7 @@ def test_sysid_flights_import_train_export_and_fly_mppi_on_the_remus(tmp_path: P
             sent += summary["commands_sent"]
         stats = board.stop()
     assert stats["commands_applied"] == sent  # every command the runtimes sent, a step a board second
+    assert stats["link"]["tx_dropped"] == 0  # in lockstep the line carries each tick's telemetry whole
 
     data = tmp_path / "flight.npz"
     assert import_log.main([*map(str, tlogs), "--vehicle", "remus100", "--out", str(data), "--val", "0", "--test",
@@ -88,7 +89,7 @@ def test_sysid_flights_import_train_export_and_fly_mppi_on_the_remus(tmp_path: P
 
     log = tmp_path / "mppi.csv"
     limits = REMUS.actuators
-    with running_board("--profile", "field", "--vehicle", "remus100", "--speed", "2") as board:
+    with running_board("--profile", "field", "--vehicle", "remus100", "--lockstep") as board:
         run = daemon(str(model), "--port", board.path, "--mission", "zigzag", "--duration", "10", "--samples", "100",
                      "--log", str(log))  # fmt: skip
         stats = board.stop()
@@ -108,7 +109,7 @@ def test_dvl_flights_import_train_a_6dof_model_scored_against_the_truth_and_fly_
     the truth → auv-export → MPPI on the board's dvl profile."""
     tlogs = [tmp_path / f"sysid_{k}.tlog" for k in range(2)]
     truth = tmp_path / "truth.csv"
-    with board_at_depth("--profile", "dvl", "--speed", str(SPEED), "--truth-log", str(truth)) as board:
+    with board_at_depth("--profile", "dvl", "--lockstep", "--truth-log", str(truth)) as board:
         for seed, tlog in enumerate(tlogs):
             config = tmp_path / f"sysid_{seed}.toml"
             config.write_text(f"[mission]\nseed = {seed}\n")
@@ -136,7 +137,7 @@ def test_dvl_flights_import_train_a_6dof_model_scored_against_the_truth_and_fly_
     assert export_main([str(ckpt), "--dataset", str(data), "--out-dir", str(tmp_path), "--horizon", "10"]) == 0
     model = tmp_path / "flight_6dof.rollout.onnx"
     log = tmp_path / "mppi.csv"
-    with board_at_depth("--profile", "dvl", "--speed", "2") as board:
+    with board_at_depth("--profile", "dvl", "--lockstep") as board:
         run = daemon(str(model), "--port", board.path, "--mission", "steps", "--duration", "10", "--samples", "100",
                      "--log", str(log))  # fmt: skip
         stats = board.stop()

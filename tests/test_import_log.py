@@ -67,7 +67,8 @@ class Flight:
     servo: bool = True
     servo_shift: int = 0  # SERVO_OUTPUT_RAW on channels shifted by this many
     pwm: dict[float, float] = field(default_factory=dict)  # flight time -> elevator PWM written instead
-    bad: dict[float, str] = field(default_factory=dict)  # flight time -> "roll nan", "depth above", "command 1.5"
+    # flight time -> "roll nan", "depth above", "command 1.5", "attitude resent", "attitude repeated"
+    bad: dict[float, str] = field(default_factory=dict)
     seed: int = 0
     # a DVL at 5 Hz: "lpn" (LOCAL_POSITION_NED, NED velocities as ArduSub sends them), "odometry" (body frame),
     # "odometry-frame" (ODOMETRY velocities in a frame that is neither body nor NED); "" none
@@ -126,8 +127,12 @@ def write_flight(path: Path, vehicle: Vehicle, f: Flight) -> Path:
                                                       x[6], [1, 0, 0, 0], *v_body, *x[3:6], [math.nan] + [0] * 20,
                                                       [math.nan] + [0] * 20, 0, 0, 100), t)  # fmt: skip
             if f.attitude:
-                send(board, board.attitude_encode(ms, x[0], x[1], (x[2] + math.pi) % (2 * math.pi) - math.pi,
-                                                  *x[3:6]), t)  # fmt: skip
+                att = (x[0], x[1], (x[2] + math.pi) % (2 * math.pi) - math.pi, *x[3:6])
+                send(board, board.attitude_encode(ms, *att), t)
+                if bad == "attitude resent":  # as a lockstep board re-sends a tick's telemetry while it waits
+                    send(board, board.attitude_encode(ms, *att), t)
+                if bad == "attitude repeated":  # the same board time, another reading: one of them is wrong
+                    send(board, board.attitude_encode(ms, att[0] + 0.1, *att[1:]), t)
             pressure = pressure_hpa_from_depth(x[6])
             send(board, board.highres_imu_encode(ms * 1000, 0, 0, -9.81, *x[3:6], 0, 0, 0, pressure, 0, -x[6], 15,
                                                  0b1000111111), t)  # fmt: skip
@@ -251,6 +256,13 @@ def test_noisy_gyro_rates_are_filtered(tmp_path: Path, remus: Vehicle) -> None:
 def segment_spans(res: import_log.ImportResult) -> list[tuple[float, float]]:
     segments = res.dataset.header["import"]["segments"]
     return [(s["t_start_board_s"], s["t_start_board_s"] + s["duration_s"]) for s in segments]
+
+
+def test_a_resent_attitude_is_skipped_and_a_conflicting_one_dropped(tmp_path: Path, remus: Vehicle) -> None:
+    path = write_flight(tmp_path / "f.tlog", remus, Flight(bad={40.0: "attitude resent", 50.0: "attitude repeated"}))
+    rec = run([path], remus, segment_length_s=20.0).dataset.header["import"]
+    assert rec["sources"][0]["frames"]["ATTITUDE re-sent unchanged"] == 1
+    assert rec["dropped"]["samples"] == {"ATTITUDE repeating a board time": 1}
 
 
 def test_failsafe_gap_restart_clock_jump_and_mode_change_cut_segments(tmp_path: Path, remus: Vehicle) -> None:

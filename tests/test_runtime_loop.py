@@ -235,8 +235,9 @@ def test_closed_loop_writes_a_valid_run_and_keeps_it_through_an_invalid_one(tmp_
     out = tmp_path / "cl"
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     assert sorted(before) == ["applied.csv", "board.log", "run.json", "steps.csv", "tracking.png", "truth.csv"]
-    run = subprocess.run([*cmd, "--board-args", "--signing-key link.key"], capture_output=True, text=True,
-                         timeout=120, cwd=tmp_path)  # fmt: skip
+    # (its first tick waits for a command that never comes: for 1 s, not the default 30)
+    run = subprocess.run([*cmd, "--lockstep-deadline", "1", "--board-args", "--signing-key link.key"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)  # fmt: skip
     assert run.returncode == 1 and "verdict: INVALID run" in run.stderr, run.stderr
     assert "the board never reported applying a command" in run.stderr
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before

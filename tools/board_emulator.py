@@ -148,12 +148,15 @@ class LinePacer:
         wall = time.monotonic()
         dt = (wall - self._wall) * self.speed
         self._wall = wall
+        cap = self.burst
         if self.board_clock is not None:
             board = self.board_clock()
-            if self._board is not None:
+            if self._board is not None and board > self._board:
+                # what the line carried over a board step (lockstep steps many at once): the step's bytes pass
                 dt = max(dt, board - self._board)
+                cap = max(cap, (board - self._board) * self.rate)
             self._board = board
-        self.tokens = min(self.burst, self.tokens + dt * self.rate)
+        self.tokens = min(cap, self.tokens + dt * self.rate)
         return int(self.tokens)
 
     def spend(self, n: int) -> None:

@@ -297,7 +297,10 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
         step = bt[i] - bt[last]
         if step == 0:
             keep[i] = False
-            report.samples["ATTITUDE repeating a board time"] += 1
+            if np.array_equal(values[i], values[last]):  # a lockstep board re-sends a tick's telemetry as it waits
+                report.frames["ATTITUDE re-sent unchanged"] += 1
+            else:
+                report.samples["ATTITUDE repeating a board time"] += 1
             continue
         reason = None
         if step < 0:
