@@ -360,6 +360,7 @@ def test_ablation_and_sweep_failures_leave_their_folders(files: dict[str, Path],
 def test_ablation_writes_its_table_and_rows(files: dict[str, Path], tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     out = tmp_path / "abl"
-    assert ablation.main([str(files["sim"]), "--out-dir", str(out), "--epochs", "1", "--no-constrained"]) == 0
+    assert ablation.main([str(files["sim"]), "--out-dir", str(out), "--epochs", "1", "--no-constrained",
+                          "--workers", "1"]) == 0  # fmt: skip  # (the Ray path: test_tasks)
     assert sorted(p.name for p in out.iterdir()) == ["ablation.md", "row0.pt", "row1.pt", "row2.pt", "row3.pt"]
     assert "| multi-step |" in (out / "ablation.md").read_text() and f"wrote {out}" in capsys.readouterr().out

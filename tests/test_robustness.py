@@ -66,13 +66,13 @@ def test_bench_prints_one_table(monkeypatch, capsys, tmp_path):
 
     monkeypatch.setattr(bench, "datasets", tiny)
     argv = ["--vehicles", "micro_auv", "--plant-variants", "1", "--model-variants", "6dof", "--epochs", "1",
-            "--structures", "mlp", "--out", str(tmp_path / "t.md")]  # fmt: skip
+            "--structures", "mlp", "--out", str(tmp_path / "t.md"), "--workers", "1"]  # fmt: skip  # Ray: test_tasks
     assert bench.main(argv) == 0
     out = capsys.readouterr().out
     assert "| micro_auv | as generated | 6dof | mlp | default | 0 | 1 | 2 |" in out and "| micro_auv-p0 | as gen" in out
     assert "2 trainings of 1 epochs" in out and (tmp_path / "t.md").read_text().count("\n") == 4
     assert bench.main(["--ablation", "no-floor", "--vehicles", "micro_auv", "--plant-variants", "0",
-                       "--epochs", "1", "--envelope"]) == 0  # fmt: skip
+                       "--epochs", "1", "--envelope", "--workers", "1"]) == 0  # fmt: skip
     out = capsys.readouterr().out
     for split, structure in (("as generated", "mlp"), ("out of envelope", "fossen")):
         assert f"| micro_auv | {split} | 6dof | {structure} | no-floor | 0 |" in out

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import math
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -29,13 +31,23 @@ from tests.vehicles import MICRO, MICRO_LIMITS
 DEG = math.pi / 180
 
 
-def attitude_model(tmp_path: Path) -> Path:
-    """A small attitude rollout graph with stable, damped dynamics (random weights, small outputs)."""
+@functools.cache
+def _attitude_model_bytes() -> bytes:
     torch.manual_seed(0)
     c = PinnConfig(variant="attitude", hidden_layers=2, width=16)
     pinn = Pinn(c, in_mean=torch.zeros(c.n_in), in_std=torch.ones(c.n_in), out_mean=torch.zeros(c.n_out),
                 out_std=torch.full((c.n_out,), 1e-3), vehicle=MICRO).eval()  # fmt: skip
-    return export_graph(pinn, "rollout", tmp_path / "att.rollout.onnx", ExportConfig(horizon=10), Provenance())
+    with tempfile.TemporaryDirectory() as d:
+        return export_graph(pinn, "rollout", Path(d) / "att.rollout.onnx", ExportConfig(horizon=10),
+                            Provenance()).read_bytes()  # fmt: skip
+
+
+def attitude_model(tmp_path: Path) -> Path:
+    """A small attitude rollout graph with stable, damped dynamics (random weights, small outputs), in tmp_path:
+    exported once a test session (it is the same graph every time) and copied."""
+    path = tmp_path / "att.rollout.onnx"
+    path.write_bytes(_attitude_model_bytes())
+    return path
 
 
 def test_runtime_drives_the_board_over_a_pty(tmp_path: Path) -> None:
