@@ -7,7 +7,8 @@
 #
 # Settings (environment): VENV (.venv), OUT (out; everything goes to $OUT/flight), PROFILE (field), VEHICLE (remus100), FLIGHTS
 # (sysid flights, one tlog each, mission seeds 0..FLIGHTS-1; 4), FLIGHT_S (board s per flight; 300), SPEED (board
-# time per wall time; 5: at 10 a loaded machine's PID runtime skipped ticks and the board's failsafe fired), TEST (flights in the test split; 1), SEGMENT_S (trajectory length, s; 120), TRAIN_ARGS
+# time per wall time while no controller is in command: the flights are flown in lockstep, each control tick waiting
+# for the runtime's command, so a loaded machine skips no tick; 5), TEST (flights in the test split; 1), SEGMENT_S (trajectory length, s; 120), TRAIN_ARGS
 # (--short), CLOSED_LOOP_S (board s of the closed loop; 120), BOARD_DEPTH_M (depth the plant starts at; 20).
 set -euo pipefail
 
@@ -43,11 +44,11 @@ trap stop_board EXIT
 
 mkdir -p "$DIR"
 rm -f "$DIR"/sysid_*.tlog "$DIR/truth.csv"
-echo "flight: $FLIGHTS sysid flights of $FLIGHT_S board s on auv-board --profile $PROFILE --vehicle $VEHICLE --speed $SPEED"
+echo "flight: $FLIGHTS sysid flights of $FLIGHT_S board s on auv-board --profile $PROFILE --vehicle $VEHICLE --lockstep"
 # the plant starts BOARD_DEPTH_M down, with the surface modelled: a buoyant vehicle cannot fly above it; the board
 # logs the plant's true state beside what its sensors report (the import scores against it)
 "$BIN/auv-board" --initial-depth "$BOARD_DEPTH_M" --free-surface --profile "$PROFILE" --vehicle "$VEHICLE" \
-    --speed "$SPEED" --truth-log "$DIR/truth.csv" > "$DIR/board.out" 2> "$DIR/board.err" &
+    --lockstep --speed "$SPEED" --truth-log "$DIR/truth.csv" > "$DIR/board.out" 2> "$DIR/board.err" &
 BOARD_PID=$!
 for _ in $(seq 200); do
     [[ -s $DIR/board.out ]] && break
