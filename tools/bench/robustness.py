@@ -124,8 +124,8 @@ def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dic
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| vehicle | split | variant | model | guards | seed | epochs | RK4 sub-steps | pooled R² | per-traj median | "
-             "per-traj mean | pooled vs true rates | ran away | out of envelope | rollbacks | early grad norm | "
+    lines = ["| vehicle | split | variant | model | guards | seed | epochs | RK4 sub-steps | pooled R² | "
+             "per-traj median | per-traj mean | pooled vs true rates | ran away | out of envelope | rollbacks | early grad norm | "
              "train time |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
