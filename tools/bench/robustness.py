@@ -125,8 +125,8 @@ def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dic
 
 def table(rows: list[dict[str, Any]]) -> str:
     lines = ["| vehicle | split | variant | model | guards | seed | epochs | RK4 sub-steps | pooled R² | "
-             "per-traj median | per-traj mean | pooled vs true rates | ran away | out of envelope | rollbacks | early grad norm | "
-             "train time |",
+             "per-traj median | per-traj mean | pooled vs true rates | ran away | out of envelope | rollbacks | "
+             "early grad norm | train time |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         true = f"{r['pooled_true']:.3f}" if "pooled_true" in r else "—"
