@@ -98,6 +98,13 @@ def test_a_grid_with_rows_resumes_where_it_stopped(monkeypatch, capsys, tmp_path
     out = capsys.readouterr().out
     assert [kw["seed"] for kw in trained] == [1] and "1 of 2 cells already in" in out
     assert first.splitlines()[-1] in out  # the finished cell's row, from the file
+    trained.clear()
+    assert bench.main([*argv, "--seeds", "3", "--no-train"]) == 0  # the table of what is on file, nothing trained
+    out = capsys.readouterr().out
+    assert trained == [] and "2 of 3 cells in" in out and "1 not trained yet" in out and "2 trainings of" in out
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--no-train"])
+    assert exc.value.code == 2 and "--no-train: needs --rows" in capsys.readouterr().err
     rows.write_text(rows.read_text() + "{not json\n")
     assert bench.main(argv) == 2
     err = capsys.readouterr().err

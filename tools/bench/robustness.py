@@ -168,8 +168,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rows", help="a JSON-lines file of finished cells: each cell is appended as it ends, and "
                                        "cells already there (same labels, epochs and data seed) are not trained "
                                        "again, so a grid stopped part way resumes (default: none)")
+    parser.add_argument("--no-train", action="store_true",
+                        help="with --rows: print the table of the cells already there, train nothing")
     add_scale_args(parser)
     args = parser.parse_args(argv)
+    if args.no_train and not args.rows:
+        parser.error("--no-train: needs --rows FILE (the finished cells to print)")
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     torch.set_num_threads(1)
     return run_main(parser.prog, lambda: run(args))
@@ -223,12 +227,19 @@ def run(args: argparse.Namespace) -> int:
     calls: list[dict[str, Any]] = []
     labels: list[dict[str, Any]] = []
     cells: list[int | dict[str, Any]] = []  # per cell in the table's order: a finished row, or its index in calls
+    missing = 0
+    generated: dict[str, dict[str, Dataset]] = {}
+
+    def dataset(vehicle: Vehicle, variant: str, split: str) -> Dataset:  # generated when a cell of it is trained
+        if vehicle.name not in generated:
+            print(f"auv-bench-robustness: generating {vehicle.name}'s datasets (seed {args.data_seed})", flush=True)
+            generated[vehicle.name] = datasets(vehicle, args.data_seed)
+        data = generated[vehicle.name]
+        return data[variant] if split == "as generated" else envelope_split(data[variant])
+
     for vehicle in vehicles(args.vehicles, n_plants):
-        print(f"auv-bench-robustness: generating {vehicle.name}'s datasets (seed {args.data_seed})", flush=True)
-        data = datasets(vehicle, args.data_seed)
         splits = ("as generated", "out of envelope") if args.envelope else ("as generated",)
         for split, variant, structure in itertools.product(splits, variants, args.structures):
-            ds = data[variant] if split == "as generated" else envelope_split(data[variant])
             epochs = epochs_of(structure)
             for label, over in guards.items():
                 if args.time_per_cell > 0:
@@ -240,11 +251,17 @@ def run(args: argparse.Namespace) -> int:
                     if key in done:
                         cells.append(done[key])
                         continue
+                    if args.no_train:
+                        missing += 1
+                        continue
                     cells.append(len(calls))
-                    calls.append({"ds": ds, "variant": variant, "seed": seed, "epochs": epochs, "overrides": over,
-                                  "structure": structure})  # fmt: skip
+                    calls.append({"ds": dataset(vehicle, variant, split), "variant": variant, "seed": seed,
+                                  "epochs": epochs, "overrides": over, "structure": structure})  # fmt: skip
                     labels.append(lab)
-    if done:
+    if args.no_train:
+        print(f"auv-bench-robustness: {len(cells)} of {len(cells) + missing} cells in {rows_path}; {missing} not "
+              f"trained yet", flush=True)  # fmt: skip
+    elif done:
         print(f"auv-bench-robustness: {len(cells) - len(calls)} of {len(cells)} cells already in {rows_path}; "
               f"training {len(calls)}", flush=True)
 
