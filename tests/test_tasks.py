@@ -37,7 +37,8 @@ def _member_weights(path: Path) -> dict[str, torch.Tensor]:
     return load_checkpoint(path).model.state_dict()
 
 
-def test_ray_ensemble_equals_the_sequential_one(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_ray_ensemble_equals_the_sequential_one(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                               request: pytest.FixtureRequest) -> None:  # fmt: skip
     """`auv-train --ensemble 2` as two Ray tasks on a local instance of 2 workers gives the members of the
     sequential run, bit for bit; a task's error comes back as the error itself."""
     pytest.importorskip("ray")
@@ -51,6 +52,12 @@ def test_ray_ensemble_equals_the_sequential_one(tmp_path: Path, capsys: pytest.C
     assert train_cli.main([*base, "--out", str(tmp_path / "ray.pt"), "--workers", "2"]) == 0
     par = capsys.readouterr()
     assert "running 2 ensemble members as Ray tasks on a local Ray instance of 2 cores" in par.err
+    import ray
+
+    assert not ray.is_initialized()  # the instance run_tasks started, it shut down
+    # the rest on one instance started here (run_tasks uses it and leaves it running): a start costs ~15 s
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=256 * 2**20)
+    request.addfinalizer(ray.shutdown)
     for i in range(2):
         a, b = _member_weights(tmp_path / f"seq.member{i}.pt"), _member_weights(tmp_path / f"ray.member{i}.pt")
         assert a.keys() == b.keys()
