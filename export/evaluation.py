@@ -144,6 +144,7 @@ class ForecastScores:
         diverged: (n_traj,) True where a forecast stopped being finite.
         ran_away: (n_traj,) True where a forecast diverged, or its error left RUNAWAY_SPREADS of the trajectory's
             spread, or it left PHYSICAL_LIMITS (see the module docstring).
+        ran_away_why: per trajectory, why it ran away ("" where it did not; `runaway_why`).
     """
 
     variant: str
@@ -158,6 +159,7 @@ class ForecastScores:
     low_variance: np.ndarray
     diverged: np.ndarray
     ran_away: np.ndarray
+    ran_away_why: tuple[str, ...] = ()
 
     @property
     def r2_ceiling(self) -> np.ndarray:
@@ -235,6 +237,7 @@ def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[
     diverged = ~np.isfinite(yhat).all(axis=(1, 2))
     noise_std = np.array([noise[n] for n in names])
     ran_away = diverged | runaway(names, y, yhat, noise_std)
+    why = runaway_why(names, y, yhat, noise_std)
     per = r2(y, yhat, axis=1)
     flat_y, flat_yhat = y.reshape(-1, y.shape[-1]), yhat.reshape(-1, y.shape[-1])
     pooled = r2(flat_y, flat_yhat, axis=0)
@@ -244,23 +247,56 @@ def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[
     return ForecastScores(variant=variant, names=names, r2_per_traj=per, r2_mean=per.mean(0),
                           r2_median=np.median(per, 0), r2_pooled=pooled, mse=mse, variance=var,
                           noise_std=noise_std, low_variance=var < noise_std**2, diverged=diverged,
-                          ran_away=ran_away)  # fmt: skip
+                          ran_away=ran_away, ran_away_why=why)  # fmt: skip
+
+
+RunawayTerms = tuple[list[str], np.ndarray, np.ndarray, dict[str, np.ndarray]]
+
+
+def _runaway_terms(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> RunawayTerms:
+    """The DOF checked (all but the positions), each trajectory's RMS error and spread of them (n_traj, n_keep),
+    and per PHYSICAL_LIMITS name the trajectories beyond it."""
+    keep = [i for i, n in enumerate(names) if n not in ("x_n", "y_e", "z_d")]
+    err = yhat[..., keep] - y[..., keep]
+    spread = np.maximum.reduce([y[..., keep].std(1), np.broadcast_to(0.1 * y[..., keep].reshape(-1, len(keep)).std(0),
+                                (y.shape[0], len(keep))), np.broadcast_to(noise_std[keep], (y.shape[0], len(keep)))])
+    beyond = {}
+    with np.errstate(invalid="ignore", over="ignore"):
+        rms = np.sqrt(np.nanmean(err**2, axis=1))
+        for name, limit in PHYSICAL_LIMITS.items():
+            if name in names:
+                beyond[name] = (np.abs(yhat[..., names.index(name)]) > limit).any(-1)
+    return [names[i] for i in keep], rms, np.maximum(spread, 1e-12), beyond
 
 
 def runaway(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> np.ndarray:
     """(n_traj,) True where a finite forecast ran away (module docstring): (n_traj, T, n_dof) truth and forecast,
     angles unwrapped; (n_dof,) sensor noise σ."""
-    keep = [i for i, n in enumerate(names) if n not in ("x_n", "y_e", "z_d")]
-    err = yhat[..., keep] - y[..., keep]
-    spread = np.maximum.reduce([y[..., keep].std(1), np.broadcast_to(0.1 * y[..., keep].reshape(-1, len(keep)).std(0),
-                                (y.shape[0], len(keep))), np.broadcast_to(noise_std[keep], (y.shape[0], len(keep)))])
-    with np.errstate(invalid="ignore", over="ignore"):
-        rms = np.sqrt(np.nanmean(err**2, axis=1))
-        out = (rms > RUNAWAY_SPREADS * np.maximum(spread, 1e-12)).any(-1)
-        for name, limit in PHYSICAL_LIMITS.items():
-            if name in names:
-                out |= (np.abs(yhat[..., names.index(name)]) > limit).any(-1)
+    _, rms, spread, beyond = _runaway_terms(names, y, yhat, noise_std)
+    with np.errstate(invalid="ignore"):
+        out = (rms > RUNAWAY_SPREADS * spread).any(-1)
+    for hit in beyond.values():
+        out |= hit
     return out
+
+
+def runaway_why(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> tuple[str, ...]:
+    """Per trajectory, why its forecast counts as run away ("" where it does not): non-finite, the worst DOF
+    beyond RUNAWAY_SPREADS of its spread, or the physical limits left."""
+    kept, rms, spread, beyond = _runaway_terms(names, y, yhat, noise_std)
+    why = []
+    for k in range(y.shape[0]):
+        if not np.isfinite(yhat[k]).all():
+            why.append("non-finite")
+            continue
+        parts = [f"{n} beyond {PHYSICAL_LIMITS[n]:.3g}" for n, hit in beyond.items() if hit[k]]
+        ratio = rms[k] / spread[k]
+        worst = int(np.argmax(ratio))
+        if ratio[worst] > RUNAWAY_SPREADS:
+            parts.insert(0, f"{kept[worst]}: RMS error {rms[k, worst]:.3g} = {ratio[worst]:.1f}x its spread "
+                            f"{spread[k, worst]:.3g}")  # fmt: skip
+        why.append("; ".join(parts))
+    return tuple(why)
 
 
 @dataclass(frozen=True)

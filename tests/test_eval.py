@@ -127,9 +127,15 @@ def test_a_finite_forecast_that_leaves_its_bound_ran_away(sim_ds):
     assert s.ran_away.tolist() == [True] + [False] * (len(away) - 1) and not s.diverged.any()
     assert not s.targets_met()["no_divergence"] and s.summary()["ran_away"] == 1.0
     assert s.summary()["n_trajectories"] == len(away)
+    assert s.ran_away_why[0].startswith("u: RMS error ") and "x its spread" in s.ran_away_why[0]
+    assert set(s.ran_away_why[1:]) == {""}  # the others: nothing to say
     fast = test.x.copy()
     fast[1, 5, 9] = 7.0  # a roll rate over a turn per second at one sample
-    assert score("6dof", test.x, fast, test.angle_index).ran_away[1]
+    s = score("6dof", test.x, fast, test.angle_index)
+    assert s.ran_away[1] and "p beyond 6.28" in s.ran_away_why[1]
+    nan = test.x.copy()
+    nan[0, 3:, 6] = np.nan
+    assert score("6dof", test.x, nan, test.angle_index).ran_away_why[0] == "non-finite"
 
 
 def test_a_test_trajectory_outside_the_training_envelope_is_flagged(sim_ds):

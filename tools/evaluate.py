@@ -148,6 +148,9 @@ def report(scores: ForecastScores) -> str:
     ran = np.flatnonzero(scores.ran_away).tolist()
     lines.append(f"no forecast runs away: {'met' if met['no_divergence'] else 'NOT met'} ({len(ran)} of {n} ran "
                  f"away {ran}, {int(scores.diverged.sum())} of them non-finite)")  # fmt: skip
+    for k in ran:
+        if k < len(scores.ran_away_why) and scores.ran_away_why[k]:
+            lines.append(f"  trajectory {k} ran away: {scores.ran_away_why[k]}")
     lines.append(f"each figure rests on {n} test trajectories (pooled: all their samples together; median and "
                  f"mean: one R² per trajectory), ran-away ones included")  # fmt: skip
     return "\n".join(lines)
@@ -265,7 +268,7 @@ def scores_json(scores: ForecastScores, truth_scores: ForecastScores | None) -> 
     """What --out holds: the headline numbers, R² per DOF (pooled, mean, median, per trajectory), and the headline
     numbers against the true rates where the dataset carries them."""
     return {"summary": scores.summary(), "names": list(scores.names), "r2_pooled": scores.r2_pooled.tolist(),
-            "ran_away": scores.ran_away.tolist(),
+            "ran_away": scores.ran_away.tolist(), "ran_away_why": list(scores.ran_away_why),
             "r2_mean": scores.r2_mean.tolist(), "r2_median": scores.r2_median.tolist(),
             "r2_per_traj": scores.r2_per_traj.tolist(),
             "summary_vs_true_rates": truth_scores.summary() if truth_scores else None}  # fmt: skip

@@ -112,7 +112,8 @@ def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dic
     idx = s.index(names)
     per = s.r2_per_traj[:, idx].mean(1)
     row = {"pooled": float(np.mean(s.r2_pooled[idx])), "median": float(np.median(per)), "mean": float(np.mean(per)),
-           "ran_away": int(s.ran_away.sum()), "n_test": int(s.ran_away.size), "substeps": substeps,
+           "ran_away": int(s.ran_away.sum()), "n_test": int(s.ran_away.size),
+           "ran_away_why": [w for w in s.ran_away_why if w], "substeps": substeps,
            "train_s": res.wall_s, "rollbacks": len(res.rollbacks),
            "grad_norm": max(h["grad_norm_max"] for h in res.history[:5])}  # fmt: skip
     if test.x_true is not None:
