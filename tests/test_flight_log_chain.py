@@ -23,19 +23,16 @@ from tests.board_fixtures import ROOT, BoardProcess, running_board
 from tools import evaluate, import_log, train
 
 REMUS = builtin("remus100")
-# board time per wall time: at 20 the board and a runtime parsing 400 telemetry sets a wall second share 2 cores
-# so closely that a stall of 0.1 wall s (2 board s without a command) cuts the flights into short segments
-# The board's telemetry at 10x its time is more than the paced 115200-baud line carries in wall time: the runtime
-# then reads a third of it and skips ticks (dvl profile 20 of 100, field 3 of 100), and the import cuts the flights
-# at each command gap of 2 s, too few segments left on a busy machine; at 5x none are skipped.
-SPEED = 5.0
+# The flights and the closed loops in lockstep (`auv-board --lockstep`): each 1 s control tick waits for the
+# runtime's command, so a loaded machine skips no tick and cuts no segment (paced at 10x wall time the runtime read a
+# third of the telemetry and skipped ticks, and the import cut the flights at each 2 s command gap).
 FLIGHT_S = 100  # board s per sysid flight (of its first segment: composite sines)
 DEPTH_M = 20.0
 
 @contextmanager
 def board_at_depth(*args: str) -> Iterator[BoardProcess]:
-    """auv-board with its plant started DEPTH_M down and the surface modelled; its command timeout well above a busy
-    CPU's stall (3 board s are 0.6 wall s at --speed 5): these flights test the chain, not the failsafe."""
+    """auv-board with its plant started DEPTH_M down and the surface modelled; its command timeout well above a
+    runtime's start-up: these flights test the chain, not the failsafe."""
     with running_board("--initial-depth", str(DEPTH_M), "--free-surface", "--failsafe-timeout", "30", *args,
                        exit_after_s=120.0) as board:  # fmt: skip
         yield board
