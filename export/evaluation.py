@@ -236,8 +236,8 @@ def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[
         yhat[..., i] -= shift
     diverged = ~np.isfinite(yhat).all(axis=(1, 2))
     noise_std = np.array([noise[n] for n in names])
-    ran_away = diverged | runaway(names, y, yhat, noise_std)
     why = runaway_why(names, y, yhat, noise_std)
+    ran_away = diverged | np.array([bool(w) for w in why], dtype=bool)
     per = r2(y, yhat, axis=1)
     flat_y, flat_yhat = y.reshape(-1, y.shape[-1]), yhat.reshape(-1, y.shape[-1])
     pooled = r2(flat_y, flat_yhat, axis=0)
@@ -250,51 +250,30 @@ def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[
                           ran_away=ran_away, ran_away_why=why)  # fmt: skip
 
 
-RunawayTerms = tuple[list[str], np.ndarray, np.ndarray, dict[str, np.ndarray]]
-
-
-def _runaway_terms(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> RunawayTerms:
-    """The DOF checked (all but the positions), each trajectory's RMS error and spread of them (n_traj, n_keep),
-    and per PHYSICAL_LIMITS name the trajectories beyond it."""
+def runaway_why(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> tuple[str, ...]:
+    """Per trajectory, why its forecast counts as run away (module docstring; "" where it does not): non-finite,
+    the worst DOF (of all but the positions) beyond RUNAWAY_SPREADS of its spread, or the physical limits left.
+    (n_traj, T, n_dof) truth and forecast, angles unwrapped; (n_dof,) sensor noise σ."""
     keep = [i for i, n in enumerate(names) if n not in ("x_n", "y_e", "z_d")]
     err = yhat[..., keep] - y[..., keep]
     spread = np.maximum.reduce([y[..., keep].std(1), np.broadcast_to(0.1 * y[..., keep].reshape(-1, len(keep)).std(0),
                                 (y.shape[0], len(keep))), np.broadcast_to(noise_std[keep], (y.shape[0], len(keep)))])
-    beyond = {}
+    spread = np.maximum(spread, 1e-12)
     with np.errstate(invalid="ignore", over="ignore"):
         rms = np.sqrt(np.nanmean(err**2, axis=1))
-        for name, limit in PHYSICAL_LIMITS.items():
-            if name in names:
-                beyond[name] = (np.abs(yhat[..., names.index(name)]) > limit).any(-1)
-    return [names[i] for i in keep], rms, np.maximum(spread, 1e-12), beyond
-
-
-def runaway(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> np.ndarray:
-    """(n_traj,) True where a finite forecast ran away (module docstring): (n_traj, T, n_dof) truth and forecast,
-    angles unwrapped; (n_dof,) sensor noise σ."""
-    _, rms, spread, beyond = _runaway_terms(names, y, yhat, noise_std)
-    with np.errstate(invalid="ignore"):
-        out = (rms > RUNAWAY_SPREADS * spread).any(-1)
-    for hit in beyond.values():
-        out |= hit
-    return out
-
-
-def runaway_why(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> tuple[str, ...]:
-    """Per trajectory, why its forecast counts as run away ("" where it does not): non-finite, the worst DOF
-    beyond RUNAWAY_SPREADS of its spread, or the physical limits left."""
-    kept, rms, spread, beyond = _runaway_terms(names, y, yhat, noise_std)
+        ratio = np.where(np.isfinite(rms / spread), rms / spread, -np.inf)  # a DOF never measured says nothing
+        beyond = {n: (np.abs(yhat[..., names.index(n)]) > limit).any(-1) for n, limit in PHYSICAL_LIMITS.items()
+                  if n in names}  # fmt: skip
     why = []
     for k in range(y.shape[0]):
         if not np.isfinite(yhat[k]).all():
             why.append("non-finite")
             continue
         parts = [f"{n} beyond {PHYSICAL_LIMITS[n]:.3g}" for n, hit in beyond.items() if hit[k]]
-        ratio = rms[k] / spread[k]
-        worst = int(np.argmax(ratio))
-        if ratio[worst] > RUNAWAY_SPREADS:
-            parts.insert(0, f"{kept[worst]}: RMS error {rms[k, worst]:.3g} = {ratio[worst]:.1f}x its spread "
-                            f"{spread[k, worst]:.3g}")  # fmt: skip
+        worst = int(np.argmax(ratio[k]))
+        if ratio[k, worst] > RUNAWAY_SPREADS:
+            parts.insert(0, f"{names[keep[worst]]}: RMS error {rms[k, worst]:.3g} = {ratio[k, worst]:.1f}x its "
+                            f"spread {spread[k, worst]:.3g}")  # fmt: skip
         why.append("; ".join(parts))
     return tuple(why)
 
