@@ -17,20 +17,36 @@ Learned, constrained to be physical:
                                                  congruence (PSD stays PSD, skew stays skew)
               + |u| / σ_u S (A' A'ᵀ / n + B' − B'ᵀ) S   6dof: the lift-like terms that grow with the surge speed
                                                  (Y_uv u v, M_uq u q, …), from a second pair A', B'
-    τ = diag(σ_τ) G(·) ã                         control forces, linear in the normalised actions ã (held and
-                                                 previous command) with gains G (n × n_act) from the network:
-                                                 τ = 0 at zero command, and bounded for bounded commands (tanh
-                                                 network: G is bounded whatever the state)
+    τ = diag(σ_τ) (G₀ ã + ℓ(s) G_F ã_F          control forces, linear in the normalised commands ã (held and
+                   + P G_P(u, ·) T̃)              previous): G₀ (n × n_act), a part of the commands alone; the fins'
+                                                 lift, which grows with the speed as u|u| (G_F: Prestero's
+                                                 Y_uuδr u|u| δr); 6dof: the propeller's thrust and torque reaction
+                                                 (G_P, 2 × n_T on the thrust commands T̃, placed by P in the surge and
+                                                 roll rows). ℓ(s) = s / √(1 + (s / LIFT_CAP)²): 6dof s = u|u| / u_ref²
+                                                 (u_ref the training data's RMS surge speed), G_F (5 × 2·n_fin) on
+                                                 the fin commands ã_F into the rows but the surge; attitude (the
+                                                 thrust command stands in for the speed, the steady u|u| being ∝ T)
+                                                 s = T / T_ref, G_F = G₁ (n × n_act) on all of ã. u|u| is followed
+                                                 up to 16 times the data's, then held. τ = 0 at zero command, and
+                                                 bounded for bounded commands
 
-The damping network (the paper's tanh MLP) reads the normalised commands only and outputs (A, B[, A', B']); the
-gain network (2 layers of half the width) reads the surge speed (6dof) and the commands, and outputs G: a gain
-that read the rates or the attitude would be a learned state feedback, free to destabilise the forecast. Nor does
-the damping read the velocities or the attitude: a D(ν) keeps νᵀ D(ν) ν >= 0, but its Jacobian D + (∂D/∂ν) ν is
-not bounded by it. Trained so (a perturbed micro-AUV, 6dof, epochs 1-5), the field's Jacobian reached eigenvalues
-of +64 1/s at states of the data, an RK4 step's Jacobian 10⁴, and one window's gradient norm 3·10¹¹ with the
-forecast still bounded; and a D read from the attitude let RK4's step raise the energy by up to 3 % in 3 of 10
-random attitude models. Here D depends on ν only through the fixed structure (|ν| on the diagonal, |u| times a
-matrix of the commands for the lift-like terms), whose size the stiffness bound below limits.
+The damping network (the paper's tanh MLP) reads the normalised commands only and outputs (A, B[, A', B']). G₀
+and G_F come from a network (2 layers of half the width) of the fin commands only: the speed enters the fin force
+only through ℓ, the fin lift's known law, so that a run faster than the training data's gets the lift the
+physics gives it, not a tanh network's saturated extrapolation (gains of a network of the surge speed held the
+micro-AUV's elevator moment at its trained value on faster runs: their pitch trim settled at 6-25° where the
+plant's holds ±3°, 4 of 10 forecasts out of bound). In 6dof the lift acts on every row but the surge (fin drag
+is left to the damping): a surge force that grew with u|u| fed the speed it grows with (measured: forecasts
+past 10 m/s). The propeller's G_P comes from a second such network, of the surge speed and the commands (the
+speed a proxy of the propeller's lagged state and its advance ratio; bounded, tanh), and only in the surge and
+roll rows: a thrust that also gave pitch moments of the speed drifted the pitch trim on faster runs the same
+way. A gain that read the rates or the attitude would be a learned state feedback, free to destabilise the
+forecast. Nor does the damping read the velocities or the attitude: a D(ν) keeps νᵀ D(ν) ν >= 0, but its
+Jacobian D + (∂D/∂ν) ν is not bounded by it. Trained so (a perturbed micro-AUV, 6dof, epochs 1-5), the field's
+Jacobian reached eigenvalues of +64 1/s at states of the data, an RK4 step's Jacobian 10⁴, and one window's gradient
+norm 3·10¹¹ with the forecast still bounded; and a D read from the attitude let RK4's step raise the energy by up to
+3 % in 3 of 10 random attitude models. Here D depends on ν only through the fixed structure (|ν| on the diagonal,
+|u| times a matrix of the commands for the lift-like terms), whose size the stiffness bound below limits.
 
 Passivity: with E = ½ νᵀ M ν + V(η), V the restoring potential (`potential`), dE/dt = νᵀ τ − νᵀ D ν, so with
 zero command the energy can only fall, and under a bounded command ν stays bounded (D >= d_lin > 0, τ bounded).
@@ -63,17 +79,20 @@ from runtime.core.restoring import potential, restoring_rows
 from runtime.core.vehicle import VehicleConstants
 
 STIFFNESS_LIMIT = 2.5
+# ℓ(s) of the fin lift: s = u|u| / u_ref² (or T / T_ref) followed up to this, then held (u up to 4 u_ref)
+LIFT_CAP = 16.0
 
 
 class CommandTerms(NamedTuple):
     """What a step's RK4 evaluations share (`FossenField.command_terms`): everything the field reads from the
     commands alone, which the step holds. Per command (B rows): the learned damping's matrices, stacked
     (B, n_pairs·n, n) [S (A Aᵀ / n + B − Bᵀ) S; the |u| pair's]; the squared norms of their M^-½ · M^-½ weighting,
-    (B, 3) (‖W₀‖², 2⟨W₀, W₁⟩, ‖W₁‖²; (B, 1) in attitude) and its diagonals (B, n_pairs, n); the control force's
-    parts: in 6dof, whose gains read the surge speed, the gain network's first layer on the commands (B, w) and
-    its head contracted with the normalised commands (B, n, w) and (B, n), in attitude the force itself ((B, 0),
-    (B, n, 0), (B, n)). Constants of the structure: M (n,), d_lin, d_quad (n,), the weights of ‖M^-½ D M^-½‖'s
-    diagonal (n,) and of ‖M^-½ C M^-½‖ (n,)."""
+    (B, 3) (‖W₀‖², 2⟨W₀, W₁⟩, ‖W₁‖²; (B, 1) in attitude) and its diagonals (B, n_pairs, n); the control force:
+    in 6dof, whose thrust gains read the surge speed, the thrust network's first layer on the commands (B, w),
+    its head contracted with the normalised thrust commands (B, n, w) and (B, n), and the fin force σ_τ G_F δ̃
+    (B, n) that ℓ(s) scales per evaluation; in attitude the force itself ((B, 0), (B, n, 0), (B, n), (B, 0)).
+    Constants of the structure: M (n,), d_lin, d_quad (n,), the weights of ‖M^-½ D M^-½‖'s diagonal (n,) and of
+    ‖M^-½ C M^-½‖ (n,)."""
 
     damping: Tensor
     norms: Tensor
@@ -81,6 +100,7 @@ class CommandTerms(NamedTuple):
     gain_in: Tensor
     gain_out: Tensor
     force: Tensor
+    lift_force: Tensor
     mass: Tensor
     d_lin: Tensor
     d_quad: Tensor
@@ -89,7 +109,7 @@ class CommandTerms(NamedTuple):
 
 
 # how many of CommandTerms' fields are per command (the rest are the structure's constants)
-_PER_COMMAND = 6
+_PER_COMMAND = 7
 # The smallest diagonal linear damping, as a share of its initial value: keeps D positive definite, so that a
 # bounded command gives a bounded velocity.
 DAMPING_FLOOR = 1e-3
@@ -126,6 +146,11 @@ def _restoring_map(body: VehicleConstants) -> Tensor:
     #            sin φ  cos φ  sin θ  cos θ
     points = [(0.0, 1.0, 1.0, 0.0), (1.0, 0.0, 0.0, 1.0), (0.0, 1.0, 0.0, 1.0)]
     return torch.tensor([[float(r) for r in restoring_rows(*p, body)] for p in points], dtype=torch.float32)
+
+
+def lift_factor(s: Tensor) -> Tensor:
+    """ℓ(s) = s / √(1 + (s / LIFT_CAP)²): s (u|u| / u_ref², or T / T_ref) where it is small, bounded by LIFT_CAP."""
+    return s * torch.rsqrt(1.0 + (s / LIFT_CAP) ** 2)
 
 
 def _inverse_softplus(y: Tensor) -> Tensor:
@@ -187,25 +212,40 @@ class FossenField(nn.Module):
         # attitude, and its dependence on ν is the fixed structure's (|ν| on the diagonal, |u| for the lift-like terms)
         self.n_pairs = 2 if n_nu == 6 else 1  # (A, B), and (A', B') of the |u| term in 6dof
         head = nn.Linear(n, 2 * self.n_pairs * n_nu * n_nu)
-        # the control gains read the surge speed (6dof; the attitude model has none) and the commands only: a gain
-        # that read the rates or the attitude would be a learned state feedback, free to destabilise whatever the
-        # passivity of the rest (fin lift is k u|u| δ; the cross-flow terms are damping, in D)
+        # the gains G₀ and G_F read the fin commands only (held and previous elevator and rudder): the speed enters
+        # the fin force through the lift's ℓ(s) alone (fin lift is k u|u| δ; the cross-flow terms are damping, in
+        # D); the propeller's G_P (6dof) reads the surge speed and the commands. A gain that read the rates or the
+        # attitude would be a learned state feedback, free to destabilise whatever the passivity of the rest.
+        self.thrust_index = [0] if n_act == 3 else [0, 3]
+        self.fin_index = [1, 2] if n_act == 3 else [1, 2, 4, 5]
+        n_t, n_f = len(self.thrust_index), len(self.fin_index)
         gain_width = max(width // 2, 1)
-        gain_head = nn.Linear(gain_width, n_nu * n_act)
+
+        def gains(n_inputs: int, n_outputs: int) -> nn.Sequential:
+            return nn.Sequential(nn.Linear(n_inputs, gain_width), activation(), nn.Linear(gain_width, gain_width),
+                                 activation(), nn.Linear(gain_width, n_outputs))  # fmt: skip
+
+        # G₀ (n × n_act) and G_F (6dof: the rows but the surge's × the fin commands; attitude: G₁, n × n_act) from
+        # the fin commands; 6dof: the propeller's G_P (its surge and roll rows × the thrust commands) of (u, commands)
+        self.gain_net = gains(n_f, n_nu * n_act + ((n_nu - 1) * n_f if n_nu == 6 else n_nu * n_act))
+        self.thrust_net = gains(1 + n_act, 2 * n_t) if n_nu == 6 else None
+        self.register_buffer("propeller_rows", torch.eye(n_nu)[:, [0, 3]] if n_nu == 6 else torch.zeros(n_nu, 2),
+                             persistent=False)  # fmt: skip
         with torch.no_grad():  # start near a linear, diagonal model: small gains and couplings
-            for lin in (head, gain_head):
+            for lin in (head, self.gain_net[-1]) + ((self.thrust_net[-1],) if self.thrust_net is not None else ()):
                 lin.weight.mul_(0.1)
                 lin.bias.zero_()
         self.trunk = nn.Sequential(*layers, head)
-        n_gain_inputs = (1 if n_nu == 6 else 0) + n_act  # (u,) and the commands
-        self.gain_net = nn.Sequential(nn.Linear(n_gain_inputs, gain_width), activation(),
-                                      nn.Linear(gain_width, gain_width), activation(), gain_head)  # fmt: skip
+        # u_ref (m/s, 6dof) or T_ref (in ã's unit, attitude) of the lift's s, set by `init_scales`
+        self.register_buffer("speed_unit", torch.ones(()))
 
-    def init_scales(self, sigma_nu: Tensor, sigma_tau: Tensor) -> None:
+    def init_scales(self, sigma_nu: Tensor, sigma_tau: Tensor, speed_unit: Tensor) -> None:
         """Set the damping's units from the training data's scales: d_lin starts at σ_τ / σ_ν (the damping that
-        would explain the force scale by the velocity scale), or at the prior's values where one was given."""
+        would explain the force scale by the velocity scale), or at the prior's values where one was given; and
+        the lift's reference speed (u_ref, m/s, in 6dof) or thrust (T_ref in ã's unit, attitude)."""
         unit = (sigma_tau / sigma_nu).detach()
         with torch.no_grad():
+            self.speed_unit.copy_(speed_unit.detach().clamp(min=1e-6))
             self.damping_unit.copy_(unit)
             self.quadratic_unit.copy_(unit / sigma_nu)
             if self._prior_damping is not None:
@@ -291,20 +331,29 @@ class FossenField(nn.Module):
                                  (w[:, 1] ** 2).sum((1, 2))], -1)  # fmt: skip
         else:
             norms = (w[:, 0] ** 2).sum((1, 2))[:, None]
-        first, act, second, _, head = self.gain_net
-        if n == 6:  # the gains read (u, commands): the first layer's command part, the head contracted with ã
+        a_t, a_f = a_cmd[:, self.thrust_index], a_cmd[:, self.fin_index]
+        n_g1 = n * self.n_act if self.thrust_net is None else (n - 1) * len(self.fin_index)
+        g0, g1 = self.gain_net(z_cmd[:, self.fin_index]).split([n * self.n_act, n_g1], -1)
+        force = sigma_tau * (g0.reshape(b, n, self.n_act) @ a_cmd[:, :, None])[:, :, 0]  # σ_τ G₀ ã
+        if self.thrust_net is not None:  # 6dof: G_P reads (u, commands): its first layer's command part, its head
+            # contracted with T̃ and placed in the surge and roll rows; G_F δ̃ on the rows but the surge's, which
+            # ℓ(u|u| / u_ref²) scales
+            first, _, _, _, head = self.thrust_net
+            n_t = len(self.thrust_index)
+            place = self.propeller_rows * sigma_tau[:, None]  # (n, 2): σ_τ into the surge and roll rows
             gain_in = nn.functional.linear(z_cmd, first.weight[:, 1:], first.bias)
-            w_head = head.weight.reshape(n, self.n_act, -1)
-            gain_out = torch.einsum("bj,ijk->bik", a_cmd, w_head)
-            force = sigma_tau * (a_cmd @ head.bias.reshape(n, self.n_act).T)
-            gain_out = gain_out * sigma_tau[:, None]
-        else:  # the gains read the commands only: the force is the step's
-            gains = self.gain_net(z_cmd).reshape(b, n, self.n_act)
-            force = sigma_tau * (gains @ a_cmd[:, :, None])[:, :, 0]
-            gain_in, gain_out = z_cmd.new_zeros(b, 0), z_cmd.new_zeros(b, n, 0)
+            gain_out = torch.einsum("ri,bj,ijk->brk", place, a_t, head.weight.reshape(2, n_t, -1))
+            force = force + (a_t @ head.bias.reshape(2, n_t).T) @ place.T
+            lift = (g1.reshape(b, n - 1, -1) @ a_f[:, :, None])[:, :, 0]
+            lift_force = sigma_tau * torch.cat([lift.new_zeros(b, 1), lift], -1)
+        else:  # attitude: ℓ(T / T_ref) of the held thrust: the force is the step's
+            lift = (g1.reshape(b, n, self.n_act) @ a_cmd[:, :, None])[:, :, 0]
+            force = force + sigma_tau * lift_factor(a_cmd[:, 0:1] / self.speed_unit) * lift
+            gain_in, gain_out, lift_force = z_cmd.new_zeros(b, 0), z_cmd.new_zeros(b, n, 0), z_cmd.new_zeros(b, 0)
         d_lin, d_quad = self.damping_coefficients()
         return CommandTerms(parts.reshape(b, self.n_pairs * n, n), norms, w.diagonal(0, 2, 3), gain_in, gain_out,
-                            force, m, d_lin, d_quad, weight.diagonal(), self._coriolis_weights(m))  # fmt: skip
+                            force, lift_force, m, d_lin, d_quad, weight.diagonal(),
+                            self._coriolis_weights(m))  # fmt: skip
 
     @staticmethod
     def repeat_terms(terms: CommandTerms, k: int) -> CommandTerms:
@@ -334,7 +383,7 @@ class FossenField(nn.Module):
 
     def acceleration(self, nu: Tensor, trig: Tensor, z_u: Tensor, sigma_nu: Tensor, held: CommandTerms) -> Tensor:
         """ν̇ (B, n) at velocities ν (B, n) and attitude (B, 4) (sin φ, cos φ, sin θ, cos θ) under a step's
-        commands (held); z_u (B, 1), the normalised surge speed the 6dof gains read (unused in attitude)."""
+        commands (held); z_u (B, 1), the normalised surge speed the 6dof thrust gains read (unused in attitude)."""
         n = self.n
         m = held.mass
         # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S times ν, and the
@@ -359,10 +408,12 @@ class FossenField(nn.Module):
         shrink = (1.0 + (kappa / STIFFNESS_LIMIT) ** 4) ** -0.25
         passive = shrink[:, None] * (dl_nu + d_diag * nu + self.coriolis(nu, m))
         tau = held.force
-        if n == 6:  # τ = σ_τ G(u, commands) ã, the head already contracted with ã (`command_terms`)
-            first, act, second, act2, _ = self.gain_net
+        if self.thrust_net is not None:  # τ = σ_τ (G_T(u, commands) T̃ + ℓ(u|u| / u_ref²) G_F δ̃)
+            first, act, second, act2, _ = self.thrust_net
             hidden = act2(second(act(held.gain_in + z_u * first.weight[:, 0])))
+            u = nu[:, 0:1]
             tau = tau + (held.gain_out * hidden[:, None, :]).sum(-1)
+            tau = tau + lift_factor(u * u.abs() / self.speed_unit**2) * held.lift_force
         return (tau - passive - self.restoring(trig)) / m
 
     def energy(self, x: Tensor) -> Tensor:

@@ -223,7 +223,11 @@ class Pinn(nn.Module):
         self._action_index = list(range(n_nu, n_nu + 3)) + (list(range(n_nu + 7, n_nu + 10))
                                                               if c.fin_inputs == "held+previous" else [])
         if self.field is not None:
-            self.field.init_scales(self.in_std[:n_nu], self.out_std[n_nu:])
+            # the lift's reference: the RMS surge speed (6dof), or the RMS thrust command in ã's unit (attitude)
+            i = 0 if c.variant == "6dof" else n_nu
+            rms = torch.sqrt(self.in_mean[i] ** 2 + self.in_std[i] ** 2)
+            self.field.init_scales(self.in_std[:n_nu], self.out_std[n_nu:],
+                                   rms if c.variant == "6dof" else rms / self.action_scale()[0])
 
     # -- the network ---------------------------------------------------------------------------------------------
     def forward(self, features: Tensor, held: Held = None) -> Tensor:

@@ -277,8 +277,9 @@ def test_fossen_model_exports_with_parity_and_runs_in_the_runtime(variant: str, 
     # three of eight seeds' random forces drive the sway to 2.7 m/s in 3 steps, where the stiffness bound acts and
     # RK4's fp32 rollouts (torch's and onnxruntime's alike) part from float64 by 1e-4: a chaotic model, not a check
     with torch.no_grad():
-        for net in (pinn.field.trunk, pinn.field.gain_net):
-            net[-1].weight.normal_(0.0, 0.1)
+        for net in (pinn.field.trunk, pinn.field.gain_net, pinn.field.thrust_net):
+            if net is not None:
+                net[-1].weight.normal_(0.0, 0.1)
     pinn.eval()
     with pytest.raises(LayoutError, match="batch"):
         rollout_graph(pinn, "channels", H)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from export.checkpoint import load_checkpoint, save_checkpoint
+from export.fossen import LIFT_CAP, lift_factor
 from export.model import ConfigError, Pinn, PinnConfig
 from export.training import fit_scaling, trajectories
 from runtime.core.kinematics import attitude_rate, eta_rate
@@ -31,7 +32,7 @@ def random_model(variant: str, ds, seed: int, substeps: int = 2, gain: float = 1
     c = PinnConfig(variant=variant, model="fossen", substeps=substeps, dt_s=ds.dt_s)
     m = Pinn(c, *fit_scaling(c, trajectories(ds, "train", variant), ds.vehicle), vehicle=ds.vehicle)
     with torch.no_grad():
-        for net in (m.field.trunk, m.field.gain_net):
+        for net in (m.field.trunk, m.field.gain_net) + ((m.field.thrust_net,) if m.field.thrust_net else ()):
             for p in net.parameters():
                 p.normal_(0.0, 0.5)
             net[-1].weight.mul_(gain)
@@ -158,6 +159,51 @@ def test_zero_command_gives_zero_control_force(sim_ds):
     a = torch.full((32, 3), 0.1)
     with torch.no_grad():
         assert not torch.allclose(m(m.features(x, a, a)), out)
+
+
+def test_the_fin_force_grows_as_u_abs_u_and_never_on_the_surge(sim_ds):
+    """The fins' lift is Prestero's k u|u| δ: the 6dof model's fin force at speed u is ℓ(u|u| / u_ref²) times one
+    force of the commands, nothing on the surge (a lift on the surge that grew with u|u| would feed the speed it
+    grows with), and bounded however fast the forecast goes (|ℓ| <= LIFT_CAP)."""
+    m = random_model("6dof", sim_ds, 0)
+    field = m.field
+    a = torch.tensor([[0.0, 0.2, -0.1]]).repeat(4, 1)  # no thrust: the fins alone
+    with torch.no_grad():
+        held = m.held(a, a)
+    assert torch.count_nonzero(held.lift_force[:, 1:]) > 0
+    assert torch.equal(held.lift_force[:, 0], torch.zeros(4))
+    u_ref = float(field.speed_unit)
+    nu = torch.zeros(4, 6)
+    nu[:, 0] = torch.tensor([1.0, 2.0, -1.0, 100.0]) * u_ref
+    trig = m._trig(torch.zeros(4, 3))
+    z_u = (nu[:, 0:1] - m.in_mean[0]) / m.in_std[0]
+    no_lift = held._replace(lift_force=torch.zeros_like(held.lift_force))
+    with torch.no_grad():
+        fins = field.mass() * (field.acceleration(nu, trig, z_u, m.in_std[:6], held)
+                               - field.acceleration(nu, trig, z_u, m.in_std[:6], no_lift))  # fmt: skip
+    ell = fins[:, 1:].norm(dim=-1) / held.lift_force[0, 1:].norm()
+    assert float(ell[1] / ell[0]) == pytest.approx(4.0, rel=0.05)  # u|u|, twice the speed
+    assert torch.allclose(fins[2], -fins[0], rtol=1e-4, atol=1e-6)  # astern the lift reverses
+    assert float(ell[3]) == pytest.approx(LIFT_CAP, rel=1e-3)  # 100 u_ref: held at the cap
+    assert float(lift_factor(torch.tensor(1e9))) == pytest.approx(LIFT_CAP)
+
+
+def test_the_attitude_models_speed_is_the_thrusts_lift_factor(sim_ds):
+    """Without the surge speed the thrust command stands in for it (the steady u|u| ∝ T): the force is
+    σ_τ (G₀(δ) + ℓ(T / T_ref) G₁(δ)) ã, gains of the fin commands only, so at fixed fins it is a combination of
+    1, T, ℓ and ℓ T (checked at a fifth thrust from four), and held at the cap's slope past LIFT_CAP T_ref."""
+    m = random_model("attitude", sim_ds, 0)
+    t_ref = float(m.field.speed_unit * m.action_scale()[0])
+    thrust = torch.tensor([0.0, 0.3, 0.7, 1.2, 2.0, 1e3, 2e3]) * t_ref
+    a = torch.stack([thrust, torch.full_like(thrust, 0.2), torch.full_like(thrust, -0.1)], -1)
+    with torch.no_grad():
+        force = m.held(a, a).force.double()
+    t = thrust.double() / t_ref
+    ell = lift_factor(t)
+    basis = torch.stack([torch.ones_like(t), t, ell, ell * t], -1)
+    coef = torch.linalg.lstsq(basis[:4], force[:4]).solution
+    assert torch.allclose(basis[4] @ coef, force[4], rtol=1e-3, atol=1e-5 * float(force[:5].abs().max()))
+    assert float((force[6] / force[5]).mean()) == pytest.approx(2.0, rel=1e-2)  # ℓ held: linear in T
 
 
 def test_config_needs_attitude_inputs():
