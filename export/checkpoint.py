@@ -26,7 +26,8 @@ from runtime.core.vehicle import Vehicle
 log = logging.getLogger(__name__)
 
 FORMAT = "auv-pinn-checkpoint"
-VERSION = 2  # 2: the whole vehicle file (Vehicle.as_dict) instead of its rigid-body constants
+VERSION = 3  # 2: the whole vehicle file (Vehicle.as_dict) instead of its rigid-body constants; 3: the fossen
+# model's control force of the fin lift's law (`export.fossen`: its networks' shapes and `speed_unit` changed)
 
 
 class CheckpointError(ValueError):

@@ -23,12 +23,13 @@ Learned, constrained to be physical:
                                                  Y_uuδr u|u| δr); 6dof: the propeller's thrust and torque reaction
                                                  (G_P, 2 × n_T on the thrust commands T̃, placed by P in the surge and
                                                  roll rows). ℓ(s) = s / √(1 + (s / LIFT_CAP)²): 6dof s = u|u| / u_ref²
-                                                 (u_ref the training data's RMS surge speed), G_F (5 × 2·n_fin) on
+                                                 (u_ref the training data's RMS surge speed), G_F (5 × n_F) on
                                                  the fin commands ã_F into the rows but the surge; attitude (the
                                                  thrust command stands in for the speed, the steady u|u| being ∝ T)
-                                                 s = T / T_ref, G_F = G₁ (n × n_act) on all of ã. u|u| is followed
-                                                 up to 16 times the data's, then held. τ = 0 at zero command, and
-                                                 bounded for bounded commands
+                                                 s = T / T_ref, G_F = G₁ (n × n_act) on all of ã. ℓ follows s
+                                                 within 10 % up to s ≈ 8 (u ≈ 2.8 u_ref) and is bounded by 16.
+                                                 τ = 0 at zero command, and bounded for bounded commands (G_P of
+                                                 the speed is bounded with a bounded activation: tanh, the default)
 
 The damping network (the paper's tanh MLP) reads the normalised commands only and outputs (A, B[, A', B']). G₀
 and G_F come from a network (2 layers of half the width) of the fin commands only: the speed enters the fin force
@@ -59,7 +60,8 @@ learned part can make the forecast explode; the sub-step rule (`auv-train --subs
 real modes below the limit.
 
 The attitude variant (§4.2, no DVL): ν = (p, q, r), M_RB = diag(I), the restoring moments exact, the surge speed
-unobserved (the thrust command stands in for it inside the network, as in the paper's reduced model).
+unobserved (the thrust command stands in for it, in the fin lift's ℓ(T / T_ref), as the paper's reduced model
+has it stand in among the network's inputs).
 
 References:
     [Fossen] T. I. Fossen, Handbook of Marine Craft Hydrodynamics and Motion Control, 2nd ed., 2021: eq (3.46),
@@ -79,7 +81,7 @@ from runtime.core.restoring import potential, restoring_rows
 from runtime.core.vehicle import VehicleConstants
 
 STIFFNESS_LIMIT = 2.5
-# ℓ(s) of the fin lift: s = u|u| / u_ref² (or T / T_ref) followed up to this, then held (u up to 4 u_ref)
+# the bound of the fin lift's ℓ(s), s = u|u| / u_ref² (or T / T_ref): ℓ ≈ s to 10 % up to s ≈ 8, and |ℓ| < 16
 LIFT_CAP = 16.0
 
 
@@ -164,8 +166,8 @@ class FossenField(nn.Module):
         n_nu: 6 (6dof, ν = (u, v, w, p, q, r)) or 3 (attitude, ν = (p, q, r)).
         n_act: 3 (held command) or 6 (held and previous command).
         body: the vehicle's rigid body (mass, inertia, CG, CB, weight, buoyancy).
-        hidden_layers, width, activation: the damping network (the paper's 8 x 64 tanh by default); the gain
-            network has 2 hidden layers of width / 2.
+        hidden_layers, width, activation: the damping network (the paper's 8 x 64 tanh by default); the fin
+            gains' network (and in 6dof the propeller's) has 2 hidden layers of width / 2.
         h_s: the RK4 sub-step the model is integrated with (STIFFNESS_LIMIT is set against it).
         prior: optional initial hydrodynamics, each a sequence of six (surge … yaw) magnitudes > 0:
             "added_mass" (kg, kg m²), "linear_damping", "quadratic_damping"; without it M_A starts at 10 % of
@@ -407,8 +409,8 @@ class FossenField(nn.Module):
         # a smooth min(1, limit/κ): ≈ 1 below the limit; a positive factor keeps D dissipative and C skew
         shrink = (1.0 + (kappa / STIFFNESS_LIMIT) ** 4) ** -0.25
         passive = shrink[:, None] * (dl_nu + d_diag * nu + self.coriolis(nu, m))
-        tau = held.force
-        if self.thrust_net is not None:  # τ = σ_τ (G_T(u, commands) T̃ + ℓ(u|u| / u_ref²) G_F δ̃)
+        tau = held.force  # σ_τ G₀ ã
+        if self.thrust_net is not None:  # + σ_τ P G_P(u, commands) T̃ + ℓ(u|u| / u_ref²) σ_τ G_F ã_F
             first, act, second, act2, _ = self.thrust_net
             hidden = act2(second(act(held.gain_in + z_u * first.weight[:, 0])))
             u = nu[:, 0:1]

@@ -294,8 +294,9 @@ class Pinn(nn.Module):
 
     def held(self, a: Tensor, a_prev: Tensor) -> Held:
         """What the vector field reads from the commands alone, computed once for the evaluations of a step that
-        holds them (the fossen model's damping network, its gains in attitude, the structure's constants: one
-        computation for the step's 4 x sub-steps evaluations); None for the mlp, whose network reads everything."""
+        holds them (the fossen model's damping network, its fin gains and the propeller network's first layer, the
+        structure's constants: one computation for the step's 4 x sub-steps evaluations); None for the mlp, whose
+        network reads everything."""
         if self.field is None:
             return None
         cmd = torch.cat([a, a_prev], -1) if self.config.fin_inputs == "held+previous" else a

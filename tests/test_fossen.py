@@ -32,7 +32,8 @@ def random_model(variant: str, ds, seed: int, substeps: int = 2, gain: float = 1
     c = PinnConfig(variant=variant, model="fossen", substeps=substeps, dt_s=ds.dt_s)
     m = Pinn(c, *fit_scaling(c, trajectories(ds, "train", variant), ds.vehicle), vehicle=ds.vehicle)
     with torch.no_grad():
-        for net in (m.field.trunk, m.field.gain_net) + ((m.field.thrust_net,) if m.field.thrust_net else ()):
+        for net in (m.field.trunk, m.field.gain_net) + ((m.field.thrust_net,) if m.field.thrust_net is not None
+                                                        else ()):  # fmt: skip
             for p in net.parameters():
                 p.normal_(0.0, 0.5)
             net[-1].weight.mul_(gain)
@@ -186,6 +187,38 @@ def test_the_fin_force_grows_as_u_abs_u_and_never_on_the_surge(sim_ds):
     assert torch.allclose(fins[2], -fins[0], rtol=1e-4, atol=1e-6)  # astern the lift reverses
     assert float(ell[3]) == pytest.approx(LIFT_CAP, rel=1e-3)  # 100 u_ref: held at the cap
     assert float(lift_factor(torch.tensor(1e9))) == pytest.approx(LIFT_CAP)
+
+
+def test_the_propellers_speed_dependence_stays_in_the_surge_and_roll_rows(sim_ds):
+    """The propeller's gains read the surge speed (a proxy of its lagged state) but act only in the surge and roll
+    rows: at a thrust with the fins neutral, a change of speed changes τ there and nowhere else (where a thrust gain
+    of the speed also fed pitch, faster runs' pitch trim drifted)."""
+    m = random_model("6dof", sim_ds, 1)
+    field = m.field
+    a = torch.zeros(2, 3)
+    a[:, 0] = m.in_mean[6] + m.in_std[6]  # a thrust of the data, the fins neutral (no lift)
+    nu = torch.zeros(2, 6)
+    nu[:, 0] = torch.tensor([0.5, 2.0]) * float(field.speed_unit)  # pure surge: C(ν)ν = 0, D's diagonal in surge
+    z_u = (nu[:, 0:1] - m.in_mean[0]) / m.in_std[0]
+    with torch.no_grad():
+        held = m.held(a, a)
+        held = held._replace(damping=torch.zeros_like(held.damping))  # the learned couplings, which read |u|, off
+        change = (field.acceleration(nu, m._trig(torch.zeros(2, 3)), z_u, m.in_std[:6], held).diff(dim=0)[0]).abs()
+    assert float(change[3]) > 0.0  # roll: the propeller's torque of the speed
+    assert float(change[[1, 2, 4, 5]].max()) <= 1e-6 * float(change[[0, 3]].max())
+
+
+def test_the_lift_reference_is_the_training_datas_rms_speed(sim_ds):
+    """u_ref (6dof) is the RMS surge speed of the training split, T_ref (attitude) its RMS thrust command in the
+    commands' unit: the lift law is scaled to the data, not to a built-in vehicle."""
+    tr = trajectories(sim_ds, "train", "6dof")
+    u = tr.x[..., 6].reshape(-1)
+    m6 = random_model("6dof", sim_ds, 0)
+    assert float(m6.field.speed_unit) == pytest.approx(float(np.sqrt(np.mean(u.astype(np.float64) ** 2))), rel=1e-3)
+    ma = random_model("attitude", sim_ds, 0)
+    thrust = trajectories(sim_ds, "train", "attitude").a[..., 0].reshape(-1).astype(np.float64)
+    t_ref = float(ma.field.speed_unit * ma.action_scale()[0])
+    assert t_ref == pytest.approx(float(np.sqrt(np.mean(thrust**2))), rel=1e-3)
 
 
 def test_the_attitude_models_speed_is_the_thrusts_lift_factor(sim_ds):
