@@ -208,6 +208,17 @@ def test_the_propellers_speed_dependence_stays_in_the_surge_and_roll_rows(sim_ds
     assert float(change[[1, 2, 4, 5]].max()) <= 1e-6 * float(change[[0, 3]].max())
 
 
+def test_the_6dof_damping_does_not_read_the_thrust(sim_ds):
+    """The 6dof damping network reads the fin commands only (the thrust's speed enters D through |u|): a change of
+    thrust alone leaves every damping matrix as it was; a change of a fin command does not."""
+    m = random_model("6dof", sim_ds, 2)
+    a = torch.tensor([[1.0, 0.1, -0.1], [5.0, 0.1, -0.1], [1.0, -0.2, -0.1]])
+    with torch.no_grad():
+        d = m.held(a, a).damping
+    assert torch.equal(d[0], d[1])
+    assert not torch.allclose(d[0], d[2])
+
+
 def test_the_lift_reference_is_the_training_datas_rms_speed(sim_ds):
     """u_ref (6dof) is the RMS surge speed of the training split, T_ref (attitude) its RMS thrust command in the
     commands' unit: the lift law is scaled to the data, not to a built-in vehicle."""
