@@ -50,13 +50,13 @@ echo "flight: $FLIGHTS sysid flights of $FLIGHT_S board s on auv-board --profile
 "$BIN/auv-board" --initial-depth "$BOARD_DEPTH_M" --free-surface --profile "$PROFILE" --vehicle "$VEHICLE" \
     --lockstep --speed "$SPEED" --truth-log "$DIR/truth.csv" > "$DIR/board.out" 2> "$DIR/board.err" &
 BOARD_PID=$!
-for _ in $(seq 200); do
+for _ in $(seq 600); do  # 60 s: a loaded machine takes a while to start it
     [[ -s $DIR/board.out ]] && break
     kill -0 "$BOARD_PID" 2>/dev/null || { echo "flight: auv-board exited: $(tail -1 "$DIR/board.err")" >&2; exit 1; }
     sleep 0.1
 done
 PTY=$(head -1 "$DIR/board.out")
-[[ -n $PTY ]] || { echo "flight: auv-board printed no port within 20 s" >&2; exit 1; }
+[[ -n $PTY ]] || { echo "flight: auv-board printed no port within 60 s" >&2; exit 1; }
 
 for ((k = 0; k < FLIGHTS; k++)); do
     "$BIN/auv-runtime" --mission-seed "$k" --controller pid --vehicle "$VEHICLE" --mission sysid \
