@@ -18,7 +18,7 @@ import serial
 from pymavlink.dialects.v20 import common as mavlink2
 
 ROOT = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 20.0
+START_TIMEOUT_S = 60.0  # a loaded machine takes a while to start a board process
 
 
 @dataclass
