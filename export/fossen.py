@@ -27,7 +27,7 @@ Learned, constrained to be physical:
                                                  the fin commands ã_F into the rows but the surge; attitude (the
                                                  thrust command stands in for the speed, the steady u|u| being ∝ T)
                                                  s = T / T_ref, G_F = G₁ (n × n_act) on all of ã. ℓ follows s
-                                                 within 10 % up to s ≈ 8 (u ≈ 2.8 u_ref) and is bounded by 16.
+                                                 within 10 % up to s ≈ 7.7 (u ≈ 2.8 u_ref) and is bounded by 16.
                                                  τ = 0 at zero command, and bounded for bounded commands (G_P of
                                                  the speed is bounded with a bounded activation: tanh, the default)
 
@@ -85,7 +85,7 @@ from runtime.core.restoring import potential, restoring_rows
 from runtime.core.vehicle import VehicleConstants
 
 STIFFNESS_LIMIT = 2.5
-# the bound of the fin lift's ℓ(s), s = u|u| / u_ref² (or T / T_ref): ℓ ≈ s to 10 % up to s ≈ 8, and |ℓ| < 16
+# the bound of the fin lift's ℓ(s), s = u|u| / u_ref² (or T / T_ref): ℓ ≈ s to 10 % up to s ≈ 7.7, and |ℓ| < 16
 LIFT_CAP = 16.0
 
 
@@ -214,8 +214,9 @@ class FossenField(nn.Module):
         for _ in range(hidden_layers):
             layers += [nn.Linear(n, width), activation()]
             n = width
-        # the damping network reads the commands only (`_commands`): hydrodynamic damping does not depend on the
-        # attitude, and its dependence on ν is the fixed structure's (|ν| on the diagonal, |u| for the lift-like terms)
+        # the damping network reads the commands only (`_commands`; in 6dof the fin commands, `damping_columns`, its
+        # thrust inputs held at zero): hydrodynamic damping does not depend on the attitude, and its dependence on ν
+        # is the fixed structure's (|ν| on the diagonal, |u| for the lift-like terms)
         self.n_pairs = 2 if n_nu == 6 else 1  # (A, B), and (A', B') of the |u| term in 6dof
         head = nn.Linear(n, 2 * self.n_pairs * n_nu * n_nu)
         # the gains G₀ and G_F read the fin commands only (held and previous elevator and rudder): the speed enters

@@ -247,10 +247,11 @@ class Pinn(nn.Module):
         return torch.cat([self.nu_dot_from_tau(features[:, :n_nu], tau), tau], -1)
 
     def action_scale(self) -> Tensor:
-        """(n_act,) the unit of the fossen model's commands in τ = σ_τ G ã (ã = command / scale; not centred, so that
-        τ is zero at zero command): the training data's std of each command, floored at ACTION_SCALE_FLOOR of its
-        RMS. A command held constant over the data (a sysid flight at one rpm) has a std of ~0 (clamped to 1e-3):
-        without the floor ã was ~10⁶ and the first step's forces ~10⁴ times the data's, a NaN loss from epoch 1."""
+        """(n_act,) the unit of the fossen model's commands ã in τ = σ_τ (G₀ ã + …) (ã = command / scale; not
+        centred, so that τ is zero at zero command): the training data's std of each command, floored at
+        ACTION_SCALE_FLOOR of its RMS. A command held constant over the data (a sysid flight at one rpm) has a std of
+        ~0 (clamped to 1e-3): without the floor ã was ~10⁶ and the first step's forces ~10⁴ times the data's, a NaN
+        loss from epoch 1."""
         i = self._action_index
         rms = torch.sqrt(self.in_mean[i] ** 2 + self.in_std[i] ** 2)
         return torch.maximum(self.in_std[i], ACTION_SCALE_FLOOR * rms)
