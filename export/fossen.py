@@ -31,26 +31,30 @@ Learned, constrained to be physical:
                                                  τ = 0 at zero command, and bounded for bounded commands (G_P of
                                                  the speed is bounded with a bounded activation: tanh, the default)
 
-The damping network (the paper's tanh MLP) reads the normalised commands only and outputs (A, B[, A', B']); in 6dof
-the fin commands only, not the thrust: the speed the thrust gives enters D through |u| (the lift-like pair), and a
-network of the thrust command extrapolates past the trained speeds as the gains' did (measured on the micro-AUV's
-6dof seed 0: as generated 0.945 → 0.971 pooled, the default dataset 0.950 → 0.968; micro_auv-p0 out of envelope
-−1.50 → −0.35, run away 8 → 5 of 10). G₀ and G_F come from a network (2 layers of half the width) of the fin
-commands only: the speed enters the fin force only through ℓ, the fin lift's known law, so that a run faster than
-the training data's gets the lift the physics gives it, not a tanh network's saturated extrapolation (gains of a
-network of the surge speed held the micro-AUV's elevator moment at its trained value on faster runs: their pitch
-trim settled at 6-25° where the plant's holds ±3°, 4 of 10 forecasts out of bound). In 6dof the lift acts on every
-row but the surge (fin drag is left to the damping): a surge force that grew with u|u| fed the speed it grows with
-(measured: forecasts past 10 m/s). The propeller's G_P comes from a second such network, of the surge speed and the
-commands (the speed a proxy of the propeller's lagged state and its advance ratio; bounded, tanh), and only in the
-surge and roll rows: a thrust that also gave pitch moments of the speed drifted the pitch trim on faster runs the
-same way. A gain that read the rates or the attitude would be a learned state feedback, free to destabilise the
-forecast. Nor does the damping read the velocities or the attitude: a D(ν) keeps νᵀ D(ν) ν >= 0, but its Jacobian D
-+ (∂D/∂ν) ν is not bounded by it. Trained so (a perturbed micro-AUV, 6dof, epochs 1-5), the field's Jacobian reached
-eigenvalues of +64 1/s at states of the data, an RK4 step's Jacobian 10⁴, and one window's gradient norm 3·10¹¹ with
-the forecast still bounded; and a D read from the attitude let RK4's step raise the energy by up to 3 % in 3 of 10
-random attitude models. Here D depends on ν only through the fixed structure (|ν| on the diagonal, |u| times a
-matrix of the commands for the lift-like terms), whose size the stiffness bound below limits.
+The damping network (the paper's tanh MLP) outputs (A, B[, A', B']). In attitude it reads the normalised commands;
+in 6dof it reads none: evaluated once at zero input, its outputs (D's constant and |u| parts) are constants.
+The speed the thrust gives enters D through |u| (the lift-like pair), and a network of the commands extrapolates
+past the trained speeds as the gains' did. Measured on 6dof seed 0, micro_auv-p0 out of envelope, pooled: damping
+of all the commands −1.50 (8 of 10 ran away), of the fin commands −0.35 (5 of 10: its yaw damping depended on the
+rudder's sign, and a turn past the trained speeds reversed), of none 0.862 (0 of 10); the micro-AUV as generated
+0.945, 0.971, 0.974 (docs/robustness.md, the variants table).
+
+G₀ and G_F come from a network (2 layers of half the width) of the fin commands only: the speed enters the fin force
+only through ℓ, the fin lift's known law, so that a run faster than the training data's gets the lift the physics
+gives it, not a tanh network's saturated extrapolation (gains of a network of the surge speed held the micro-AUV's
+elevator moment at its trained value on faster runs: their pitch trim settled at 6-25° where the plant's holds ±3°,
+4 of 10 forecasts out of bound). In 6dof the lift acts on every row but the surge (fin drag is left to the damping):
+a surge force that grew with u|u| fed the speed it grows with (measured: forecasts past 10 m/s). The propeller's G_P
+comes from a second such network, of the surge speed and the commands (the speed a proxy of the propeller's lagged
+state and its advance ratio; bounded, tanh), and only in the surge and roll rows: a thrust that also gave pitch
+moments of the speed drifted the pitch trim on faster runs the same way. A gain that read the rates or the attitude
+would be a learned state feedback, free to destabilise the forecast. Nor does the damping read the velocities or the
+attitude: a D(ν) keeps νᵀ D(ν) ν >= 0, but its Jacobian D + (∂D/∂ν) ν is not bounded by it. Trained so (a perturbed
+micro-AUV, 6dof, epochs 1-5), the field's Jacobian reached eigenvalues of +64 1/s at states of the data, an RK4
+step's Jacobian 10⁴, and one window's gradient norm 3·10¹¹ with the forecast still bounded; and a D read from the
+attitude let RK4's step raise the energy by up to 3 % in 3 of 10 random attitude models. Here D depends on ν only
+through the fixed structure (|ν| on the diagonal, |u| times a learned matrix for the lift-like terms), whose
+size the stiffness bound below limits.
 
 Passivity: with E = ½ νᵀ M ν + V(η), V the restoring potential (`potential`), dE/dt = νᵀ τ − νᵀ D ν, so with
 zero command the energy can only fall, and under a bounded command ν stays bounded (D >= d_lin > 0, τ bounded).
@@ -213,9 +217,9 @@ class FossenField(nn.Module):
         for _ in range(hidden_layers):
             layers += [nn.Linear(n, width), activation()]
             n = width
-        # the damping network reads the commands only (`_commands`; in 6dof the fin commands, `damping_columns`, its
-        # thrust inputs held at zero): hydrodynamic damping does not depend on the attitude, and its dependence on ν
-        # is the fixed structure's (|ν| on the diagonal, |u| for the lift-like terms)
+        # the damping network reads the commands only (attitude; in 6dof none, `command_terms`): hydrodynamic damping
+        # does not depend on the attitude, and its dependence on ν is the fixed structure's (|ν| on the diagonal, |u|
+        # for the lift-like terms)
         self.n_pairs = 2 if n_nu == 6 else 1  # (A, B), and (A', B') of the |u| term in 6dof
         head = nn.Linear(n, 2 * self.n_pairs * n_nu * n_nu)
         # the gains G₀ and G_F read the fin commands only (held and previous elevator and rudder): the speed enters
@@ -237,10 +241,6 @@ class FossenField(nn.Module):
         self.thrust_net = gains(1 + n_act, 2 * n_t) if n_nu == 6 else None
         self.register_buffer("propeller_rows", torch.eye(n_nu)[:, [0, 3]] if n_nu == 6 else torch.zeros(n_nu, 2),
                              persistent=False)  # fmt: skip
-        cols = torch.ones(n_act)  # the commands the damping network reads: in 6dof the fins' (`command_terms`)
-        if n_nu == 6:
-            cols[self.thrust_index] = 0.0
-        self.register_buffer("damping_columns", cols, persistent=False)
         with torch.no_grad():  # start near a linear, diagonal model: small gains and couplings
             for lin in (head, self.gain_net[-1]) + ((self.thrust_net[-1],) if self.thrust_net is not None else ()):
                 lin.weight.mul_(0.1)
@@ -328,7 +328,10 @@ class FossenField(nn.Module):
         """What the evaluations of one step share (`CommandTerms`), from its (B, n_act) commands, normalised
         (z_cmd, the networks' input) and in the control force's unit (a_cmd = ã)."""
         n, b = self.n, z_cmd.shape[0]
-        pairs = self.trunk(z_cmd * self.damping_columns).reshape(b, self.n_pairs, 2, n, n)
+        if self.n_pairs == 2:  # 6dof: the damping reads no command, one evaluation of its network for every row
+            pairs = self.trunk(z_cmd.new_zeros(1, self.n_act)).expand(b, -1).reshape(b, self.n_pairs, 2, n, n)
+        else:
+            pairs = self.trunk(z_cmd).reshape(b, self.n_pairs, 2, n, n)
         fac, skew = pairs[:, :, 0], pairs[:, :, 1]
         s = torch.sqrt(sigma_tau / sigma_nu)
         parts = (fac @ fac.transpose(-1, -2) / n + skew - skew.transpose(-1, -2)) * (s[:, None] * s[None, :])

@@ -208,15 +208,18 @@ def test_the_propellers_speed_dependence_stays_in_the_surge_and_roll_rows(sim_ds
     assert float(change[[1, 2, 4, 5]].max()) <= 1e-6 * float(change[[0, 3]].max())
 
 
-def test_the_6dof_damping_does_not_read_the_thrust(sim_ds):
-    """The 6dof damping network reads the fin commands only (the thrust's speed enters D through |u|): a change of
-    thrust alone leaves every damping matrix as it was; a change of a fin command does not."""
-    m = random_model("6dof", sim_ds, 2)
-    a = torch.tensor([[1.0, 0.1, -0.1], [5.0, 0.1, -0.1], [1.0, -0.2, -0.1]])
+def test_the_6dof_damping_reads_no_command(sim_ds):
+    """The 6dof damping network reads no command (the thrust's speed enters D through |u|; a damping of the fin
+    commands made the yaw damping depend on the rudder's sign): a change of thrust or of a fin command leaves every
+    damping matrix as it was. The attitude damping reads the commands: a change of a fin command changes it."""
+    a = torch.tensor([[1.0, 0.1, -0.1], [5.0, 0.1, -0.1], [1.0, -0.2, -0.1], [1.0, 0.1, 0.3]])
     with torch.no_grad():
-        d = m.held(a, a).damping
-    assert torch.equal(d[0], d[1])
-    assert not torch.allclose(d[0], d[2])
+        d6 = random_model("6dof", sim_ds, 2).held(a, a).damping
+        da = random_model("attitude", sim_ds, 2).held(a, a).damping
+    assert float(d6.abs().max()) > 0.0
+    for k in (1, 2, 3):
+        assert torch.equal(d6[0], d6[k])
+        assert not torch.allclose(da[0], da[k])
 
 
 def test_the_lift_reference_is_the_training_datas_rms_speed(sim_ds):
