@@ -250,6 +250,21 @@ def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[
                           ran_away=ran_away, ran_away_why=why)  # fmt: skip
 
 
+def measured_against_truth(variant: str, measured: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Pooled R² (eq 28) of the measured velocities and rates against the true ones, per DOF, each run's mean
+    offset (a sensor's bias, which no model of the motion predicts) removed: what the samples carry of the truth,
+    and so about the most a model fitted to them can reach against it. (n_traj, T, n) arrays of STATE_NAMES."""
+    names = STATE_NAMES[variant]
+    out = {}
+    for i, n in enumerate(names):
+        if n in ("u", "v", "w", "p", "q", "r"):
+            d = measured[..., i] - truth[..., i]
+            y = truth[..., i].reshape(-1)
+            fit = (truth[..., i] + d - d.mean(1, keepdims=True)).reshape(-1)
+            out[n] = float(r2(y[:, None], fit[:, None], axis=0)[0])
+    return out
+
+
 def runaway_why(names: tuple[str, ...], y: np.ndarray, yhat: np.ndarray, noise_std: np.ndarray) -> tuple[str, ...]:
     """Per trajectory, why its forecast counts as run away (module docstring; "" where it does not): non-finite,
     the worst DOF (of all but the positions) beyond RUNAWAY_SPREADS of its spread, or the physical limits left.

@@ -17,12 +17,12 @@ An ensemble's rollout graph adds `spread_weight` × the members' spread over the
 
 The metadata (ONNX metadata_props, strings; JSON where structured) describes the file, see `build_metadata`.
 Verification (on by default) runs each file on onnxruntime against the torch model on random inputs and, when a
-dataset is given (--dataset; a checkpoint records no path), on recorded states and actions too, and fails beyond
-a relative error of 1e-5 (the largest absolute difference of each output component over the largest magnitude of
-that component). A file beyond it still passes if onnxruntime is, element by element, as close to the float64
+dataset is given (--dataset; a checkpoint records no path), on recorded states and actions too, and fails beyond a
+relative error of 1e-5 (the largest absolute difference of each output component over the largest magnitude of that
+component). A file beyond it still passes if onnxruntime is, output component by component, as close to the float64
 result of the same model as torch's own fp32 one is (`within_fp32_rounding`): over a rollout's H steps the network
-amplifies fp32 rounding, and the structured field's ν̇ = (τ − D ν − C ν − g) / M subtracts terms larger than
-itself, so two fp32 evaluation orders then part by more.
+amplifies fp32 rounding, and the structured field's ν̇ = (τ − D ν − C ν − g) / M subtracts terms larger than itself,
+so two fp32 evaluation orders then part by more.
 
 Both files are written beside their targets and moved into place together only when both are complete and
 verified: a failed export leaves the files already there as they were.
@@ -361,17 +361,20 @@ ARBITER_CEILING = 1e-3  # the float64 arbiter refuses a model whose own fp32 rol
 
 def within_fp32_rounding(got: np.ndarray, want: np.ndarray, exact: np.ndarray, scale: np.ndarray,
                          rtol: float) -> bool:  # fmt: skip
-    """Element by element, is onnxruntime's `got` as close to the float64 `exact` as torch fp32's `want` is?
+    """Per output component, is onnxruntime's `got` as close to the float64 `exact` as torch fp32's `want` is?
 
-    |got − exact| ≤ 2 |want − exact| + rtol · scale for every element (scale: the component's largest magnitude):
-    twice torch's own rounding there, or rtol where torch happens to be exact. Refused outright when torch's fp32
-    rollout itself is more than ARBITER_CEILING from float64 (then fp32 says little about this model at all).
+    max |got − exact| ≤ 2 max |want − exact| + rtol · scale over each component's elements (scale: the component's
+    largest magnitude): twice torch's own worst rounding in that component, or rtol where torch is exact in all of
+    it. Per component, not per element: two fp32 evaluation orders round independently, so where torch happens to
+    be exact onnxruntime need not be (measured: 1 in 30 tiny trained 6dof fossen models failed a per-element test
+    with onnxruntime closer to float64 than torch over the component). Refused outright when torch's fp32 result
+    itself is more than ARBITER_CEILING from float64 (then fp32 says little about this model at all).
     """
     g, w, e = _components(got), _components(want), _components(exact)
     s = np.maximum(np.asarray(scale, dtype=float), 1e-12)
     if not (np.isfinite(g).all() and relative_error(want, exact, scale) <= ARBITER_CEILING):
         return False
-    return bool(np.all(np.abs(g - e) <= 2.0 * np.abs(w - e) + rtol * s))
+    return bool(np.all(np.abs(g - e).max(0) <= 2.0 * np.abs(w - e).max(0) + rtol * s))
 
 
 @dataclass(frozen=True)
@@ -494,8 +497,8 @@ def verify_graph(pinn: Pinn, kind: str, path: str | Path, cfg: ExportConfig,
     if exact_results:
         # A rollout of H steps through the network amplifies fp32 rounding (and a structured field's evaluation
         # cancels large terms): torch's own fp32 result can be further than rtol from the exact (float64) one, and
-        # then two fp32 evaluation orders differ by more than rtol too. The graph passes if, element by element, it
-        # is as close to the float64 result as torch's fp32 one is (within_fp32_rounding): as exact as fp32
+        # then two fp32 evaluation orders differ by more than rtol too. The graph passes if, per output component,
+        # it is as close to the float64 result as torch's fp32 one is (within_fp32_rounding): as exact as fp32
         # allows here.
         ort64, torch64, ok = {}, {}, True
         for (label, got, want), w64 in zip(results, exact_results, strict=True):

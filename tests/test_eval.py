@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from export.evaluation import forecast, noise_levels, r2, score
+from export.evaluation import STATE_NAMES, forecast, measured_against_truth, noise_levels, r2, score
 from export.model import Pinn, PinnConfig
 from export.training import trajectories
 from tests.vehicles import MICRO
@@ -165,3 +165,18 @@ def test_eval_cli_reports_ran_away_and_envelope(sim_ds, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "no forecast runs away" in out and "training envelope" in out and "rests on 2 test trajectories" in out
     assert len(json.loads((tmp_path / "s.json").read_text())["ran_away"]) == 2
+
+
+def test_measured_against_truth_removes_each_runs_bias_and_keeps_the_noise():
+    """The samples' own R² against the truth: a per-run offset (a gyro's bias) costs nothing, white noise of σ costs
+    σ² / var, and only the velocities and rates are scored."""
+    rng = np.random.default_rng(0)
+    t = np.arange(400) * 0.1
+    truth = np.zeros((3, t.size, 6))
+    truth[..., 3:] = np.sin(t)[None, :, None] * np.array([1.0, 2.0, 0.5])  # p, q, r
+    measured = truth + rng.normal(0.0, 1.0, (3, 1, 6))  # a bias per run and DOF
+    measured[..., 4] += rng.normal(0.0, 0.3, (3, t.size))  # q: white noise, σ² / var = 0.09 / 2
+    got = measured_against_truth("attitude", measured, truth)
+    assert list(got) == ["p", "q", "r"] == [n for n in STATE_NAMES["attitude"] if n in ("p", "q", "r")]
+    assert got["p"] == pytest.approx(1.0) and got["r"] == pytest.approx(1.0)
+    assert got["q"] == pytest.approx(1.0 - 0.09 / 2.0, abs=0.01)

@@ -242,18 +242,24 @@ def test_channel_layout_is_as_precise_as_torch_with_trained_like_scaling(dataset
     assert errors["dataset/states"] <= 1e-5 and errors["dataset/costs"] <= 1e-5, errors
 
 
-def test_fp32_arbiter_is_element_by_element_and_refuses_nan() -> None:
+def test_fp32_arbiter_is_per_component_and_refuses_nan() -> None:
     from export.export_model import ARBITER_CEILING, relative_error, within_fp32_rounding
 
     exact = np.linspace(1.0, 2.0, 12).reshape(4, 3)
     scale = np.abs(exact).max(0)
     torch32 = exact.copy()
-    torch32[0, 0] += 3e-5 * scale[0]  # torch's rounding is large in one element only
+    torch32[0, 0] += 3e-5 * scale[0]  # torch's rounding is large in one element of component 0
     good = exact.copy()
     good[0, 0] += 4e-5 * scale[0]
     assert within_fp32_rounding(good, torch32, exact, scale, 1e-5)
+    other_order = exact.copy()
+    other_order[3, 0] -= 5e-5 * scale[0]  # another fp32 order rounds another element of the same component
+    assert within_fp32_rounding(other_order, torch32, exact, scale, 1e-5)
+    beyond = exact.copy()
+    beyond[3, 0] += 8e-5 * scale[0]  # more than twice torch's worst in the component, and rtol
+    assert not within_fp32_rounding(beyond, torch32, exact, scale, 1e-5)
     bad = exact.copy()
-    bad[3, 2] += 3e-5 * scale[2]  # as large, but where torch is exact: not rounding
+    bad[3, 2] += 3e-5 * scale[2]  # as large, but in a component where torch is exact: not rounding
     assert not within_fp32_rounding(bad, torch32, exact, scale, 1e-5)
     assert not within_fp32_rounding(np.where(exact > 1.9, np.nan, exact), torch32, exact, scale, 1e-5)
     wild = exact * (1 + 2 * ARBITER_CEILING)

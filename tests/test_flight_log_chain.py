@@ -131,6 +131,8 @@ def test_dvl_flights_import_train_a_6dof_model_scored_against_the_truth_and_fly_
     assert evaluate.main([str(ckpt), str(data), "--out", str(scores)]) == 0
     r2 = json.loads(scores.read_text())
     assert r2["names"][6:9] == ["u", "v", "w"] and r2["summary_vs_true_rates"] is not None  # scored against truth
+    assert set(r2["measured_against_truth"]) == {"u", "v", "w", "p", "q", "r"}  # the DVL and gyro against truth
+    assert r2["measured_against_truth"]["u"] > 0.9  # the DVL's 1 cm/s on a speed that varies by > 0.1 m/s
     assert export_main([str(ckpt), "--dataset", str(data), "--out-dir", str(tmp_path), "--horizon", "10"]) == 0
     model = tmp_path / "flight_6dof.rollout.onnx"
     log = tmp_path / "mppi.csv"

@@ -30,6 +30,7 @@ from export.evaluation import (
     ForecastScores,
     compare_envelope,
     evaluate,
+    measured_against_truth,
     noise_levels,
     score,
     spread_calibration,
@@ -232,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
         calibration = spread_calibration(list(model.members), test, pred,  # type: ignore[arg-type]
                                          check.outside if check is not None else None)
         print(calibration.describe())
-    truth_scores = None
+    truth_scores, ceiling = None, None
     if test.x_true is not None:
         exact = ("p", "q", "r") if ds.profile == "field" else tuple(noise_levels(ds.header))
         truth_scores = score(c.variant, test.x_true, pred, test.angle_index, {**noise_levels(ds.header),
@@ -242,6 +243,10 @@ def run(args: argparse.Namespace) -> int:
                 "vehicle only the measured DVL, gyro and INS exist")  # fmt: skip
         print(f"\nthe same forecast against {what}, so the figures above are what a field team can check):")
         print(report(truth_scores))
+        ceiling = measured_against_truth(c.variant, test.x, test.x_true)
+        print("the measured samples themselves against the truth, each run's bias removed (what the data carry of "
+              "it, about the most a model of them reaches), pooled R²: "
+              + ", ".join(f"{n} {v:.3f}" for n, v in ceiling.items()))
     plots: list[Path] = []
     with contextlib.ExitStack() as outputs:
         if plot_dir is not None:
@@ -254,6 +259,8 @@ def run(args: argparse.Namespace) -> int:
             blob = scores_json(scores, truth_scores)
             if calibration is not None:
                 blob["ensemble_spread"] = calibration.as_dict()
+            if ceiling is not None:
+                blob["measured_against_truth"] = ceiling
             tmp.write_text(json.dumps(blob, indent=1))
         if plot_dir is not None:
             plots = staged.commit()
