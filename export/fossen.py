@@ -36,8 +36,8 @@ in 6dof it reads none: evaluated once at zero input, its outputs (D's constant a
 The speed the thrust gives enters D through |u| (the lift-like pair), and a network of the commands extrapolates
 past the trained speeds as the gains' did. Measured on 6dof seed 0, micro_auv-p0 out of envelope, pooled: damping
 of all the commands −1.50 (8 of 10 ran away), of the fin commands −0.35 (5 of 10: its yaw damping depended on the
-rudder's sign, and a turn past the trained speeds reversed), of none 0.862 (0 of 10); the micro-AUV as generated
-0.945, 0.971, 0.974 (docs/robustness.md, the variants table).
+rudder's sign, and a turn past the trained speeds reversed), of none 0.871 (0 of 10); the micro-AUV as generated
+0.945, 0.971, 0.973 (docs/robustness.md, the variants table).
 
 G₀ and G_F come from a network (2 layers of half the width) of the fin commands only: the speed enters the fin force
 only through ℓ, the fin lift's known law, so that a run faster than the training data's gets the lift the physics

@@ -302,8 +302,8 @@ def test_export_failure_leaves_a_good_pair(files: dict[str, Path], tmp_path: Pat
 
 
 def test_eval_failure_leaves_good_scores_and_plots(files: dict[str, Path], tmp_path: Path,
-                                                   monkeypatch: pytest.MonkeyPatch,
-                                                   caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+                                                   monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     argv = [str(files["ckpt"]), str(files["sim"]), "--out", str(tmp_path / "s.json"), "--out-dir",
             str(tmp_path / "plots")]  # fmt: skip
     assert evaluate.main(argv) == 0
@@ -323,9 +323,12 @@ def test_eval_failure_leaves_good_scores_and_plots(files: dict[str, Path], tmp_p
     attitude = save_checkpoint(tmp_path / "att.pt", Pinn(PinnConfig(variant="attitude", hidden_layers=1, width=8),
                                                          vehicle=MICRO),
                                dataset={}, train_config={}, epoch=0)  # fmt: skip
+    capsys.readouterr()
     with caplog.at_level("WARNING"):  # a header with gyro noise but no derivative_window_s (a KeyError before)
         assert evaluate.main([str(attitude), str(files["no_window"])]) == 0
     assert any("derivative_window_s" in r.getMessage() for r in caplog.records)
+    # the first line says which model it is (PinnConfig's own default is the paper's network)
+    assert "att.pt: attitude, the paper's network (mlp) 1x8 tanh, ν̇ from τ: False;" in capsys.readouterr().out
 
 
 def test_ablation_and_sweep_failures_leave_their_folders(files: dict[str, Path], tmp_path: Path,

@@ -216,9 +216,11 @@ def run(args: argparse.Namespace) -> int:
     c = model.config
     n_members = len(getattr(model, "members", [])) or 1
     kind = f"an ensemble of {n_members} x " if n_members > 1 else ""
-    print(f"{args.checkpoint}: {c.variant}, {kind}{c.hidden_layers}x{c.width} {c.activation}, "
-          f"inputs {', '.join(c.input_names)}; ν̇ from τ: {c.nu_dot_from_tau}; RK4 substeps {c.substeps}; "
-          f"trained {ckpt.epoch} epochs in {ckpt.wall_s:.0f} s")
+    net = f"{c.hidden_layers}x{c.width} {c.activation}"
+    what = (f"the structured model (fossen), its damping network {net}" if c.model == "fossen"
+            else f"the paper's network (mlp) {net}, ν̇ from τ: {c.nu_dot_from_tau}")  # fmt: skip
+    print(f"{args.checkpoint}: {c.variant}, {kind}{what}; inputs {', '.join(c.input_names)}; "
+          f"RK4 substeps {c.substeps}; trained {ckpt.epoch} epochs in {ckpt.wall_s:.0f} s")
     print(f"test split of {args.data}: {test.x.shape[0]} trajectories x {test.x.shape[1]} samples, forecast open loop")
     print(report(scores))
     check = compare_envelope(trajectories(ds, "train", c.variant), test) if ds.header["split"].get("train") else None
