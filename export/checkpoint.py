@@ -1,7 +1,7 @@
 """PINN checkpoints: the configuration, the fitted scaling, the weights, and what training needs to resume.
 
 A checkpoint is one `torch.save` file of plain types and tensors (loaded with `weights_only=True`):
-    format "auv-pinn-checkpoint", version 2, model_config (PinnConfig.as_dict), state_dict (weights and scaling
+    format "auv-pinn-checkpoint", version (VERSION), model_config (PinnConfig.as_dict), state_dict (weights and scaling
     buffers), vehicle (the vehicle file's content, Vehicle.as_dict), dataset {sha256, profile, dt_s, seed,
     generator, vehicle}, train_config, epoch,
     optimizer_state, rng_state, history (loss per epoch), wall_s, selection (which epoch's weights these are, when
@@ -26,8 +26,9 @@ from runtime.core.vehicle import Vehicle
 log = logging.getLogger(__name__)
 
 FORMAT = "auv-pinn-checkpoint"
-VERSION = 3  # 2: the whole vehicle file (Vehicle.as_dict) instead of its rigid-body constants; 3: the fossen
-# model's control force of the fin lift's law (`export.fossen`: its networks' shapes and `speed_unit` changed)
+VERSION = 4  # 2: the whole vehicle file (Vehicle.as_dict) instead of its rigid-body constants; 3: the fossen
+# model's control force of the fin lift's law (`export.fossen`: its networks' shapes and `speed_unit` changed); 4:
+# the 6dof fossen damping network reads no command (the same weights of a version 3 file would be another model)
 
 
 class CheckpointError(ValueError):

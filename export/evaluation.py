@@ -252,8 +252,10 @@ def score(variant: str, truth: np.ndarray, pred: np.ndarray, angle_index: tuple[
 
 def measured_against_truth(variant: str, measured: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     """Pooled R² (eq 28) of the measured velocities and rates against the true ones, per DOF, each run's mean
-    offset (a sensor's bias, which no model of the motion predicts) removed: what the samples carry of the truth,
-    and so about the most a model fitted to them can reach against it. (n_traj, T, n) arrays of STATE_NAMES."""
+    offset (a sensor's bias, which no model of the motion predicts) removed: what the samples carry of the truth.
+    Its shortfall from 1 is the sensor's white noise, which a model fitted to the samples can average away, and
+    the sampling's distortion (a rate averaged over a window, motion faster than the samples' Nyquist rate), which
+    it cannot. (n_traj, T, n) arrays of STATE_NAMES."""
     names = STATE_NAMES[variant]
     out = {}
     for i, n in enumerate(names):

@@ -367,7 +367,9 @@ def within_fp32_rounding(got: np.ndarray, want: np.ndarray, exact: np.ndarray, s
     largest magnitude): twice torch's own worst rounding in that component, or rtol where torch is exact in all of
     it. Per component, not per element: two fp32 evaluation orders round independently, so where torch happens to
     be exact onnxruntime need not be (measured: 1 in 30 tiny trained 6dof fossen models failed a per-element test
-    with onnxruntime closer to float64 than torch over the component). Refused outright when torch's fp32 result
+    with onnxruntime closer to float64 than torch over the component). The allowance is the component's: one large
+    torch rounding (a rollout's last step) allows as large an error in each of its elements, the first steps' too:
+    rounding is judged by its size, not by where it falls. Refused outright when torch's fp32 result
     itself is more than ARBITER_CEILING from float64 (then fp32 says little about this model at all).
     """
     g, w, e = _components(got), _components(want), _components(exact)

@@ -329,6 +329,12 @@ def test_eval_failure_leaves_good_scores_and_plots(files: dict[str, Path], tmp_p
     assert any("derivative_window_s" in r.getMessage() for r in caplog.records)
     # the first line says which model it is (PinnConfig's own default is the paper's network)
     assert "att.pt: attitude, the paper's network (mlp) 1x8 tanh, ν̇ from τ: False;" in capsys.readouterr().out
+    structured = save_checkpoint(tmp_path / "fossen.pt", Pinn(PinnConfig(variant="attitude", model="fossen",
+                                                                         hidden_layers=1, width=8), vehicle=MICRO),
+                                 dataset={}, train_config={}, epoch=0)  # fmt: skip
+    assert evaluate.main([str(structured), str(files["no_window"])]) == 0
+    out = capsys.readouterr().out
+    assert "fossen.pt: attitude, the structured model (fossen), its damping network 1x8 tanh;" in out
 
 
 def test_ablation_and_sweep_failures_leave_their_folders(files: dict[str, Path], tmp_path: Path,

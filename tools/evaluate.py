@@ -217,9 +217,9 @@ def run(args: argparse.Namespace) -> int:
     n_members = len(getattr(model, "members", [])) or 1
     kind = f"an ensemble of {n_members} x " if n_members > 1 else ""
     net = f"{c.hidden_layers}x{c.width} {c.activation}"
-    what = (f"the structured model (fossen), its damping network {net}" if c.model == "fossen"
-            else f"the paper's network (mlp) {net}, ν̇ from τ: {c.nu_dot_from_tau}")  # fmt: skip
-    print(f"{args.checkpoint}: {c.variant}, {kind}{what}; inputs {', '.join(c.input_names)}; "
+    structure = (f"the structured model (fossen), its damping network {net}" if c.model == "fossen"
+                 else f"the paper's network (mlp) {net}, ν̇ from τ: {c.nu_dot_from_tau}")  # fmt: skip
+    print(f"{args.checkpoint}: {c.variant}, {kind}{structure}; inputs {', '.join(c.input_names)}; "
           f"RK4 substeps {c.substeps}; trained {ckpt.epoch} epochs in {ckpt.wall_s:.0f} s")
     print(f"test split of {args.data}: {test.x.shape[0]} trajectories x {test.x.shape[1]} samples, forecast open loop")
     print(report(scores))
@@ -235,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
         calibration = spread_calibration(list(model.members), test, pred,  # type: ignore[arg-type]
                                          check.outside if check is not None else None)
         print(calibration.describe())
-    truth_scores, ceiling = None, None
+    truth_scores, samples_r2 = None, None
     if test.x_true is not None:
         exact = ("p", "q", "r") if ds.profile == "field" else tuple(noise_levels(ds.header))
         truth_scores = score(c.variant, test.x_true, pred, test.angle_index, {**noise_levels(ds.header),
@@ -245,10 +245,10 @@ def run(args: argparse.Namespace) -> int:
                 "vehicle only the measured DVL, gyro and INS exist")  # fmt: skip
         print(f"\nthe same forecast against {what}, so the figures above are what a field team can check):")
         print(report(truth_scores))
-        ceiling = measured_against_truth(c.variant, test.x, test.x_true)
+        samples_r2 = measured_against_truth(c.variant, test.x, test.x_true)
         print("the measured samples themselves against the truth, each run's bias removed (what the data carry of "
-              "it, about the most a model of them reaches), pooled R²: "
-              + ", ".join(f"{n} {v:.3f}" for n, v in ceiling.items()))
+              "it: short of 1 by the sensor's noise and the sampling's distortion), pooled R²: "
+              + ", ".join(f"{n} {v:.3f}" for n, v in samples_r2.items()))
     plots: list[Path] = []
     with contextlib.ExitStack() as outputs:
         if plot_dir is not None:
@@ -261,8 +261,8 @@ def run(args: argparse.Namespace) -> int:
             blob = scores_json(scores, truth_scores)
             if calibration is not None:
                 blob["ensemble_spread"] = calibration.as_dict()
-            if ceiling is not None:
-                blob["measured_against_truth"] = ceiling
+            if samples_r2 is not None:
+                blob["measured_against_truth"] = samples_r2
             tmp.write_text(json.dumps(blob, indent=1))
         if plot_dir is not None:
             plots = staged.commit()
