@@ -74,6 +74,10 @@ class Flight:
     # "odometry-frame" (ODOMETRY velocities in a frame that is neither body nor NED); "" none
     dvl: str = ""
     dvl_off: tuple[float, float] | None = None  # no DVL reading in between (a dropout)
+    # a lockstep board waits this many log seconds before its first tick and after its last, its clock standing:
+    # a SERVO_OUTPUT_RAW logged then, before the first ATTITUDE and after the last, at their board times
+    lockstep_wait_s: float = 0.0
+    lockstep_stamp_s: float = 0.0  # those two messages stamped this far off their board time
 
 
 def write_flight(path: Path, vehicle: Vehicle, f: Flight) -> Path:
@@ -92,8 +96,17 @@ def write_flight(path: Path, vehicle: Vehicle, f: Flight) -> Path:
             send(board, board.heartbeat_encode(mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_GENERIC, 0, mode,
                                                state), t)  # fmt: skip
 
+        def neutral_servo(ms: int, t: float) -> None:
+            pwm = [0] * 8
+            for a in limits.actuators:
+                pwm[a.channel] = round(a.pwm_us[1])
+            us = (ms + round(f.lockstep_stamp_s * 1000)) * 1000
+            send(board, board.servo_output_raw_encode(us % 2**32, 0, *pwm), t)
+
         state, held = STANDBY, np.zeros(3)
         heartbeat(state, 0.0)
+        if f.lockstep_wait_s:
+            neutral_servo(0, -f.lockstep_wait_s * f.speed)
         for i in range(int(f.duration_s * TELEMETRY_HZ)):
             t = i / TELEMETRY_HZ
             if f.gap and f.gap[0] <= t < f.gap[1]:
@@ -165,6 +178,8 @@ def write_flight(path: Path, vehicle: Vehicle, f: Flight) -> Path:
                 if round(t, 3) in f.pwm:
                     pwm[limits.elevator.channel] = round(f.pwm[round(t, 3)])
                 send(board, board.servo_output_raw_encode(ms * 1000 % 2**32, 0, *pwm), t)
+        if f.lockstep_wait_s:
+            neutral_servo(ms, t + f.lockstep_wait_s * f.speed)
     return path
 
 
@@ -256,6 +271,18 @@ def test_noisy_gyro_rates_are_filtered(tmp_path: Path, remus: Vehicle) -> None:
 def segment_spans(res: import_log.ImportResult) -> list[tuple[float, float]]:
     segments = res.dataset.header["import"]["segments"]
     return [(s["t_start_board_s"], s["t_start_board_s"] + s["duration_s"]) for s in segments]
+
+
+def test_a_lockstep_boards_wait_keeps_its_stamped_messages(tmp_path: Path, remus: Vehicle) -> None:
+    # before its first tick and after its last a lockstep board's clock stands while the log's runs on (0.5 s, 5
+    # board s at the log's speed): a message stamped with the run's first (last) board time is on the board clock;
+    # one stamped 30 s off is not
+    path = write_flight(tmp_path / "f.tlog", remus, Flight(lockstep_wait_s=0.5))
+    rec = run([path], remus, min_segment_s=60.0).dataset.header["import"]
+    assert rec["dropped"]["samples"] == {} and rec["cuts"] == {}
+    path = write_flight(tmp_path / "g.tlog", remus, Flight(lockstep_wait_s=0.5, lockstep_stamp_s=30.0))
+    rec = run([path], remus, min_segment_s=60.0).dataset.header["import"]
+    assert rec["dropped"]["samples"] == {"SERVO_OUTPUT_RAW off the board clock": 2}
 
 
 def test_a_resent_attitude_is_skipped_and_a_conflicting_one_dropped(tmp_path: Path, remus: Vehicle) -> None:
