@@ -316,11 +316,11 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
         report.note(f"the log's clock steps back {int((dl < 0).sum())} times: board time used throughout")
     pos, lt, bt, values, run_of = pos[keep], lt[keep], bt[keep], values[keep], run_of[keep]
 
-    def candidates(i: int, t_log: float) -> list[tuple[int, float, float]]:
-        """(run, board time, its earliest) a message at file position i may belong to: by file order between the
-        ATTITUDE around it, at its log time (interpolated; past a run's end or before its start extrapolated at the
-        log's speed, as far as the board clock may have run: a lockstep board's clock stands while it waits, so
-        the board time lies between the run's last (first) ATTITUDE and the extrapolation)."""
+    def candidates(i: int, t_log: float) -> list[tuple[int, float, float, float]]:
+        """(run, board time, the earliest and latest board time) a message at file position i may belong to: by
+        file order between the ATTITUDE around it, at its log time (interpolated; past a run's end or before its
+        start extrapolated at the log's speed). Past the end (before the start) the board time lies anywhere from
+        the run's last (first) ATTITUDE to the extrapolation: a lockstep board's clock stands while it waits."""
         k = int(np.searchsorted(pos, i))
         out = []
         if k > 0:
@@ -328,11 +328,13 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
             if k < pos.size and run_of[k] == run_of[p] and lt[k] > lt[p]:
                 w = min(1.0, max(0.0, (t_log - lt[p]) / (lt[k] - lt[p])))
                 t = bt[p] + w * (bt[k] - bt[p])
-                out.append((int(run_of[p]), t, t))
+                out.append((int(run_of[p]), t, t, t))
             else:
-                out.append((int(run_of[p]), bt[p] + max(0.0, t_log - lt[p]) * speed, bt[p]))
+                t = bt[p] + max(0.0, t_log - lt[p]) * speed
+                out.append((int(run_of[p]), t, bt[p], t))
         if k < pos.size and (k == 0 or run_of[k] != run_of[k - 1]):
-            out.append((int(run_of[k]), bt[k], bt[k] - max(0.0, lt[k] - t_log) * speed))
+            t = bt[k] - max(0.0, lt[k] - t_log) * speed
+            out.append((int(run_of[k]), t, t, bt[k]))
         return out
 
     n_runs = run + 1
@@ -357,12 +359,12 @@ def _tlog_runs(msgs: list[tuple[float, Any]], path: Path, vehicle: Vehicle, dt: 
         elif kind in ("HIGHRES_IMU", "ODOMETRY", "SERVO_OUTPUT_RAW"):
             stamp = m.time_usec / 1e6
         if stamp is None:
-            r, t, _ = cand[0]
+            r, t, _, _ = cand[0]
         else:  # the board's own stamp, where it agrees with the board clock around the message
             fits = []
-            for r, t, t_min in cand:
+            for r, t, lo, hi in cand:
                 s = stamp + (round((t - stamp) / SERVO_WRAP_S) * SERVO_WRAP_S if kind == "SERVO_OUTPUT_RAW" else 0.0)
-                if t_min - 2 * dt <= s <= t + 2 * dt:
+                if lo - 2 * dt <= s <= hi + 2 * dt:
                     fits.append((r, s))
             if not fits:
                 report.samples[f"{kind} off the board clock"] += 1
