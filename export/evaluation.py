@@ -33,6 +33,7 @@ import torch
 
 from export.model import Pinn
 from export.trajectories import Trajectories
+from runtime.core.state import NU_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +175,7 @@ class ForecastScores:
     def summary(self) -> dict[str, float]:
         """The headline numbers the targets are stated in."""
         if self.variant == "6dof":
-            nu = self.index(("u", "v", "w", "p", "q", "r"))
+            nu = self.index(NU_NAMES)
             meaningful = [i for i in nu if not self.low_variance[i]]
             return {
                 "pooled_mean_nu": float(np.mean(self.r2_pooled[nu])),
@@ -256,14 +257,11 @@ def measured_against_truth(variant: str, measured: np.ndarray, truth: np.ndarray
     Its shortfall from 1 is the sensor's white noise, which a model fitted to the samples can average away, and
     the sampling's distortion (a rate averaged over a window, motion faster than the samples' Nyquist rate), which
     it cannot. (n_traj, T, n) arrays of STATE_NAMES."""
-    names = STATE_NAMES[variant]
     out = {}
-    for i, n in enumerate(names):
-        if n in ("u", "v", "w", "p", "q", "r"):
-            d = measured[..., i] - truth[..., i]
-            y = truth[..., i].reshape(-1)
-            fit = (truth[..., i] + d - d.mean(1, keepdims=True)).reshape(-1)
-            out[n] = float(r2(y[:, None], fit[:, None], axis=0)[0])
+    for i, n in enumerate(STATE_NAMES[variant]):
+        if n in NU_NAMES:
+            unbiased = measured[..., i] - (measured[..., i] - truth[..., i]).mean(1, keepdims=True)
+            out[n] = float(r2(truth[..., i].reshape(-1), unbiased.reshape(-1), axis=0))
     return out
 
 
