@@ -91,10 +91,32 @@ def test_field_dataset_measures_what_the_micro_auv_measures(field_ds) -> None:  
     np.testing.assert_allclose(clean["rates_true"], field_ds["rates_true"])  # the truth is the same plant
     # The window's line fit smooths the truth a little (rms, rad/s) — far less than the noise it removes.
     assert np.sqrt(np.mean((clean["rates"] - clean["rates_true"]) ** 2)) < 1.5e-3
-    sigma = (white["rates"] - clean["rates"])[:, 1:].std()  # sample 0's one-sided window averages fewer
+    sigma = (white["rates"] - clean["rates"]).std()  # every window is centred, sample 0's too
     assert 0.8 * 0.005 / math.sqrt(21) < sigma < 1.2 * 0.005 / math.sqrt(21)
     noise = rates - clean["rates"]
     assert 0.001 < noise.std() < 0.02
+
+
+def test_the_first_rate_sample_is_a_centred_window() -> None:
+    """The logger runs half a window before the first sample, so its window is centred like every other (the
+    filter with its lead: test_line_fit_is_the_field_datasets_decimation), not a one-sided line extrapolated to
+    t = 0, which put the REMUS 100's first roll-rate samples up to 0.051 rad/s off the truth, the runs' largest
+    error. The run leaves the generator's initial state (rates 0) half a window before its first sample; the
+    simulation profile, which has no window, records from the initial state."""
+    from tests.vehicles import REMUS
+
+    base = GeneratorConfig(profile="field", n_trajectories=5, duration_s=30.0, n_train=2, seed=0,
+                           gyro_noise_rad_s=0.0, gyro_bias_rad_s=0.0)  # fmt: skip
+    for profile in ("field", "dvl"):
+        ds = generate(dataclasses.replace(base, profile=profile), REMUS)
+        rates = ds["rates"] if profile == "field" else ds["nu"][..., 3:]
+        truth = ds["rates_true"] if profile == "field" else ds["nu_true"][..., 3:]
+        # half a window in, the roll's start-up kick (0.027-0.058 rad/s), which the window's mean halves; the
+        # one-sided fit read 0.024-0.051 rad/s against the initial state's 0
+        assert np.all(np.abs(truth[:, 0, 0]) > 0.02), profile
+        assert np.all(np.abs(rates - truth)[:, 0, 0] < 0.6 * np.abs(truth[:, 0, 0])), profile
+    sim = generate(dataclasses.replace(base, profile="simulation"), REMUS)
+    assert np.all(sim["nu"][:, 0, 3:] == 0.0)
 
 
 def test_validation_split_is_separate_and_seeded() -> None:

@@ -216,9 +216,9 @@ def test_line_fit_is_the_field_datasets_decimation() -> None:
     cfg = GeneratorConfig(profile="field", n_trajectories=10, n_train=7, gyro_noise_rad_s=0.0, gyro_bias_rad_s=0.0,
                           attitude_noise_rad=0.0, heading_noise_rad=0.0, depth_noise_m=0.0)  # fmt: skip
     n, sub, half = 30, 20, 10
-    gyro = np.random.default_rng(1).normal(0.0, 0.1, (n * sub + half + 1, 1, 3))
-    ref = _field_measurements(cfg, np.zeros((1, n, 6)), gyro, sub, half, np.random.default_rng(0))
-    t = np.arange(gyro.shape[0]) * cfg.dt_plant_s
+    gyro = np.random.default_rng(1).normal(0.0, 0.1, (half + n * sub + half + 1, 1, 3))  # half a window's lead
+    ref = _field_measurements(cfg, np.zeros((1, n, 6)), gyro, sub, half, half, np.random.default_rng(0))
+    t = (np.arange(gyro.shape[0]) - half) * cfg.dt_plant_s
     value, slope = line_fit(t, gyro[:, 0], np.arange(n) * cfg.dt_s, cfg.derivative_window_s / 2)
     assert np.allclose(value, ref["rates"][0], atol=1e-12) and np.allclose(slope, ref["rates_dot"][0], atol=1e-12)
 

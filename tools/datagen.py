@@ -231,12 +231,24 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
 
     sub = int(round(cfg.dt_s / cfg.dt_plant_s))
     half_window = int(round(cfg.derivative_window_s / (2 * cfg.dt_plant_s)))
-    plant_nu = np.zeros((n_samples * sub + half_window + 1, b, 6))  # at the plant rate, for the sensors
+    # The sensors' logger starts half a window before the first sample, as a run cut from a longer log has
+    # readings on both sides of it: the vehicle leaves the initial state under the held first command, and the
+    # first sample's window is centred like every other (one-sided, its line's extrapolation to t = 0 put the
+    # REMUS 100's first roll-rate samples 0.025-0.032 rad/s off a true 0).
+    lead = half_window if cfg.profile != "simulation" else 0
+    plant_nu = np.zeros((lead + n_samples * sub + half_window + 1, b, 6))  # at the plant rate, for the sensors
     plant_eta = np.zeros_like(plant_nu) if cfg.profile == "dvl" else None  # the DVL's depth and INS attitude
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("eta", "nu", "nu_dot", "fins", "thrust", "tau", "action",
                                                         "action_prev")}  # fmt: skip
     valid = np.ones(b, dtype=bool)
     cmd = state.last_cmd
+    for j in range(lead):
+        plant_nu[j] = s[:, S_NU]
+        if plant_eta is not None:
+            plant_eta[j] = s[:, S_ETA]
+        s = sim.step(s, cmd)
+    s = s.copy()
+    s[:, S_ETA] = wrap_angles(s[:, S_ETA])
     for k in range(n_samples):
         o = sim.outputs(s)
         out["eta"].append(s[:, S_ETA].copy())
@@ -250,9 +262,9 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
         out["action"].append(cmd)
         steps = sub if k < n_samples - 1 else half_window + 1
         for j in range(steps):
-            plant_nu[k * sub + j] = s[:, S_NU]
+            plant_nu[lead + k * sub + j] = s[:, S_NU]
             if plant_eta is not None:
-                plant_eta[k * sub + j] = s[:, S_ETA]
+                plant_eta[lead + k * sub + j] = s[:, S_ETA]
             s = sim.step(s, cmd)
         s = s.copy()
         s[:, S_ETA] = wrap_angles(s[:, S_ETA])
@@ -276,10 +288,11 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
     if cfg.profile == "simulation":
         arrays = {**common, "eta": arr["eta"], "nu": arr["nu"], "nu_dot": arr["nu_dot"], "thrust": arr["thrust"]}
     elif cfg.profile == "field":
-        arrays = {**common, **_field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, noise_seed)}
+        arrays = {**common, **_field_measurements(cfg, arr["eta"], plant_rates, sub, lead, half_window, noise_seed)}
     else:
-        ins = _field_measurements(cfg, arr["eta"], plant_rates, sub, half_window, noise_seed)
-        arrays = {**common, **_dvl_measurements(cfg, ins, plant_eta, plant_nu, sub, int(cfg.seed), noise_seed),
+        ins = _field_measurements(cfg, arr["eta"], plant_rates, sub, lead, half_window, noise_seed)
+        arrays = {**common, **_dvl_measurements(cfg, ins, plant_eta, plant_nu, sub, lead, int(cfg.seed),
+                                                noise_seed),
                   "eta_true": arr["eta"], "nu_true": arr["nu"], "thrust": arr["thrust"]}  # fmt: skip
     meta = {
         "dt_s": cfg.dt_s,
@@ -294,19 +307,20 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
     return make_dataset(cfg.profile, arrays, meta)
 
 
-def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.ndarray, sub: int,
+def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.ndarray, sub: int, lead: int,
                         half_window: int, rng: np.random.Generator) -> dict[str, np.ndarray]:  # fmt: skip
     """Sensors of the micro-AUV: INS attitude, gyro (white noise + per-run bias), depth gauge.
 
     The 20 Hz gyro is decimated to the 1 Hz samples as a logger should, through an anti-alias filter: each rate
     sample is the value at t_k of a line fitted over the centred derivative window (±0.5 s by default, 21
     readings: the window's mean), which divides the white noise's σ by √21; picking single readings would alias it
-    in whole. The angular acceleration is that line's slope. Near t = 0 the window is one-sided.
+    in whole. The angular acceleration is that line's slope. plant_rates' first `lead` rows (half a window) come
+    before the first sample, so every window is centred.
     """
     b, n = eta.shape[0], eta.shape[1]
     bias = rng.normal(0.0, cfg.gyro_bias_rad_s, size=(1, b, 3))
     gyro = plant_rates + bias + rng.normal(0.0, cfg.gyro_noise_rad_s, size=plant_rates.shape)
-    idx = np.arange(n) * sub
+    idx = lead + np.arange(n) * sub
     rates = np.zeros((b, n, 3))
     rates_dot = np.zeros((b, n, 3))
     for k, i in enumerate(idx):
@@ -326,7 +340,7 @@ def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.n
 
 
 def _dvl_measurements(cfg: GeneratorConfig, ins: dict[str, np.ndarray], plant_eta: np.ndarray, plant_nu: np.ndarray,
-                      sub: int, seed: int, rng: np.random.Generator) -> dict[str, np.ndarray]:  # fmt: skip
+                      sub: int, lead: int, seed: int, rng: np.random.Generator) -> dict[str, np.ndarray]:  # fmt: skip
     """The dvl profile's η, ν, ν̇ from the field profile's INS, gyro and depth (`ins`) and the board's DVL.
 
     The DVL (`firmware_bridge.sensors.Dvl`, seeded with the dataset's seed as the board is with --seed) reads the
@@ -339,8 +353,9 @@ def _dvl_measurements(cfg: GeneratorConfig, ins: dict[str, np.ndarray], plant_et
     b, n = ins["att"].shape[:2]
     every = int(round(1.0 / (cfg.dvl_rate_hz * cfg.dt_plant_s)))
     half_window = int(round(cfg.derivative_window_s / (2 * cfg.dt_plant_s)))
-    idx = np.arange(0, (n - 1) * sub + half_window + 1, every)  # the rows the plant loop filled
-    t_read = idx * cfg.dt_plant_s
+    # the rows the plant loop filled, the readings on the samples' times (the first `lead` rows precede t = 0)
+    idx = np.arange(lead % every, lead + (n - 1) * sub + half_window + 1, every)
+    t_read = (idx - lead) * cfg.dt_plant_s
     att_sigma = np.array([cfg.attitude_noise_rad, cfg.attitude_noise_rad, cfg.heading_noise_rad])
     dvl = Dvl(dataclasses.replace(cfg.dvl(), seed=seed), n=b)
     v = np.zeros((idx.size, b, 3))

@@ -41,7 +41,7 @@ from export.evaluation import compare_envelope, evaluate, noise_levels, score
 from export.model import MODELS
 from export.training import EPOCHS, TrainConfig, trajectories
 from runtime.core.cli import OneLineParser, atomic_output, check_output_file, float_arg, int_arg, run_main
-from runtime.core.dataset import Dataset
+from runtime.core.dataset import Dataset, content_hash
 from runtime.core.vehicle import Vehicle, builtin, builtin_vehicles
 from tools import train as train_cli
 from tools.datagen import GeneratorConfig, generate
@@ -115,7 +115,8 @@ def train_cell(ds: Dataset, variant: str, seed: int, epochs: int, overrides: dic
            "ran_away": int(s.ran_away.sum()), "n_test": int(s.ran_away.size),
            "ran_away_why": [w for w in s.ran_away_why if w], "substeps": substeps,
            "train_s": res.wall_s, "rollbacks": len(res.rollbacks),
-           "grad_norm": max(h["grad_norm_max"] for h in res.history[:5])}  # fmt: skip
+           "grad_norm": max(h["grad_norm_max"] for h in res.history[:5]),
+           "data_hash": content_hash(ds.arrays)}  # fmt: skip
     if test.x_true is not None:
         noise = {**noise_levels(ds.header), "p": 0.0, "q": 0.0, "r": 0.0}
         t = score(variant, test.x_true, pred, test.angle_index, noise)
