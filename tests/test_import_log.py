@@ -232,7 +232,7 @@ def test_a_clean_flight_imports_to_the_truth(tmp_path: Path, remus: Vehicle) -> 
     ds = res.dataset
     rec = ds.header["import"]
     assert ds.profile == "field" and ds.vehicle.name == "remus100" and ds.dt_s == 1.0
-    assert [(s["t_start_board_s"], s["duration_s"]) for s in rec["segments"]] == [(0.0, 149.0)]
+    assert [(s["t_start_board_s"], s["duration_s"]) for s in rec["segments"]] == [(1.0, 148.0)]  # from 1 s: the first window centred
     assert rec["cuts"] == {} and rec["dropped"]["samples"] == {}
     t_board = np.concatenate([s["t_start_board_s"] + ds["t"][i] for i, s in enumerate(rec["trajectories"])])
     x = truth(t_board)
@@ -295,11 +295,11 @@ def test_a_resent_attitude_is_skipped_and_a_conflicting_one_dropped(tmp_path: Pa
 def test_failsafe_gap_restart_clock_jump_and_mode_change_cut_segments(tmp_path: Path, remus: Vehicle) -> None:
     # (flight, the cuts counted, the segments' board-time spans): a command holds for 2 dt, then "no command"
     cases = {
-        "failsafe": (Flight(failsafe=(60.0, 70.0)), {"failsafe": 1, "no command": 1}, [(0, 61), (70, 149)]),
-        "gap": (Flight(gap=(60.0, 65.0)), {"gap": 1}, [(0, 59), (70, 149)]),  # 70: the next heartbeat
-        "restart": (Flight(restart_at=60.0), {"board restart": 1}, [(0, 59), (0, 89)]),
-        "jump": (Flight(jump_at=60.0), {"clock jump": 1}, [(0, 59), (160, 249)]),
-        "mode": (Flight(mode_at=80.0), {"mode change": 1}, [(0, 80), (80, 149)]),
+        "failsafe": (Flight(failsafe=(60.0, 70.0)), {"failsafe": 1, "no command": 1}, [(1, 61), (70, 149)]),
+        "gap": (Flight(gap=(60.0, 65.0)), {"gap": 1}, [(1, 59), (70, 149)]),  # 70: the next heartbeat
+        "restart": (Flight(restart_at=60.0), {"board restart": 1}, [(1, 59), (1, 89)]),
+        "jump": (Flight(jump_at=60.0), {"clock jump": 1}, [(1, 59), (161, 249)]),  # no readings before 160
+        "mode": (Flight(mode_at=80.0), {"mode change": 1}, [(1, 80), (80, 149)]),
     }
     for name, (flight, cuts, spans) in cases.items():
         path = write_flight(tmp_path / f"{name}.tlog", remus, flight)
@@ -314,7 +314,7 @@ def test_failsafe_gap_restart_clock_jump_and_mode_change_cut_segments(tmp_path: 
 def test_short_segments_are_dropped_and_counted_and_long_ones_cut_to_one_length(tmp_path: Path, remus: Vehicle) -> None:
     path = write_flight(tmp_path / "f.tlog", remus, Flight(duration_s=120.0, failsafe=(25.0, 30.0)))
     rec = run([path], remus, min_segment_s=40.0).dataset.header["import"]
-    assert rec["dropped"]["segments"] == {"shorter than --min-segment": 1} and rec["dropped"]["segments_s"] == 26.0
+    assert rec["dropped"]["segments"] == {"shorter than --min-segment": 1} and rec["dropped"]["segments_s"] == 25.0
     assert [(s["t_start_board_s"], s["duration_s"]) for s in rec["segments"]] == [(30.0, 89.0)]
     res = run([path], remus, min_segment_s=20.0, segment_length_s=30.0)
     rec = res.dataset.header["import"]
@@ -332,7 +332,7 @@ def test_bad_samples_are_dropped_counted_and_cut_at(tmp_path: Path, remus: Vehic
                                          "depth above the surface": 1, "fin position outside the vehicle's range": 1}
     assert rec["cuts"] == {"dropped samples": 4}
     # cut around each: a dropped sample leaves its neighbours' stretch unknown, a dropped command until the next
-    assert segment_spans(res) == [(0, 29), (31, 60), (61, 90), (91, 109), (111, 149)]
+    assert segment_spans(res) == [(1, 29), (31, 60), (61, 90), (91, 109), (111, 149)]
 
 
 # bad input
@@ -461,7 +461,7 @@ def test_csv_missing_values_and_a_restart_are_dropped_and_cut(tmp_path: Path, re
     rec = res.dataset.header["import"]
     assert rec["dropped"]["samples"] == {"attitude or rate not finite": 1}
     assert rec["cuts"] == {"board restart": 1, "dropped samples": 1}
-    assert segment_spans(res) == [(0, 39), (41, 79), (0, 39)]
+    assert segment_spans(res) == [(1, 39), (41, 79), (1, 39)]
 
 
 def test_csv_refusals(tmp_path: Path, remus: Vehicle) -> None:

@@ -149,8 +149,9 @@ def line_fit(t: np.ndarray, y: np.ndarray, t_k: np.ndarray, half_window_s: float
     Each sample is the value at t_k of the least-squares line through the readings within t_k ± half_window_s, and
     the line's slope is the derivative there. With a 20 Hz gyro and half_window_s = dt/2 = 0.5 s that is the mean of
     21 readings (white noise's σ over √21, where picking single readings would alias it in whole) and their
-    regression slope. Near the ends of the readings the window is one-sided. Where it holds fewer than 3 readings
-    (a log sampled at about the model's rate), the 3 readings nearest t_k are fitted instead.
+    regression slope. Near the ends of the readings the window is one-sided (auv-import's segments start half
+    a window in). Where it holds fewer than 3 readings (a log sampled at about the model's rate), the 3 readings
+    nearest t_k are fitted instead.
 
     Args:
         t: (n,) reading times, s, increasing, n >= 1.
@@ -715,8 +716,13 @@ def run_segments(run: RawRun, vehicle: Vehicle, dt: float, report: SourceReport,
     # the samples start where the command first changes within dt (else at the first command): a controller's
     # commands, logged at its own rate or at a higher one, then fall on the samples
     changes = t_c[np.r_[True, (np.diff(cmd, axis=0) != 0).any(1)]] if t_c.size else t_c
+    period = float(np.median(np.diff(t_a)))
     segments = []
     for lo, hi in _free(inv, t0, t1):
+        # the first sample's gyro window centred, as every other's: readings from half a window before it (a
+        # stretch that starts at the log's first reading, or after bad ones, starts half a window in; a window
+        # one reading short counts as centred)
+        lo = max(lo, float(t_a[np.searchsorted(t_a, lo - dt / 2 - 1e-9)]) + dt / 2 - period)
         j, jc = int(np.searchsorted(t_c, lo, "left")), int(np.searchsorted(changes, lo, "left"))
         start = lo
         if jc < changes.size and changes[jc] < min(hi, lo + dt):
