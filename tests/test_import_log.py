@@ -232,7 +232,8 @@ def test_a_clean_flight_imports_to_the_truth(tmp_path: Path, remus: Vehicle) -> 
     ds = res.dataset
     rec = ds.header["import"]
     assert ds.profile == "field" and ds.vehicle.name == "remus100" and ds.dt_s == 1.0
-    assert [(s["t_start_board_s"], s["duration_s"]) for s in rec["segments"]] == [(1.0, 148.0)]  # from 1 s: the first window centred
+    # readings from board time 0: the samples start half a window in, at the command's change at 1 s
+    assert [(s["t_start_board_s"], s["duration_s"]) for s in rec["segments"]] == [(1.0, 148.0)]
     assert rec["cuts"] == {} and rec["dropped"]["samples"] == {}
     t_board = np.concatenate([s["t_start_board_s"] + ds["t"][i] for i, s in enumerate(rec["trajectories"])])
     x = truth(t_board)
