@@ -51,6 +51,7 @@ import onnxruntime as ort
 import torch
 
 from export.checkpoint import load_checkpoint
+from export.fossen import export_form
 from export.model import Pinn, PinnEnsemble
 from export.onnx_graphs import LAYOUTS, DynamicsGraph, LayoutError, RolloutGraph, rollout_graph
 from export.trajectories import TrainingDataError, trajectories
@@ -290,7 +291,7 @@ def write_graph(pinn: Pinn, kind: str, tmp: Path, cfg: ExportConfig, provenance:
                 shown_as: Path) -> None:  # fmt: skip
     """export_graph's work, into the file tmp; errors name the file as shown_as (its final path)."""
     path = shown_as
-    pinn = pinn.eval()
+    pinn = export_form(pinn.eval())  # type: ignore[assignment]
     if kind == "dynamics":
         module: torch.nn.Module = DynamicsGraph(pinn).eval()
     elif kind == "rollout":

@@ -78,6 +78,7 @@ References:
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -189,6 +190,8 @@ class FossenField(nn.Module):
         super().__init__()
         self.n, self.n_act, self.h_s = n_nu, n_act, h_s
         self.body = body
+        # the exported graphs' form (`export_form`): training keeps the per-row form its rows were measured with
+        self.constant_damping = False
         m_rb = torch.tensor([body.mass_kg] * 3 + list(body.inertia_kg_m2), dtype=torch.float32)[6 - n_nu:]
         self.register_buffer("m_rb", m_rb)
         # the restoring moments' stiffness (N m/rad, at most B |r_b|_1) and the mass below which their oscillation
@@ -329,8 +332,10 @@ class FossenField(nn.Module):
         (z_cmd, the networks' input) and in the control force's unit (a_cmd = ã)."""
         n, b = self.n, z_cmd.shape[0]
         if self.n_pairs == 2:  # 6dof: the damping reads no command, one evaluation of its network for every row
-            pairs = self.trunk(z_cmd.new_zeros(1, self.n_act)).expand(b, -1).reshape(b, self.n_pairs, 2, n, n)
+            rows = 1 if self.constant_damping else b  # the export form keeps the one row (`export_form`)
+            pairs = self.trunk(z_cmd.new_zeros(1, self.n_act)).expand(rows, -1).reshape(rows, self.n_pairs, 2, n, n)
         else:
+            rows = b
             pairs = self.trunk(z_cmd).reshape(b, self.n_pairs, 2, n, n)
         fac, skew = pairs[:, :, 0], pairs[:, :, 1]
         s = torch.sqrt(sigma_tau / sigma_nu)
@@ -364,7 +369,7 @@ class FossenField(nn.Module):
             force = force + sigma_tau * lift_factor(a_cmd[:, 0:1] / self.speed_unit) * lift
             gain_in, gain_out, lift_force = z_cmd.new_zeros(b, 0), z_cmd.new_zeros(b, n, 0), z_cmd.new_zeros(b, 0)
         d_lin, d_quad = self.damping_coefficients()
-        return CommandTerms(parts.reshape(b, self.n_pairs * n, n), norms, w.diagonal(0, 2, 3), gain_in, gain_out,
+        return CommandTerms(parts.reshape(rows, self.n_pairs * n, n), norms, w.diagonal(0, 2, 3), gain_in, gain_out,
                             force, lift_force, m, d_lin, d_quad, weight.diagonal(),
                             self._coriolis_weights(m))  # fmt: skip
 
@@ -401,7 +406,10 @@ class FossenField(nn.Module):
         m = held.mass
         # the learned damping D_L = S (A Aᵀ / n + B − Bᵀ [+ |u| / σ_u (A' A'ᵀ / n + B' − B'ᵀ)]) S times ν, and the
         # diagonal of M^-½ D_L M^-½
-        dl_nu = (held.damping * nu[:, None, :]).sum(-1)  # a batched matrix-vector product (faster than bmm here)
+        if self.constant_damping and self.n_pairs == 2:  # the export form: one constant matrix, one matmul
+            dl_nu = nu @ held.damping[0].T
+        else:
+            dl_nu = (held.damping * nu[:, None, :]).sum(-1)  # a batched matrix-vector product (faster than bmm here)
         if self.n_pairs == 2:
             lift = nu[:, 0:1].abs() / sigma_nu[0]
             dl_nu = dl_nu[:, :n] + lift * dl_nu[:, n:]
@@ -445,3 +453,14 @@ class FossenField(nn.Module):
                     "quadratic_damping": (self.quadratic_unit
                                           * nn.functional.softplus(self.quadratic_damping_raw)).tolist()}  # fmt: skip
 
+
+def export_form(model: nn.Module) -> nn.Module:
+    """A copy of model for the exported graphs: a 6dof structured field's damping matrices (constant: its network
+    reads no command) kept as one row, not one per sample, and D ν as one matmul. The same values in another fp32
+    order: export verifies the graph against the model as trained (and float64). Training keeps the per-row form,
+    whose rounding its benchmark rows were measured with."""
+    out = copy.deepcopy(model)
+    for m in out.modules():
+        if isinstance(m, FossenField) and m.n_pairs == 2:
+            m.constant_damping = True
+    return out

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from export.checkpoint import load_checkpoint, save_checkpoint
-from export.fossen import LIFT_CAP, lift_factor
+from export.fossen import LIFT_CAP, export_form, lift_factor
 from export.model import ConfigError, Pinn, PinnConfig
 from export.training import fit_scaling, trajectories
 from runtime.core.kinematics import attitude_rate, eta_rate
@@ -220,6 +220,25 @@ def test_the_6dof_damping_reads_no_command(sim_ds):
     for k in (1, 2, 3):
         assert torch.equal(d6[0], d6[k])
         assert not torch.allclose(da[0], da[k])
+
+
+@pytest.mark.parametrize("variant", ["6dof", "attitude"])
+def test_the_export_form_is_the_same_field(variant, sim_ds):
+    """`export_form` (the exported graphs' form): the 6dof damping kept as one row and D ν one matmul, the same
+    step as the trained model's to fp32 rounding; the attitude model (whose damping reads the commands) as it is."""
+    m = random_model(variant, sim_ds, 3)
+    e = export_form(m)
+    x = random_states(variant, sim_ds, 64, 1)
+    g = torch.Generator().manual_seed(2)
+    a, ap = ((torch.rand(64, 3, generator=g) - 0.5) * torch.tensor([20.0, 0.4, 0.4]) for _ in range(2))
+    with torch.no_grad():
+        rows = e.held(a, ap).damping.shape[0]
+        want, got = m.step(x, a, ap), e.step(x, a, ap)
+    assert rows == (1 if variant == "6dof" else 64) and m.held(a, ap).damping.shape[0] == 64
+    scale = want.abs().amax(0) + 1e-6
+    assert float(((got - want).abs() / scale).max()) < 1e-5
+    if variant == "attitude":
+        assert torch.equal(got, want)
 
 
 def test_the_lift_reference_is_the_training_datas_rms_speed(sim_ds):
