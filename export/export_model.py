@@ -101,6 +101,8 @@ class ExportConfig:
         verify: run onnxruntime against torch after export; rtol its tolerance.
         verify_samples: K (rollout) and B (dynamics) of the random verification inputs.
         seed: of the random verification inputs.
+        export_form: trace `export.fossen.export_form` of the model (a 6dof structured field's constant damping as
+            one row, D ν one MatMul); False traces the training's per-row form (auv-bench-inference's comparison).
     """
 
     horizon: int = 10
@@ -112,6 +114,7 @@ class ExportConfig:
     rtol: float = 1e-5
     verify_samples: int = 256
     seed: int = 0
+    export_form: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 1000):
@@ -291,7 +294,7 @@ def write_graph(pinn: Pinn, kind: str, tmp: Path, cfg: ExportConfig, provenance:
                 shown_as: Path) -> None:  # fmt: skip
     """export_graph's work, into the file tmp; errors name the file as shown_as (its final path)."""
     path = shown_as
-    pinn = export_form(pinn.eval())  # type: ignore[assignment]
+    pinn = export_form(pinn.eval()) if cfg.export_form else pinn.eval()  # type: ignore[assignment]
     if kind == "dynamics":
         module: torch.nn.Module = DynamicsGraph(pinn).eval()
     elif kind == "rollout":

@@ -171,7 +171,8 @@ def test_inference_benchmark_runs_and_prints_its_floor() -> None:
 
 def test_inference_benchmark_times_a_fossen_model_in_its_batch_layout(tmp_path: Path) -> None:
     """A fossen checkpoint (nothing to fold: auv-export writes it in the batch layout): the same rows but the
-    channel layout's, the runtime's MPPI step on the batch graph, and no folded-network floor."""
+    channel layout's, the runtime's MPPI step on the batch graph, the 6dof graph in the training's per-row form
+    beside the exported one, and no folded-network floor."""
     from export.checkpoint import save_checkpoint
     from export.model import Pinn, PinnConfig
     from export.training import fit_scaling, trajectories
@@ -188,7 +189,8 @@ def test_inference_benchmark_times_a_fossen_model_in_its_batch_layout(tmp_path: 
                          timeout=300, cwd=Path(__file__).parents[1])  # fmt: skip
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if line.startswith(("model evaluation", "rollout", "arithmetic"))]
-    assert len(rows) == 11 and not any("channels" in line for line in rows), out.stdout
+    assert len(rows) == 12 and not any("channels" in line for line in rows), out.stdout
+    assert sum("per-row damping (as trained)" in line for line in rows) == 1, out.stdout
     assert sum("runtime Mppi.command" in line and "batch scoring" in line for line in rows) == 2, out.stdout
     errors = [float(line.split()[-1]) for line in rows if "Mppi.command" not in line]
     assert max(errors) < 1e-5, out.stdout

@@ -144,10 +144,14 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
     folds = c.model == "mlp"
     graphs = [("dyn", "dynamics", "batch", False), ("batch", "rollout", "batch", False),
               ("runtime", "rollout", "channels" if folds else "batch", True)]
+    # the 6dof structured field's graph in the training's form too (its damping one row per sample, not one)
+    per_row = c.model == "fossen" and c.variant == "6dof"
     if folds:
         graphs.append(("channels", "rollout", "channels", False))
+    if per_row:
+        graphs.append(("per_row", "rollout", "batch", False))
     for name, kind, layout, states in graphs:
-        cfg = ExportConfig(horizon=horizon, layout=layout, with_states=states)
+        cfg = ExportConfig(horizon=horizon, layout=layout, with_states=states, export_form=name != "per_row")
         paths[name] = export_graph(pinn, kind, folder / f"{name}.onnx", cfg, Provenance())
     log.info("exported the graphs in %.1f s", time.perf_counter() - t0)
     exp_r = Expectation("rollout", c.variant, c.dt_s, horizon=horizon)
@@ -198,6 +202,9 @@ def build_rows(pinn: Pinn, recorded: dict[str, np.ndarray], folder: Path, k: int
         Row("rollout", "fused graph, batch layout, 1 thread", fused(model(paths["batch"], exp_r))),
         Row("rollout", "fused graph, batch layout, 2 shards x 1 thread", fused(model(paths["batch"], exp_r, shards=2))),
     ]
+    if per_row:
+        rows.append(Row("rollout", "fused batch graph, per-row damping (as trained), 1 thread",
+                        fused(model(paths["per_row"], exp_r))))  # fmt: skip
     if folds:
         rows += [
             Row("rollout", "fused channels layout, ORT_ENABLE_EXTENDED (no NCHWc), 1 thread",
