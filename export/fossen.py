@@ -95,7 +95,8 @@ LIFT_CAP = 16.0
 
 class CommandTerms(NamedTuple):
     """What a step's RK4 evaluations share (`FossenField.command_terms`): everything the field reads from the
-    commands alone, which the step holds. Per command (B rows): the learned damping's matrices, stacked
+    commands alone, which the step holds. Per command (B rows; the export form's 6dof damping entries, the same for
+    every command, one row, `export_form`): the learned damping's matrices, stacked
     (B, n_pairs·n, n) [S (A Aᵀ / n + B − Bᵀ) S; the |u| pair's]; the squared norms of their M^-½ · M^-½ weighting,
     (B, 3) (‖W₀‖², 2⟨W₀, W₁⟩, ‖W₁‖²; (B, 1) in attitude) and its diagonals (B, n_pairs, n); the control force:
     in 6dof, whose thrust gains read the surge speed, the thrust network's first layer on the commands (B, w),
@@ -376,15 +377,19 @@ class FossenField(nn.Module):
     @staticmethod
     def repeat_terms(terms: CommandTerms, k: int) -> CommandTerms:
         """`command_terms` of B commands for B·k evaluations, each command's k in a row (the per-command entries
-        repeated, the constants as they are)."""
-        return CommandTerms(*(t.repeat_interleave(k, 0) if i < _PER_COMMAND else t for i, t in enumerate(terms)))
+        repeated, the constants and an entry of one row for every command, the export form's damping, as they
+        are: they broadcast)."""
+        return CommandTerms(*(t.repeat_interleave(k, 0) if i < _PER_COMMAND and t.shape[0] > 1 else t
+                              for i, t in enumerate(terms)))  # fmt: skip
 
     @staticmethod
     def split_terms(terms: CommandTerms, steps: int) -> list[CommandTerms]:
-        """`command_terms` of B·steps commands, each window's steps in a row, as each step's terms (B rows each):
-        training computes a window batch's terms in one call."""
-        per = [t.reshape(t.shape[0] // steps, steps, *t.shape[1:]) for t in terms[:_PER_COMMAND]]
-        return [CommandTerms(*(t[:, j] for t in per), *terms[_PER_COMMAND:]) for j in range(steps)]
+        """`command_terms` of B·steps commands, each window's steps in a row, as each step's terms (B rows each;
+        an entry of one row for every command as it is): training computes a window batch's terms in one call."""
+        per = [t.reshape(t.shape[0] // steps, steps, *t.shape[1:]) if t.shape[0] > 1 else t[:, None]
+               for t in terms[:_PER_COMMAND]]  # fmt: skip
+        return [CommandTerms(*(t[:, j if t.shape[1] > 1 else 0] for t in per), *terms[_PER_COMMAND:])
+                for j in range(steps)]  # fmt: skip
 
     def terms_of(self, f: Tensor, z: Tensor, sigma_nu: Tensor, sigma_tau: Tensor, sigma_a: Tensor) -> CommandTerms:
         """`command_terms` of the commands in (B, n_in) feature rows (physical f and normalised z)."""

@@ -115,6 +115,9 @@ def test_the_first_rate_sample_is_a_centred_window() -> None:
         # one-sided fit read 0.024-0.051 rad/s against the initial state's 0
         assert np.all(np.abs(truth[:, 0, 0]) > 0.02), profile
         assert np.all(np.abs(rates - truth)[:, 0, 0] < 0.6 * np.abs(truth[:, 0, 0])), profile
+    # north and east from the first sample's position, the truth's and the dead reckoning's (its first reading,
+    # 0.4 s before, starts where the vehicle then is)
+    assert np.all(ds["eta_true"][:, 0, :2] == 0.0) and np.abs(ds["eta"][:, 0, :2]).max() < 0.01
     sim = generate(dataclasses.replace(base, profile="simulation"), REMUS)
     assert np.all(sim["nu"][:, 0, 3:] == 0.0)
 

@@ -3,6 +3,7 @@ verification that can fail, and the CLI. Small random models; no trained files n
 
 from __future__ import annotations
 
+import collections
 import copy
 import json
 import math
@@ -305,3 +306,11 @@ def test_fossen_model_exports_with_parity_and_runs_in_the_runtime(variant: str, 
         ref, _ = score(RolloutSpec(m.variant, m.feature_names, m.dt_s, m.substeps), dynamics.evaluate, case["x0"],
                        case["actions"], case["reference"], case["a_prev"], *weights.arrays(np.float64))  # fmt: skip
     assert relative_error(costs, ref) <= 1e-5 and np.ptp(costs) > 1e-3 * np.abs(costs).max()
+    # the 6dof graph holds the export form (`export_form`): D ν one MatMul at each of the rollout's 4·H·substeps
+    # field evaluations, where the training's per-row form has a Mul and a ReduceSum; both verify
+    per_row = ExportConfig(horizon=H, layout="batch", export_form=False)
+    flat = export_graph(pinn, "rollout", tmp_path / "f.rows.onnx", per_row, PROVENANCE)
+    verify_graph(pinn, "rollout", flat, per_row, recorded)
+    ops = [collections.Counter(n.op_type for n in onnx.load(p).graph.node) for p in (roll, flat)]
+    evaluations = 4 * H * c.substeps if variant == "6dof" else 0
+    assert ops[0]["MatMul"] - ops[1]["MatMul"] == evaluations == ops[1]["ReduceSum"] - ops[0]["ReduceSum"], ops

@@ -239,6 +239,20 @@ def test_the_export_form_is_the_same_field(variant, sim_ds):
     assert float(((got - want).abs() / scale).max()) < 1e-5
     if variant == "attitude":
         assert torch.equal(got, want)
+    # its one-row terms repeated and split as training's are: the same accelerations
+    from export.fossen import FossenField
+
+    def accelerations(model: Pinn, terms, rows: int) -> torch.Tensor:  # type: ignore[no-untyped-def]
+        n = model.field.n
+        nu, trig = x[:rows, -n:], torch.rand(rows, 4, generator=torch.Generator().manual_seed(5))
+        return model.field.acceleration(nu, trig, torch.zeros(rows, 1), model.in_std[:n], terms)
+
+    with torch.no_grad():
+        for pick, rows in ((lambda mm: FossenField.repeat_terms(mm.held(a[::4], ap[::4]), 4), 64),
+                           (lambda mm: FossenField.split_terms(mm.held(a, ap), 2)[1], 32)):  # fmt: skip
+            want, got = accelerations(m, pick(m), rows), accelerations(e, pick(e), rows)
+            assert float(((got - want).abs() / (want.abs().amax(0) + 1e-6)).max()) < 1e-5
+            assert variant == "6dof" or torch.equal(got, want)
 
 
 def test_the_lift_reference_is_the_training_datas_rms_speed(sim_ds):

@@ -102,13 +102,23 @@ def test_a_grid_with_rows_resumes_where_it_stopped(monkeypatch, capsys, tmp_path
     assert bench.main([*argv, "--seeds", "3", "--no-train"]) == 0  # the table of what is on file, nothing trained
     out = capsys.readouterr().out
     assert trained == [] and "2 of 3 cells in" in out and "1 not trained yet" in out and "2 trainings of" in out
+    # a cell made from other data (its data_hash not the generator's dataset's) is trained again
+    lines = rows.read_text().splitlines()
+    assert all(json.loads(line)["data_hash"] == cell["data_hash"] for line in lines) and len(cell["data_hash"]) == 64
+    rows.write_text("\n".join([json.dumps({**json.loads(lines[0]), "data_hash": "0" * 64}), *lines[1:]]) + "\n")
+    assert bench.main([*argv, "--seeds", "2", "--no-train"]) == 0
+    out = capsys.readouterr().out
+    assert "1 cells in" in out and "other data" in out and "left out" in out and "1 of 2 cells in" in out
+    assert bench.main([*argv, "--seeds", "2"]) == 0
+    assert [kw["seed"] for kw in trained] == [0] and "training them again" in capsys.readouterr().out
     with pytest.raises(SystemExit) as exc:
         bench.main(["--no-train"])
     assert exc.value.code == 2 and "--no-train: needs --rows" in capsys.readouterr().err
+    bad = len(rows.read_text().splitlines()) + 1
     rows.write_text(rows.read_text() + "{not json\n")
     assert bench.main(argv) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and f"--rows {rows}: line 3 is not JSON" in err, err
+    assert err.count("\n") == 1 and f"--rows {rows}: line {bad} is not JSON" in err, err
 
 
 def test_the_envelope_split_tests_on_the_faster_runs():

@@ -234,7 +234,7 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
     # The sensors' logger starts half a window before the first sample, as a run cut from a longer log has
     # readings on both sides of it: the vehicle leaves the initial state under the held first command, and the
     # first sample's window is centred like every other (one-sided, its line's extrapolation to t = 0 put the
-    # REMUS 100's first roll-rate samples 0.025-0.032 rad/s off a true 0).
+    # REMUS 100's first roll-rate samples on its test runs 0.025-0.032 rad/s off a true 0).
     lead = half_window if cfg.profile != "simulation" else 0
     plant_nu = np.zeros((lead + n_samples * sub + half_window + 1, b, 6))  # at the plant rate, for the sensors
     plant_eta = np.zeros_like(plant_nu) if cfg.profile == "dvl" else None  # the DVL's depth and INS attitude
@@ -291,9 +291,9 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
         arrays = {**common, **_field_measurements(cfg, arr["eta"], plant_rates, sub, lead, half_window, noise_seed)}
     else:
         ins = _field_measurements(cfg, arr["eta"], plant_rates, sub, lead, half_window, noise_seed)
-        arrays = {**common, **_dvl_measurements(cfg, ins, plant_eta, plant_nu, sub, lead, int(cfg.seed),
-                                                noise_seed),
-                  "eta_true": arr["eta"], "nu_true": arr["nu"], "thrust": arr["thrust"]}  # fmt: skip
+        dvl = _dvl_measurements(cfg, ins, plant_eta, plant_nu, sub, lead, int(cfg.seed), noise_seed)
+        arrays = {**common, **dvl, "eta_true": _from_first_sample(arr["eta"]), "nu_true": arr["nu"],
+                  "thrust": arr["thrust"]}  # fmt: skip
     meta = {
         "dt_s": cfg.dt_s,
         "dt_plant_s": cfg.dt_plant_s,
@@ -305,6 +305,14 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
         "vehicle": vehicle.as_dict(),
     }
     return make_dataset(cfg.profile, arrays, meta)
+
+
+def _from_first_sample(eta: np.ndarray) -> np.ndarray:
+    """(b, n, 6) η with north and east from the first sample's (the lead before it moved the vehicle): the
+    simulation profile's origin."""
+    out = eta.copy()
+    out[..., :2] -= eta[:, :1, :2]
+    return out
 
 
 def _field_measurements(cfg: GeneratorConfig, eta: np.ndarray, plant_rates: np.ndarray, sub: int, lead: int,
@@ -358,6 +366,9 @@ def _dvl_measurements(cfg: GeneratorConfig, ins: dict[str, np.ndarray], plant_et
     t_read = (idx - lead) * cfg.dt_plant_s
     att_sigma = np.array([cfg.attitude_noise_rad, cfg.attitude_noise_rad, cfg.heading_noise_rad])
     dvl = Dvl(dataclasses.replace(cfg.dvl(), seed=seed), n=b)
+    # north and east from where the vehicle is at the first sample (as the truth's, `generate`): the first reading,
+    # before it, starts there
+    dvl.position = plant_eta[idx[0], :, :2] - plant_eta[lead, :, :2]
     v = np.zeros((idx.size, b, 3))
     valid = np.zeros((idx.size, b), dtype=bool)
     pos = np.zeros((idx.size, b, 2))

@@ -18,7 +18,9 @@ the speeds the model was trained on.
 `--ablation` trains instead each guard turned off in turn (6dof only), on the same vehicles and seeds.
 The defaults are a quick look (1 seed, 30 epochs, 1 plant variant); `--full` is the targets' budget (3 seeds,
 each model's default epochs — `auv-train`'s: 100 fossen, 300 mlp — 3 plant variants): hours on a CPU. With
-`--rows FILE` each finished cell is appended to FILE as it ends and a rerun trains only the cells not there.
+`--rows FILE` each finished cell is appended to FILE as it ends and a rerun trains only the cells not there; a
+cell's row carries its dataset's hash (`data_hash`), and one made from other data than the generator's now is
+trained again (with --no-train: left out of the table).
 """
 
 from __future__ import annotations
@@ -168,8 +170,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="stop each training after this many seconds (0: no limit)")
     parser.add_argument("--out", help="also write the table to this Markdown file (default: none)")
     parser.add_argument("--rows", help="a JSON-lines file of finished cells: each cell is appended as it ends, and "
-                                       "cells already there (same labels, epochs and data seed) are not trained "
-                                       "again, so a grid stopped part way resumes (default: none)")
+                                       "cells already there (same labels, epochs and data seed, and made from "
+                                       "the same data: their data_hash) are not trained again, so a grid stopped "
+                                       "part way resumes (default: none)")
     parser.add_argument("--no-train", action="store_true",
                         help="with --rows: print the table of the cells already there, train nothing")
     add_scale_args(parser)
@@ -239,6 +242,14 @@ def run(args: argparse.Namespace) -> int:
         data = generated[vehicle.name]
         return data[variant] if split == "as generated" else envelope_split(data[variant])
 
+    hashes: dict[tuple[str, str], str] = {}
+    stale = 0
+
+    def data_hash(vehicle: Vehicle, variant: str) -> str:  # the arrays' hash (both splits share them)
+        if (vehicle.name, variant) not in hashes:
+            hashes[vehicle.name, variant] = content_hash(dataset(vehicle, variant, "as generated").arrays)
+        return hashes[vehicle.name, variant]
+
     for vehicle in vehicles(args.vehicles, n_plants):
         splits = ("as generated", "out of envelope") if args.envelope else ("as generated",)
         for split, variant, structure in itertools.product(splits, variants, args.structures):
@@ -250,8 +261,12 @@ def run(args: argparse.Namespace) -> int:
                     lab = {"vehicle": vehicle.name, "split": split, "variant": variant, "structure": structure,
                            "guards": label, "seed": seed, "epochs": epochs, "data_seed": args.data_seed}
                     key = tuple(lab[k] for k in _KEY)
-                    if key in done:
-                        cells.append(done[key])
+                    row = done.get(key)
+                    if row is not None and "data_hash" in row and row["data_hash"] != data_hash(vehicle, variant):
+                        stale += 1  # trained on data this generator no longer makes
+                        row = None
+                    if row is not None:
+                        cells.append(row)
                         continue
                     if args.no_train:
                         missing += 1
@@ -260,6 +275,10 @@ def run(args: argparse.Namespace) -> int:
                     calls.append({"ds": dataset(vehicle, variant, split), "variant": variant, "seed": seed,
                                   "epochs": epochs, "overrides": over, "structure": structure})  # fmt: skip
                     labels.append(lab)
+    if stale:
+        print(f"auv-bench-robustness: {stale} cells in {rows_path} were trained on other data (their data_hash is "
+              f"not this generator's dataset's): {'left out' if args.no_train else 'training them again'}",
+              flush=True)  # fmt: skip
     if args.no_train:
         print(f"auv-bench-robustness: {len(cells)} of {len(cells) + missing} cells in {rows_path}; {missing} not "
               f"trained yet", flush=True)  # fmt: skip
