@@ -241,14 +241,20 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("eta", "nu", "nu_dot", "fins", "thrust", "tau", "action",
                                                         "action_prev")}  # fmt: skip
     valid = np.ones(b, dtype=bool)
+
+    def advance(s: np.ndarray, cmd: np.ndarray, row: int, steps: int) -> np.ndarray:
+        """steps plant steps under cmd from state s, recorded for the sensors from plant row `row`."""
+        for j in range(steps):
+            plant_nu[row + j] = s[:, S_NU]
+            if plant_eta is not None:
+                plant_eta[row + j] = s[:, S_ETA]
+            s = sim.step(s, cmd)
+        s = s.copy()
+        s[:, S_ETA] = wrap_angles(s[:, S_ETA])
+        return s
+
     cmd = state.last_cmd
-    for j in range(lead):
-        plant_nu[j] = s[:, S_NU]
-        if plant_eta is not None:
-            plant_eta[j] = s[:, S_ETA]
-        s = sim.step(s, cmd)
-    s = s.copy()
-    s[:, S_ETA] = wrap_angles(s[:, S_ETA])
+    s = advance(s, cmd, 0, lead)
     for k in range(n_samples):
         o = sim.outputs(s)
         out["eta"].append(s[:, S_ETA].copy())
@@ -260,14 +266,7 @@ def generate(cfg: GeneratorConfig, vehicle: Vehicle,
         out["action_prev"].append(state.last_cmd)
         cmd, state = pid.command(state, s[:, S_ETA], s[:, S_NU], refs[k])
         out["action"].append(cmd)
-        steps = sub if k < n_samples - 1 else half_window + 1
-        for j in range(steps):
-            plant_nu[lead + k * sub + j] = s[:, S_NU]
-            if plant_eta is not None:
-                plant_eta[lead + k * sub + j] = s[:, S_ETA]
-            s = sim.step(s, cmd)
-        s = s.copy()
-        s[:, S_ETA] = wrap_angles(s[:, S_ETA])
+        s = advance(s, cmd, lead + k * sub, sub if k < n_samples - 1 else half_window + 1)
         valid &= np.isfinite(s).all(axis=1) & ~pitch_out_of_bounds(s[:, S_ETA])
         if progress is not None:
             progress(k + 1, n_samples)
